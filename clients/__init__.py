@@ -1,0 +1,1 @@
+"""Edge programs (sim and robot clients); they never import torch."""

@@ -1,0 +1,1 @@
+"""The wire contract: protobuf and gRPC code generated from proto/ (never hand-edited)."""

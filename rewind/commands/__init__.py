@@ -1,0 +1,1 @@
+"""Subcommands of the ``rewind`` CLI, one module each."""

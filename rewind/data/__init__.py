@@ -1,0 +1,1 @@
+"""Datasets: typed episodes and the LeRobot v3.0 reader/writer."""

@@ -1,0 +1,1 @@
+"""Network shells over the rewind library: thin servicers, no method logic."""

@@ -1,0 +1,1 @@
+"""What every Rewind service shares: gRPC bootstrap, auth, settings, logging, tensor codec."""

@@ -1,0 +1,107 @@
+"""Tensor codec for the wire: dtype + shape + raw little-endian bytes, validated before use.
+
+Torch- and grpc-free so that edge clients can use it too. Decoding never trusts the sender:
+the dtype, the shape (against an expected shape with ``None`` wildcards), the byte length, the
+total size and finiteness are checked, and a precise ``TensorError`` says what was wrong.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import numpy.typing as npt
+
+from rewind.api.v1 import types_pb2
+
+# Wire dtype <-> numpy dtype, always little-endian on the wire.
+_TO_NUMPY: dict[int, np.dtype[np.generic]] = {
+    types_pb2.DATA_TYPE_FLOAT32: np.dtype("<f4"),
+    types_pb2.DATA_TYPE_FLOAT16: np.dtype("<f2"),
+    types_pb2.DATA_TYPE_FLOAT64: np.dtype("<f8"),
+    types_pb2.DATA_TYPE_UINT8: np.dtype("u1"),
+    types_pb2.DATA_TYPE_INT32: np.dtype("<i4"),
+    types_pb2.DATA_TYPE_INT64: np.dtype("<i8"),
+    types_pb2.DATA_TYPE_BOOL: np.dtype("?"),
+}
+_FROM_NUMPY: dict[str, int] = {dt.str.lstrip("<|="): wire for wire, dt in _TO_NUMPY.items()}
+
+DEFAULT_MAX_BYTES = 16 * 1024 * 1024
+
+ShapeSpec = Sequence[int | None]
+
+
+class TensorError(ValueError):
+    """A tensor on the wire is malformed or does not match what the receiver expects."""
+
+
+def wire_dtype(dtype: npt.DTypeLike) -> int:
+    """The ``DataType`` enum value for a numpy dtype; raises TensorError if it has none."""
+    key = np.dtype(dtype).newbyteorder("<").str.lstrip("<|=")
+    try:
+        return _FROM_NUMPY[key]
+    except KeyError:
+        raise TensorError(f"dtype {np.dtype(dtype)} has no wire representation") from None
+
+
+def numpy_dtype(wire: int) -> np.dtype[np.generic]:
+    try:
+        return _TO_NUMPY[wire]
+    except KeyError:
+        raise TensorError(f"unknown or unspecified tensor dtype enum value {wire}") from None
+
+
+def encode_tensor(array: npt.ArrayLike, out: types_pb2.Tensor | None = None) -> types_pb2.Tensor:
+    """Encode an array (any supported dtype) as a Tensor message, filling ``out`` if given."""
+    arr = np.asarray(array)
+    wire = wire_dtype(arr.dtype)
+    little = arr.astype(_TO_NUMPY[wire], copy=False)
+    msg = types_pb2.Tensor() if out is None else out
+    msg.dtype = wire  # type: ignore[assignment]
+    del msg.shape[:]
+    msg.shape.extend(little.shape)
+    msg.data = np.ascontiguousarray(little).tobytes()
+    return msg
+
+
+def decode_tensor(
+    msg: types_pb2.Tensor,
+    *,
+    name: str = "tensor",
+    dtype: npt.DTypeLike | None = None,
+    shape: ShapeSpec | None = None,
+    max_bytes: int = DEFAULT_MAX_BYTES,
+    allow_nonfinite: bool = False,
+) -> npt.NDArray[np.generic]:
+    """Decode and validate a Tensor message; returns a read-only view on the message bytes.
+
+    name: used in error messages ("chunk", "observation.state", ...).
+    dtype: the dtype the receiver requires (None: any supported dtype).
+    shape: the required shape; ``None`` entries accept any size along that axis.
+    max_bytes: upper bound on the payload, checked before anything is allocated.
+    allow_nonfinite: floating tensors must be finite unless this is set.
+    """
+    got = numpy_dtype(msg.dtype)
+    if dtype is not None and got != np.dtype(dtype).newbyteorder("<"):
+        want = np.dtype(dtype)
+        raise TensorError(f"{name}: expected dtype {want.name}, got {got.name}")
+    dims = tuple(int(d) for d in msg.shape)
+    if any(d < 0 for d in dims):
+        raise TensorError(f"{name}: negative dimension in shape {dims}")
+    if shape is not None and (
+        len(dims) != len(shape) or any(w is not None and w != d for w, d in zip(shape, dims, strict=True))
+    ):
+        want_s = "(" + ", ".join("*" if w is None else str(w) for w in shape) + ")"
+        raise TensorError(f"{name}: expected shape {want_s}, got {dims}")
+    count = 1
+    for d in dims:
+        count *= d
+    nbytes = count * got.itemsize
+    if nbytes > max_bytes:
+        raise TensorError(f"{name}: {nbytes} bytes exceeds the limit of {max_bytes}")
+    if len(msg.data) != nbytes:
+        raise TensorError(f"{name}: shape {dims} of {got.name} needs {nbytes} bytes, got {len(msg.data)}")
+    arr = np.frombuffer(msg.data, dtype=got).reshape(dims)
+    if not allow_nonfinite and got.kind == "f" and not np.isfinite(arr).all():
+        raise TensorError(f"{name}: contains NaN or Inf")
+    return arr
