@@ -42,8 +42,12 @@ class EchoSafeguard(safeguard_service_pb2_grpc.SafeguardServiceServicer):
 async def server():
     settings = GrpcServiceSettings(auth_token=TOKEN)
     srv = GrpcServer(settings)
-    srv.add_service(inference_service_pb2_grpc.add_InferenceServiceServicer_to_server, EchoInference(), INFERENCE)
-    srv.add_service(safeguard_service_pb2_grpc.add_SafeguardServiceServicer_to_server, EchoSafeguard(), SAFEGUARD)
+    srv.add_service(
+        inference_service_pb2_grpc.add_InferenceServiceServicer_to_server, EchoInference(), INFERENCE
+    )
+    srv.add_service(
+        safeguard_service_pb2_grpc.add_SafeguardServiceServicer_to_server, EchoSafeguard(), SAFEGUARD
+    )
     await srv.start()
     yield srv
     await srv.stop(0)
@@ -86,7 +90,9 @@ async def test_wrong_token_is_unauthenticated(server):
     async with aio_channel(server.address) as ch:
         stub = inference_service_pb2_grpc.InferenceServiceStub(ch)
         with pytest.raises(grpc.aio.AioRpcError) as err:
-            await stub.GetPolicyInfo(inference_service_pb2.GetPolicyInfoRequest(), metadata=auth_metadata("nope"))
+            await stub.GetPolicyInfo(
+                inference_service_pb2.GetPolicyInfoRequest(), metadata=auth_metadata("nope")
+            )
         assert err.value.code() == grpc.StatusCode.UNAUTHENTICATED
         assert "bearer token" in (err.value.details() or "")
 
@@ -130,7 +136,9 @@ async def test_reflection_lists_services(server):
 
 async def test_oversized_message_is_rejected():
     srv = GrpcServer(GrpcServiceSettings(max_message_bytes=1024))
-    srv.add_service(inference_service_pb2_grpc.add_InferenceServiceServicer_to_server, EchoInference(), INFERENCE)
+    srv.add_service(
+        inference_service_pb2_grpc.add_InferenceServiceServicer_to_server, EchoInference(), INFERENCE
+    )
     await srv.start()
     try:
         async with aio_channel(srv.address) as ch:
@@ -144,7 +152,9 @@ async def test_oversized_message_is_rejected():
 
 async def test_no_token_configured_means_open(tmp_path):
     srv = GrpcServer(GrpcServiceSettings())
-    srv.add_service(inference_service_pb2_grpc.add_InferenceServiceServicer_to_server, EchoInference(), INFERENCE)
+    srv.add_service(
+        inference_service_pb2_grpc.add_InferenceServiceServicer_to_server, EchoInference(), INFERENCE
+    )
     await srv.start()
     try:
         async with aio_channel(srv.address) as ch:

@@ -18,9 +18,7 @@ def test_round_trip_every_dtype(dtype, data):
         hnp.arrays(
             dtype=dtype,
             shape=hnp.array_shapes(min_dims=0, max_dims=3, max_side=5),
-            elements={"allow_nan": False, "allow_infinity": False}
-            if np.dtype(dtype).kind == "f"
-            else None,
+            elements={"allow_nan": False, "allow_infinity": False} if np.dtype(dtype).kind == "f" else None,
         )
     )
     msg = encode_tensor(arr)
