@@ -1,0 +1,1 @@
+"""Evaluation: failure-detection baselines, detection and success metrics, reports."""
