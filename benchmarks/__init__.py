@@ -1,0 +1,1 @@
+"""Benchmarks: heavy measurements run as ``python -m benchmarks.<name>``, writing results/<name>.json."""

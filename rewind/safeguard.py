@@ -1,0 +1,646 @@
+"""The online safeguard loop (paper Algorithm 1) as one serializable session per episode.
+
+Per control step: TIDE between the fresh chunk and the plan (before the update), the chunk is
+folded into the plan, the slot tracker records the step's feature and executed action, and if
+TIDE exceeds the calibrated threshold while a slot has peaked, the session respawns: it plans a
+speed-limited joint trajectory from the current joint state to that slot's snapshot action,
+clears the plan (slot data is kept), streams the trajectory one row per step, then applies a
+short cooldown (and, optionally, verifies the scene reached the checkpoint).
+
+The whole mutable state serializes to a compact byte string (fixed header, raw little-endian
+arrays, CRC-32) from which every future decision is bit-identical; no pickle.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import struct
+import zlib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from enum import IntEnum, StrEnum
+
+import numpy as np
+import numpy.typing as npt
+
+from rewind.conformal import Calibration
+from rewind.ensembler import ActionQueue, TemporalEnsembler, _check_chunk
+from rewind.slots import SlotTracker
+from rewind.templates import CheckpointDB
+from rewind.tide import Aggregation, TideStatistic, tide_step
+
+F32 = npt.NDArray[np.float32]
+F64 = npt.NDArray[np.float64]
+
+
+class DecisionKind(IntEnum):
+    """Matches the proto enum ``rewind.api.v1.DecisionKind``."""
+
+    UNSPECIFIED = 0
+    ACT = 1  # execute the policy's (ensembled) action
+    RESPAWN = 2  # execute a row of a respawn trajectory
+    HOLD = 3  # stay at the held position
+
+
+class NoPeakPolicy(StrEnum):
+    """What a flagged failure does when no slot has peaked yet."""
+
+    ACT = "act"  # the paper: keep acting
+    RESPAWN_START = "respawn_start"  # return to the episode's first joint state
+    HOLD = "hold"  # stop and wait for a person
+
+
+@dataclass(frozen=True, slots=True)
+class RespawnPlan:
+    """A respawn, decided on one step.
+
+    slot_index: target slot (-1 for the episode start pose). slot_name: its name ("start").
+    target_action: (D,) float32 the snapshot action to return to.
+    trajectory: (N, D) float32, one row per control step, ending exactly at target_action.
+    reason: why the respawn fired.
+    """
+
+    slot_index: int
+    slot_name: str
+    target_action: F32
+    trajectory: F32
+    reason: str
+
+    def __post_init__(self) -> None:
+        d = self.target_action.shape
+        if len(d) != 1 or self.trajectory.ndim != 2 or self.trajectory.shape[1:] != d:
+            raise ValueError("trajectory must be (N, D) for a (D,) target")
+        if self.trajectory.shape[0] < 1 or not np.array_equal(self.trajectory[-1], self.target_action):
+            raise ValueError("trajectory must be non-empty and end at the target")
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    """What to do at one control step.
+
+    kind: ACT, RESPAWN or HOLD.
+    action: (D,) float32 joint command (RESPAWN: this step's trajectory row; HOLD: the held pose).
+    tide: the alarmed statistic this step (NaN when undefined: no overlap, or not computed).
+    threshold: the threshold in force this step.
+    failing: TIDE > threshold.
+    similarities: (S,) float32 cosine similarity per slot (NaN if no feature; (0,) without a DB).
+    step_index: 0-based control step within the episode.
+    respawn: the plan, only on the step a respawn starts.
+    reason: human-readable explanation ("" when nothing to say).
+    """
+
+    kind: DecisionKind
+    action: F32
+    tide: float
+    threshold: float
+    failing: bool
+    similarities: F32
+    step_index: int
+    respawn: RespawnPlan | None = None
+    reason: str = ""
+
+    def __post_init__(self) -> None:
+        if self.kind is DecisionKind.UNSPECIFIED:
+            raise ValueError("a decision must have a kind")
+        if (self.respawn is not None) and self.kind is not DecisionKind.RESPAWN:
+            raise ValueError("only RESPAWN decisions carry a respawn plan")
+
+
+def piper_gripper_dims(action_dim: int) -> tuple[int, ...]:
+    """Index 6 of every 7-dim arm (6 joints in rad + gripper in m); none if D is not a multiple of 7."""
+    return tuple(range(6, action_dim, 7)) if action_dim % 7 == 0 else ()
+
+
+@dataclass(frozen=True, slots=True)
+class SafeguardConfig:
+    """Runtime settings of a session (validated; per-session overrides via ``with_overrides``).
+
+    control_hz: control rate; converts the *_s durations to steps.
+    peak_gap_s: Delta_peak in seconds (the paper: 30 steps at 30 Hz).
+    max_joint_speed_rad_s, max_gripper_speed_m_s: respawn trajectory speed limits.
+    gripper_dims: action indices that are grippers; None = Piper layout (index 6 of each 7-dim arm).
+    cooldown_s: after a respawn trajectory, flagged failures do not respawn again for this long.
+    execution: "ensemble" (query every step) or "queue" (execute n_execute steps per chunk);
+        must match the calibration's statistic.
+    no_peak_policy: act | respawn_start | hold.
+    verify_after_respawn: after the trajectory, require the similarity to the target template
+        to pass its gate (or verify_min_similarity without gates), else HOLD.
+    use_similarity_gates: a slot counts as peaked only once its maximum passes the DB's gate.
+    """
+
+    control_hz: float = 30.0
+    peak_gap_s: float = 1.0
+    max_joint_speed_rad_s: float = 0.5
+    max_gripper_speed_m_s: float = 0.05
+    gripper_dims: tuple[int, ...] | None = None
+    cooldown_s: float = 1.0
+    execution: Aggregation = Aggregation.ENSEMBLE
+    n_execute: int = 1
+    no_peak_policy: NoPeakPolicy = NoPeakPolicy.ACT
+    verify_after_respawn: bool = False
+    verify_min_similarity: float = 0.9
+    use_similarity_gates: bool = False
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "execution", Aggregation(self.execution))
+        object.__setattr__(self, "no_peak_policy", NoPeakPolicy(self.no_peak_policy))
+        for name in ("control_hz", "max_joint_speed_rad_s", "max_gripper_speed_m_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {v}")
+        for name in ("peak_gap_s", "cooldown_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v}")
+        if self.n_execute < 1:
+            raise ValueError(f"n_execute must be >= 1, got {self.n_execute}")
+        if self.execution is Aggregation.ENSEMBLE and self.n_execute != 1:
+            raise ValueError("n_execute applies to execution='queue' only")
+        if self.gripper_dims is not None:
+            dims = tuple(int(i) for i in self.gripper_dims)
+            if any(i < 0 for i in dims) or len(set(dims)) != len(dims):
+                raise ValueError(f"gripper_dims must be distinct non-negative indices, got {dims}")
+            object.__setattr__(self, "gripper_dims", dims)
+        if not -1.0 <= self.verify_min_similarity <= 1.0:
+            raise ValueError(f"verify_min_similarity must be in [-1, 1], got {self.verify_min_similarity}")
+
+    @property
+    def peak_gap_steps(self) -> int:
+        return round(self.peak_gap_s * self.control_hz)
+
+    @property
+    def cooldown_steps(self) -> int:
+        return round(self.cooldown_s * self.control_hz)
+
+    def with_overrides(self, overrides: Mapping[str, str | float | int | bool]) -> SafeguardConfig:
+        """A copy with wire-supplied overrides applied (strings are parsed); unknown keys raise."""
+        fields = {f.name: f for f in dataclasses.fields(self)}
+        unknown = sorted(set(overrides) - set(fields))
+        if unknown:
+            raise ValueError(f"unknown safeguard setting(s) {unknown}; valid: {sorted(fields)}")
+        changes: dict[str, object] = {}
+        for key, raw in overrides.items():
+            current = getattr(self, key)
+            try:
+                changes[key] = _coerce(key, raw, current)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"setting {key!r}: {exc}") from None
+        return dataclasses.replace(self, **changes)  # type: ignore[arg-type]
+
+
+_BOOL_WORDS = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
+_FLOAT_FIELDS = {
+    "control_hz", "peak_gap_s", "max_joint_speed_rad_s", "max_gripper_speed_m_s", "cooldown_s",
+    "verify_min_similarity",
+}  # fmt: skip
+
+
+def _coerce(key: str, raw: str | float | int | bool, current: object) -> object:
+    if key == "gripper_dims":
+        if not isinstance(raw, str):
+            raise TypeError("expects a comma-separated string of indices, 'piper' or ''")
+        text = raw.strip().lower()
+        if text == "piper":
+            return None
+        return tuple(int(p) for p in text.split(",") if p.strip())
+    if isinstance(current, bool):
+        if isinstance(raw, bool):
+            return raw
+        if isinstance(raw, str) and raw.strip().lower() in _BOOL_WORDS:
+            return _BOOL_WORDS[raw.strip().lower()]
+        raise TypeError(f"expects a bool, got {raw!r}")
+    if key in _FLOAT_FIELDS:
+        if isinstance(raw, bool):
+            raise TypeError(f"expects a number, got {raw!r}")
+        return float(raw)
+    if key == "n_execute":
+        if isinstance(raw, bool):
+            raise TypeError(f"expects an integer, got {raw!r}")
+        value = float(raw)
+        if not value.is_integer():
+            raise ValueError(f"expects an integer, got {raw!r}")
+        return int(value)
+    if key == "execution":
+        return Aggregation(str(raw))
+    if key == "no_peak_policy":
+        return NoPeakPolicy(str(raw))
+    raise TypeError(f"cannot override {key}")  # pragma: no cover - every field is listed above
+
+
+def plan_trajectory(start: F32, target: F32, max_step: F64) -> F32:
+    """A straight joint-space line from ``start`` to ``target``, (N, D) float32, ending at target.
+
+    max_step: (D,) the largest per-step change allowed per dimension (speed / control_hz). All
+    dimensions arrive together, so each moves at most its limit and none jumps. The first row is
+    one step away from ``start``, not ``start`` itself.
+    """
+    delta = target.astype(np.float64) - start.astype(np.float64)
+    n = max(1, math.ceil(float(np.max(np.abs(delta) / max_step)) - 1e-9))
+    frac = np.arange(1, n + 1, dtype=np.float64)[:, None] / n
+    traj = (start.astype(np.float64) + frac * delta).astype(np.float32)
+    traj[-1] = target
+    return traj
+
+
+class _Phase(IntEnum):
+    NORMAL = 0
+    RESPAWNING = 1
+    HOLD = 2
+
+
+class _Hold(IntEnum):
+    NONE = 0
+    NO_PEAK = 1
+    VERIFY_FAILED = 2
+
+
+_MAGIC = b"RWSS"
+_VERSION = 1
+# magic, version, K, D, S, d, aggregation, n_execute, step_index, agg_steps, queue_has_chunk,
+# phase, has_start, hold_code, traj_len, traj_pos, cooldown_left, pending_verify, hold_slot,
+# respawn_count, smoothed, hold_similarity, hold_gate
+_HEADER = struct.Struct("<4sHIIIIBIqqBBBBIIiiiiddd")
+_CRC = struct.Struct("<I")
+
+
+class SafeguardSession:
+    """One episode of Algorithm 1.
+
+    config: runtime settings; calibration: threshold + statistic; db: templates (None disables
+    slot tracking, so a flagged failure falls to ``no_peak_policy``).
+    """
+
+    def __init__(self, config: SafeguardConfig, calibration: Calibration, db: CheckpointDB | None) -> None:
+        tide = calibration.tide
+        if config.execution is not tide.aggregation or config.n_execute != tide.n_execute:
+            raise ValueError(
+                f"config executes {config.execution.value} (n_execute={config.n_execute}) but the calibration "
+                f"was computed for {tide.aggregation.value} (n_execute={tide.n_execute}); TIDE would not match"
+            )
+        d = calibration.action_dim
+        gripper = piper_gripper_dims(d) if config.gripper_dims is None else config.gripper_dims
+        if any(i >= d for i in gripper):
+            raise ValueError(f"gripper_dims {gripper} out of range for action_dim {d}")
+        if config.use_similarity_gates and (db is None or db.gates is None):
+            raise ValueError("use_similarity_gates needs a checkpoint DB with gates")
+        self.config = config
+        self.calibration = calibration
+        self.db = db
+        self.chunk_size = calibration.chunk_size
+        self.action_dim = d
+        self._agg: TemporalEnsembler | ActionQueue = tide.make_aggregator(self.chunk_size)
+        self._stat = TideStatistic(tide, self.chunk_size)
+        self._tracker: SlotTracker | None = None
+        if db is not None:
+            gates = db.gates if config.use_similarity_gates else None
+            self._tracker = SlotTracker(db.templates, config.peak_gap_steps, d, gates)
+        self.n_slots = 0 if db is None else db.n_slots
+        self.feature_dim = 0 if db is None else db.feature_dim
+        step = np.full(d, config.max_joint_speed_rad_s / config.control_hz)
+        step[list(gripper)] = config.max_gripper_speed_m_s / config.control_hz
+        self._max_step: F64 = step
+        self._nan_sims: F32 = np.full(self.n_slots, np.nan, dtype=np.float32)
+        self._nan_sims.setflags(write=False)
+        self._action: F32 = np.empty(d, dtype=np.float32)
+        self._start: F32 = np.zeros(d, dtype=np.float32)
+        self._hold_pos: F32 = np.zeros(d, dtype=np.float32)
+        self._traj: F32 = np.zeros((0, d), dtype=np.float32)
+        self._clear()
+
+    def _clear(self) -> None:
+        self._agg.reset()
+        self._stat.reset()
+        if self._tracker is not None:
+            self._tracker.reset()
+        self.step_index = 0
+        self._phase = _Phase.NORMAL
+        self._has_start = False
+        self._hold = _Hold.NONE
+        self._traj = np.zeros((0, self.action_dim), dtype=np.float32)
+        self._traj_pos = 0
+        self._cooldown_left = 0
+        self._pending_verify = -2  # slot to verify after the trajectory; -1 start pose; -2 none
+        self._hold_slot = -1
+        self._hold_similarity = math.nan
+        self._hold_gate = math.nan
+        self.respawn_count = 0
+        self._start.fill(0.0)
+        self._hold_pos.fill(0.0)
+
+    def reset_episode(self) -> None:
+        """Start a new episode: everything, slot data included, is forgotten."""
+        self._clear()
+
+    @property
+    def needs_chunk(self) -> bool:
+        """Whether the next ``step`` reads its chunk (queue mode between queries, respawn, hold: no)."""
+        if self._phase is not _Phase.NORMAL:
+            return False
+        return not isinstance(self._agg, ActionQueue) or self._agg.needs_chunk
+
+    # --- the step ---------------------------------------------------------------------------
+    def step(self, chunk: npt.NDArray[np.floating] | None, feature: F32 | None, position: F32) -> Decision:
+        """Decide control step ``step_index``.
+
+        chunk: (K, D) float32 the policy's fresh chunk (None allowed when ``needs_chunk`` is False).
+        feature: (d,) float32 encoder feature (eq. 6), or None (no slot update this step).
+        position: (D,) float32 current joint state in the action layout.
+        Raises ValueError/TypeError on bad input, leaving the session unchanged.
+        """
+        t = self.step_index
+        # Validate everything before touching state.
+        _check_vector(position, self.action_dim, "position")
+        needs = self.needs_chunk
+        if chunk is not None:
+            _check_chunk(chunk, self.chunk_size, self.action_dim)
+        elif needs:
+            raise ValueError("this step needs a fresh chunk")
+        sims: F32 = self._nan_sims
+        if feature is not None and self._tracker is not None:
+            _check_vector(feature, self.feature_dim, "feature", finite=False)
+            sims = self._tracker.similarities(feature)  # raises on a zero feature
+        if not self._has_start:
+            self._start[...] = position
+            self._has_start = True
+
+        if self._phase is _Phase.HOLD:
+            return self._finish(
+                DecisionKind.HOLD, self._hold_pos, math.nan, t, sims, None, self._hold_reason()
+            )
+        if self._phase is _Phase.RESPAWNING:
+            row = self._traj[self._traj_pos]
+            self._traj_pos += 1
+            n = self._traj.shape[0]
+            if self._traj_pos == n:
+                self._end_trajectory()
+            return self._finish(
+                DecisionKind.RESPAWN, row, math.nan, t, sims, None, f"respawn trajectory {self._traj_pos}/{n}"
+            )
+        if self._pending_verify >= -1:
+            if self._pending_verify >= 0:
+                if feature is None or self._tracker is None:
+                    raise ValueError("a feature is required to verify the respawn")
+                k = self._pending_verify
+                gate = self._verify_gate(k)
+                sim = float(sims[k])
+                if not sim >= gate:
+                    self._enter_hold(_Hold.VERIFY_FAILED, position, k, sim, gate)
+                    return self._finish(
+                        DecisionKind.HOLD, self._hold_pos, math.nan, t, sims, None, self._hold_reason()
+                    )
+            self._pending_verify = -2
+
+        # Normal operation: TIDE before the update (eq. 4), then fold the chunk in.
+        agg = self._agg
+        if chunk is not None and needs:
+            tide = tide_step(agg, self._stat, chunk, self._action)
+            action = self._action
+        else:
+            assert isinstance(agg, ActionQueue)
+            tide = math.nan
+            action = agg.pop(self._action)
+        if feature is not None and self._tracker is not None:
+            self._tracker.record(sims, action, t)
+        threshold = self.calibration.threshold_at(t)
+        failing = tide > threshold
+        if not failing:
+            if self._cooldown_left > 0:
+                self._cooldown_left -= 1
+            return self._finish(DecisionKind.ACT, action, tide, t, sims, None, "", threshold, False)
+        if self._cooldown_left > 0:
+            self._cooldown_left -= 1
+            return self._finish(
+                DecisionKind.ACT, action, tide, t, sims, None, "failure flagged during the post-respawn cooldown",
+                threshold, True,
+            )  # fmt: skip
+        why = f"TIDE {tide:.6g} > threshold {threshold:.6g}"
+        k = -1 if self._tracker is None else self._tracker.latest_peaked(t)
+        if k >= 0:
+            assert self._tracker is not None
+            assert self.db is not None
+            target = self._tracker.snapshots[k].copy()
+            return self._respawn(k, self.db.slot_names[k], target, position, tide, threshold, t, sims, why)
+        policy = self.config.no_peak_policy
+        if policy is NoPeakPolicy.RESPAWN_START:
+            return self._respawn(-1, "start", self._start.copy(), position, tide, threshold, t, sims, why)
+        if policy is NoPeakPolicy.HOLD:
+            self._enter_hold(_Hold.NO_PEAK, position, -1, math.nan, math.nan)
+            return self._finish(
+                DecisionKind.HOLD, self._hold_pos, tide, t, sims, None, f"{why}; {self._hold_reason()}",
+                threshold, True,
+            )  # fmt: skip
+        return self._finish(
+            DecisionKind.ACT,
+            action,
+            tide,
+            t,
+            sims,
+            None,
+            f"{why} but no slot has peaked; acting",
+            threshold,
+            True,
+        )
+
+    def _finish(
+        self,
+        kind: DecisionKind,
+        action: F32,
+        tide: float,
+        t: int,
+        sims: F32,
+        plan: RespawnPlan | None,
+        reason: str,
+        threshold: float | None = None,
+        failing: bool = False,
+    ) -> Decision:
+        self.step_index = t + 1
+        return Decision(
+            kind=kind,
+            action=action.copy(),
+            tide=tide,
+            threshold=self.calibration.threshold_at(t) if threshold is None else threshold,
+            failing=failing,
+            similarities=sims.copy(),
+            step_index=t,
+            respawn=plan,
+            reason=reason,
+        )
+
+    def _respawn(
+        self,
+        k: int,
+        name: str,
+        target: F32,
+        position: F32,
+        tide: float,
+        threshold: float,
+        t: int,
+        sims: F32,
+        why: str,
+    ) -> Decision:
+        traj = plan_trajectory(position, target, self._max_step)
+        reason = (
+            f"{why}; respawn to {'slot ' + str(k) + ' ' if k >= 0 else ''}{name!r} in {traj.shape[0]} steps"
+        )
+        plan = RespawnPlan(k, name, target, traj, reason)
+        # The plan that led here is stale: drop it (slot data is kept on purpose, so a repeated
+        # failure respawns consistently).
+        self._agg.reset()
+        self._stat.reset()
+        self.respawn_count += 1
+        self._traj = traj
+        self._traj_pos = 1
+        self._pending_verify = k if self.config.verify_after_respawn else -2
+        self._phase = _Phase.RESPAWNING
+        if traj.shape[0] == 1:
+            self._end_trajectory()
+        return self._finish(DecisionKind.RESPAWN, traj[0], tide, t, sims, plan, reason, threshold, True)
+
+    def _end_trajectory(self) -> None:
+        self._phase = _Phase.NORMAL
+        self._cooldown_left = self.config.cooldown_steps
+        self._traj = np.zeros((0, self.action_dim), dtype=np.float32)
+        self._traj_pos = 0
+
+    def _verify_gate(self, k: int) -> float:
+        if self.config.use_similarity_gates and self.db is not None and self.db.gates is not None:
+            return float(self.db.gates[k])
+        return self.config.verify_min_similarity
+
+    def _enter_hold(self, code: _Hold, position: F32, slot: int, sim: float, gate: float) -> None:
+        self._phase = _Phase.HOLD
+        self._hold = code
+        self._hold_pos[...] = position
+        self._hold_slot = slot
+        self._hold_similarity = sim
+        self._hold_gate = gate
+
+    def _hold_reason(self) -> str:
+        if self._hold is _Hold.NO_PEAK:
+            return "holding: failure flagged with no peaked slot (no_peak_policy=hold)"
+        name = self.db.slot_names[self._hold_slot] if self.db is not None else str(self._hold_slot)
+        return (
+            f"holding: after the respawn to {name!r} the similarity {self._hold_similarity:.4f} "
+            f"did not reach the gate {self._hold_gate:.4f} (scene not in the checkpoint state)"
+        )
+
+    # --- serialization ----------------------------------------------------------------------
+    def to_bytes(self) -> bytes:
+        """The mutable state: fixed header, raw little-endian arrays, CRC-32 of all of it."""
+        agg = self._agg
+        is_queue = isinstance(agg, ActionQueue)
+        header = _HEADER.pack(
+            _MAGIC, _VERSION, self.chunk_size, self.action_dim, self.n_slots, self.feature_dim,
+            int(is_queue), self.calibration.tide.n_execute, self.step_index,
+            agg.position if isinstance(agg, ActionQueue) else agg.steps,
+            int(agg.has_chunk) if isinstance(agg, ActionQueue) else 0,
+            int(self._phase), int(self._has_start), int(self._hold), self._traj.shape[0], self._traj_pos,
+            self._cooldown_left, self._pending_verify, self._hold_slot, self.respawn_count,
+            self._stat.smoothed, self._hold_similarity, self._hold_gate,
+        )  # fmt: skip
+        parts = [header, _le(agg.state_plan(), "<f8")]
+        tr = self._tracker
+        if tr is not None:
+            parts += [_le(tr.max_similarity, "<f4"), _le(tr.best_step, "<i8"), _le(tr.snapshots, "<f4")]
+        parts += [_le(self._start, "<f4"), _le(self._hold_pos, "<f4"), _le(self._traj, "<f4")]
+        body = b"".join(parts)
+        return body + _CRC.pack(zlib.crc32(body))
+
+    def load_bytes(self, data: bytes) -> None:
+        """Replace this session's state with ``data`` (from ``to_bytes`` of a matching session)."""
+        view = memoryview(data)
+        if len(view) < _HEADER.size + _CRC.size:
+            raise ValueError(f"session state too short ({len(view)} bytes)")
+        (crc,) = _CRC.unpack_from(view, len(view) - _CRC.size)
+        if zlib.crc32(view[: len(view) - _CRC.size]) != crc:
+            raise ValueError("session state checksum mismatch (corrupt or truncated)")
+        h = _HEADER.unpack_from(view, 0)
+        magic, version, k, d, s, fd, is_queue, n_exec = h[:8]
+        if magic != _MAGIC:
+            raise ValueError("not a Rewind session state")
+        if version != _VERSION:
+            raise ValueError(f"session state format version {version}, this build reads {_VERSION}")
+        mine = (
+            self.chunk_size, self.action_dim, self.n_slots, self.feature_dim,
+            int(isinstance(self._agg, ActionQueue)), self.calibration.tide.n_execute,
+        )  # fmt: skip
+        if (k, d, s, fd, is_queue, n_exec) != mine:
+            raise ValueError(
+                f"session state shapes (K, D, S, d, queue, n_execute) = {(k, d, s, fd, is_queue, n_exec)} "
+                f"do not match this session's {mine}"
+            )
+        (step_index, agg_steps, has_chunk, phase, has_start, hold, traj_len, traj_pos, cooldown,
+         pending, hold_slot, respawns, smoothed, hold_sim, hold_gate) = h[8:]  # fmt: skip
+        expected = (
+            _HEADER.size + 8 * k * d + (4 * s + 8 * s + 4 * s * d) + 8 * d + 4 * traj_len * d + _CRC.size
+        )
+        if len(view) != expected:
+            raise ValueError(f"session state is {len(view)} bytes, expected {expected}")
+        if not (0 <= phase <= 2 and 0 <= hold <= 2 and traj_pos <= traj_len and step_index >= 0):
+            raise ValueError("session state fields out of range")
+        off = _HEADER.size
+        plan, off = _take(view, off, "<f8", (k, d))
+        if s:
+            max_sim, off = _take(view, off, "<f4", (s,))
+            best, off = _take(view, off, "<i8", (s,))
+            snaps, off = _take(view, off, "<f4", (s, d))
+        start, off = _take(view, off, "<f4", (d,))
+        hold_pos, off = _take(view, off, "<f4", (d,))
+        traj, off = _take(view, off, "<f4", (traj_len, d))
+        # All parsed: now mutate.
+        if isinstance(self._agg, ActionQueue):
+            self._agg.load_state(plan.astype(np.float64), agg_steps, bool(has_chunk))
+        else:
+            self._agg.load_state(plan.astype(np.float64), agg_steps)
+        self._stat.smoothed = smoothed
+        if self._tracker is not None:
+            self._tracker.max_similarity[...] = max_sim
+            self._tracker.best_step[...] = best
+            self._tracker.snapshots[...] = snaps
+        self.step_index = step_index
+        self._phase = _Phase(phase)
+        self._has_start = bool(has_start)
+        self._hold = _Hold(hold)
+        self._traj = traj.astype(np.float32)
+        self._traj_pos = traj_pos
+        self._cooldown_left = cooldown
+        self._pending_verify = pending
+        self._hold_slot = hold_slot
+        self.respawn_count = respawns
+        self._hold_similarity = hold_sim
+        self._hold_gate = hold_gate
+        self._start[...] = start
+        self._hold_pos[...] = hold_pos
+
+    @classmethod
+    def from_bytes(
+        cls, data: bytes, config: SafeguardConfig, calibration: Calibration, db: CheckpointDB | None
+    ) -> SafeguardSession:
+        session = cls(config, calibration, db)
+        session.load_bytes(data)
+        return session
+
+
+def _check_vector(x: object, n: int, name: str, finite: bool = True) -> None:
+    if not isinstance(x, np.ndarray):
+        raise TypeError(f"{name} must be a numpy array, got {type(x).__name__}")
+    if x.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},), got {x.shape}")
+    if x.dtype != np.float32 and x.dtype != np.float64:
+        raise TypeError(f"{name} must be float32 or float64, got {x.dtype}")
+    # (features skip this: the norm in SlotTracker.similarities already rejects non-finite ones)
+    if finite and not math.isfinite(float(np.add.reduce(x, axis=None))):
+        raise ValueError(f"{name} contains non-finite values")
+
+
+def _le(a: npt.NDArray[np.generic], dtype: str) -> bytes:
+    return np.ascontiguousarray(a, dtype=dtype).tobytes()
+
+
+def _take(
+    view: memoryview, off: int, dtype: str, shape: tuple[int, ...]
+) -> tuple[npt.NDArray[np.generic], int]:
+    count = math.prod(shape)
+    arr = np.frombuffer(view, dtype=dtype, count=count, offset=off).reshape(shape)
+    return arr, off + arr.nbytes

@@ -1,0 +1,205 @@
+"""SafeguardSession decisions (Algorithm 1), trajectories, config overrides, input validation."""
+
+import math
+
+import numpy as np
+import pytest
+
+from rewind.conformal import Calibration
+from rewind.safeguard import (
+    Decision,
+    DecisionKind,
+    NoPeakPolicy,
+    SafeguardConfig,
+    SafeguardSession,
+    plan_trajectory,
+)
+from rewind.templates import CheckpointDB
+from rewind.tide import TideSettings
+
+D = 3
+
+
+def cal(threshold: float = 0.5, k: int = 4) -> Calibration:
+    return Calibration("pooled", 0.01, 1000, threshold, 0, TideSettings(np.ones(D, np.float32)), k, "p")
+
+
+def db() -> CheckpointDB:
+    return CheckpointDB(("a", "b"), np.eye(2, dtype=np.float32), "p")
+
+
+def const(v: float, k: int = 4) -> np.ndarray:
+    return np.full((k, D), v, np.float32)
+
+
+FA = np.array([1.0, 0.0], np.float32)  # matches slot a
+FB = np.array([0.0, 1.0], np.float32)  # matches slot b
+ZERO = np.zeros(D, np.float32)
+CFG = SafeguardConfig(control_hz=10.0, peak_gap_s=0.2, cooldown_s=0.3, gripper_dims=(2,),
+                      max_joint_speed_rad_s=1.0, max_gripper_speed_m_s=0.1)  # fmt: skip
+
+
+def test_plan_trajectory_respects_per_dim_speed() -> None:
+    start = np.array([0.0, 0.0, 0.0], np.float32)
+    target = np.array([1.0, -0.25, 0.02], np.float32)
+    traj = plan_trajectory(start, target, np.array([0.1, 0.1, 0.001]))
+    assert traj.shape == (20, 3)  # gripper 0.02 at 0.001/step is the slowest
+    steps = np.abs(np.diff(np.concatenate([start[None], traj]), axis=0))
+    assert (steps <= np.array([0.1, 0.1, 0.001]) + 1e-7).all()
+    np.testing.assert_array_equal(traj[-1], target)
+    assert plan_trajectory(target, target, np.ones(3)).shape == (1, 3)
+
+
+def run_until_respawn(session: SafeguardSession) -> Decision:
+    # slot a peaks at step 0, slot b at step 1; consistent chunks; then a jump at step 5
+    for t in range(5):
+        d = session.step(const(0.1 * t), FA if t == 0 else FB if t == 1 else (FA + FB), ZERO + 0.1 * t)
+        assert d.kind is DecisionKind.ACT
+        assert not d.failing
+    return session.step(const(5.0), FA + FB, ZERO + 0.4)
+
+
+def test_respawn_then_trajectory_then_cooldown() -> None:
+    s = SafeguardSession(CFG, cal(), db())
+    d = run_until_respawn(s)
+    assert d.kind is DecisionKind.RESPAWN
+    assert d.failing
+    assert d.respawn is not None
+    assert d.respawn.slot_name == "b"
+    assert d.respawn.slot_index == 1
+    target = d.respawn.target_action
+    w = np.exp(-0.01)
+    np.testing.assert_allclose(target, 0.1 * w / (1 + w), rtol=1e-6)  # ensembled action of step 1
+    n = d.respawn.trajectory.shape[0]
+    rows = [d.action]
+    for _ in range(n - 1):
+        d2 = s.step(None, None, rows[-1])  # no chunk needed while the arm is driven
+        assert d2.kind is DecisionKind.RESPAWN
+        assert d2.respawn is None
+        rows.append(d2.action)
+    np.testing.assert_array_equal(np.array(rows), d.respawn.trajectory)
+    assert s.needs_chunk
+    # ensembler was reset: the first chunk after the trajectory has no overlap
+    d3 = s.step(const(9.0), FA + FB, target)
+    assert math.isnan(d3.tide)
+    assert d3.kind is DecisionKind.ACT
+    # cooldown: a failing step does not respawn again
+    d4 = s.step(const(0.0), FA + FB, target)
+    assert d4.failing
+    assert d4.kind is DecisionKind.ACT
+    assert "cooldown" in d4.reason
+    assert s.respawn_count == 1
+    # slot data was kept across the respawn
+    assert s._tracker.best_step.tolist() == [0, 1]
+
+
+@pytest.mark.parametrize(
+    ("policy", "kind"),
+    [
+        (NoPeakPolicy.ACT, DecisionKind.ACT),
+        (NoPeakPolicy.HOLD, DecisionKind.HOLD),
+        (NoPeakPolicy.RESPAWN_START, DecisionKind.RESPAWN),
+    ],
+)
+def test_no_peak_policies(policy: NoPeakPolicy, kind: DecisionKind) -> None:
+    s = SafeguardSession(CFG.with_overrides({"no_peak_policy": policy.value}), cal(), None)
+    start = np.array([0.5, 0.5, 0.01], np.float32)
+    s.step(const(0.0), None, start)
+    d = s.step(const(3.0), None, ZERO)
+    assert d.failing
+    assert d.kind is kind
+    if kind is DecisionKind.HOLD:
+        np.testing.assert_array_equal(d.action, ZERO)
+        again = s.step(const(0.0), None, ZERO + 1)
+        assert again.kind is DecisionKind.HOLD
+        assert "no peaked slot" in again.reason
+        np.testing.assert_array_equal(again.action, ZERO)  # holds where it stopped
+        s.reset_episode()
+        assert s.step(const(0.0), None, ZERO).kind is DecisionKind.ACT
+    if kind is DecisionKind.RESPAWN:
+        assert d.respawn.slot_index == -1
+        np.testing.assert_array_equal(d.respawn.target_action, start)
+
+
+def test_verification_failure_holds_with_reason() -> None:
+    s = SafeguardSession(
+        CFG.with_overrides({"verify_after_respawn": "true", "verify_min_similarity": 0.9}), cal(), db()
+    )
+    d = run_until_respawn(s)
+    for _ in range(d.respawn.trajectory.shape[0] - 1):
+        s.step(None, None, ZERO)
+    h = s.step(const(0.0), FA, ZERO)  # similarity to b is 0 < 0.9
+    assert h.kind is DecisionKind.HOLD
+    assert "gate" in h.reason
+    assert "'b'" in h.reason
+    ok = SafeguardSession(CFG.with_overrides({"verify_after_respawn": True}), cal(), db())
+    d = run_until_respawn(ok)
+    for _ in range(d.respawn.trajectory.shape[0] - 1):
+        ok.step(None, None, ZERO)
+    assert ok.step(const(0.0), FB, ZERO).kind is DecisionKind.ACT
+
+
+def test_similarity_gates_block_unconfident_slots() -> None:
+    gated = db().with_gates(np.array([0.5, 1.5], np.float32))  # slot b can never pass
+    s = SafeguardSession(CFG.with_overrides({"use_similarity_gates": True}), cal(), gated)
+    d = run_until_respawn(s)
+    assert d.respawn is not None
+    assert d.respawn.slot_name == "a"
+    with pytest.raises(ValueError, match="gates"):
+        SafeguardSession(CFG.with_overrides({"use_similarity_gates": True}), cal(), db())
+
+
+def test_bad_input_raises_without_state_change() -> None:
+    s = SafeguardSession(CFG, cal(), db())
+    s.step(const(0.0), FA, ZERO)
+    before = s.to_bytes()
+    bad = [
+        (const(np.nan), FA, ZERO),
+        (const(0.0, k=3), FA, ZERO),
+        (const(0.0), np.zeros(2, np.float32), ZERO),
+        (const(0.0), np.ones(3, np.float32), ZERO),
+        (const(0.0), FA, np.array([np.inf, 0, 0], np.float32)),
+        (None, FA, ZERO),
+        (const(0.0).astype(np.int32), FA, ZERO),
+    ]
+    for chunk, feat, pos in bad:
+        with pytest.raises((ValueError, TypeError)):
+            s.step(chunk, feat, pos)
+        assert s.to_bytes() == before
+    assert s.step_index == 1
+
+
+def test_config_validation_and_overrides() -> None:
+    c = SafeguardConfig().with_overrides({"peak_gap_s": "2", "cooldown_s": 0, "gripper_dims": "6,13",
+                                          "execution": "queue", "n_execute": 10.0})  # fmt: skip
+    assert c.peak_gap_steps == 60
+    assert c.gripper_dims == (6, 13)
+    assert c.n_execute == 10
+    with pytest.raises(ValueError, match="unknown"):
+        SafeguardConfig().with_overrides({"peak_gap": 1.0})
+    with pytest.raises(ValueError, match="control_hz"):
+        SafeguardConfig().with_overrides({"control_hz": -1})
+    with pytest.raises(ValueError, match="bool"):
+        SafeguardConfig().with_overrides({"verify_after_respawn": "maybe"})
+    with pytest.raises(ValueError, match="integer"):
+        SafeguardConfig().with_overrides({"n_execute": 2.5})
+    with pytest.raises(ValueError, match="n_execute"):
+        SafeguardConfig(n_execute=3)
+    with pytest.raises(ValueError, match="calibration"):
+        SafeguardSession(SafeguardConfig(execution="queue", n_execute=2), cal(), None)
+    with pytest.raises(ValueError, match="gripper_dims"):
+        SafeguardSession(SafeguardConfig(gripper_dims=(5,)), cal(), None)
+
+
+def test_time_varying_threshold_is_applied_per_step() -> None:
+    band = Calibration("time_varying", 0.1, 10, 1.0, 0, TideSettings(np.ones(D, np.float32)), 4, "p",
+                       band_mean=np.array([0.0, 0.0, 10.0]), band_scale=np.ones(3))  # fmt: skip
+    s = SafeguardSession(CFG, band, None)
+    assert s.step(const(0.0), None, ZERO).threshold == 1.0
+    assert s.step(const(2.0), None, ZERO).failing  # 4 > 0 + 1 * 1
+    s.reset_episode()
+    s.step(const(0.0), None, ZERO)
+    s.step(const(0.0), None, ZERO)
+    d = s.step(const(2.0), None, ZERO)
+    assert d.threshold == 11.0
+    assert not d.failing

@@ -1,0 +1,92 @@
+"""Session state to bytes and back: every future decision bit-identical; bad bytes rejected."""
+
+import math
+
+import numpy as np
+import pytest
+
+from rewind.conformal import Calibration
+from rewind.safeguard import Decision, SafeguardConfig, SafeguardSession
+from rewind.tide import Aggregation, TideSettings
+
+
+def same(a: Decision, b: Decision) -> bool:
+    tide_equal = (math.isnan(a.tide) and math.isnan(b.tide)) or a.tide == b.tide
+    plans_equal = (a.respawn is None) == (b.respawn is None) and (
+        a.respawn is None
+        or (
+            a.respawn.slot_index == b.respawn.slot_index
+            and np.array_equal(a.respawn.trajectory, b.respawn.trajectory)
+            and a.respawn.reason == b.respawn.reason
+        )
+    )
+    return (
+        a.kind == b.kind
+        and np.array_equal(a.action, b.action)
+        and tide_equal
+        and a.threshold == b.threshold
+        and a.failing == b.failing
+        and np.array_equal(a.similarities, b.similarities, equal_nan=True)
+        and a.step_index == b.step_index
+        and a.reason == b.reason
+        and plans_equal
+    )
+
+
+def _cal(synth, threshold: float, **tide_kwargs) -> Calibration:
+    tide = TideSettings(np.full(synth.D, 0.5, np.float32), **tide_kwargs)
+    return Calibration("pooled", 0.001, 5000, threshold, 0, tide, synth.K, "policy-x")
+
+
+@pytest.mark.parametrize(
+    ("config", "tide_kwargs"),
+    [
+        (SafeguardConfig(cooldown_s=0.5, max_joint_speed_rad_s=2.0), {"ema": 0.3, "step_decay": 0.95}),
+        (SafeguardConfig(verify_after_respawn=True, verify_min_similarity=0.99), {}),
+        (
+            SafeguardConfig(execution="queue", n_execute=5, no_peak_policy="respawn_start"),
+            {"aggregation": Aggregation.QUEUE, "n_execute": 5},
+        ),
+    ],
+)
+def test_restore_at_every_step_is_bit_identical(synth, slot_db, config, tide_kwargs) -> None:
+    # Two injected failures: respawn, trajectory, cooldown (and hold after failed verification).
+    ro = synth.make_rollout(5, 500, fail_at=260)
+    cal = _cal(synth, 0.02, **tide_kwargs)
+    a = SafeguardSession(config, cal, slot_db)
+    b = SafeguardSession(config, cal, slot_db)
+    position = ro.reference[0].copy()
+    kinds = set()
+    for t in range(500):
+        feature = ro.features[t] if t % 7 else None  # some steps without a feature
+        da = a.step(ro.chunks[t], feature, position)
+        b = SafeguardSession.from_bytes(b.to_bytes(), config, cal, slot_db)
+        db_ = b.step(ro.chunks[t], feature, position)
+        assert same(da, db_), f"diverged at step {t}"
+        kinds.add(da.kind)
+        position = da.action
+    assert a.to_bytes() == b.to_bytes()
+    assert a.respawn_count >= 1
+    assert len(kinds) >= 2
+
+
+def test_rejects_corrupt_and_mismatched_state(synth, slot_db) -> None:
+    cal = _cal(synth, 1.0)
+    s = SafeguardSession(SafeguardConfig(), cal, slot_db)
+    ro = synth.make_rollout(0, 5)
+    for t in range(5):
+        s.step(ro.chunks[t], ro.features[t], ro.reference[t])
+    data = s.to_bytes()
+    flipped = bytearray(data)
+    flipped[40] ^= 1
+    with pytest.raises(ValueError, match="checksum"):
+        SafeguardSession.from_bytes(bytes(flipped), SafeguardConfig(), cal, slot_db)
+    with pytest.raises(ValueError, match="short"):
+        SafeguardSession.from_bytes(b"RWSS", SafeguardConfig(), cal, slot_db)
+    with pytest.raises(ValueError, match="shapes"):
+        SafeguardSession.from_bytes(data, SafeguardConfig(), cal, None)
+    other = SafeguardSession(SafeguardConfig(), cal, slot_db)
+    before = other.to_bytes()
+    with pytest.raises(ValueError, match="checksum"):
+        other.load_bytes(data[:-8] + data[-4:])
+    assert other.to_bytes() == before  # failed load leaves the session untouched
