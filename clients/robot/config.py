@@ -1,0 +1,255 @@
+"""The robot client's configuration: one file (YAML or JSON) mapping arms to CAN channels.
+
+This is the client's settings module: it is the only place that reads the environment (the
+bearer token, from the variable the file names). Every section is a frozen dataclass that
+validates itself, and unknown keys are errors so that a typo never silently means "default".
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, TypeVar
+
+# python-can interface names this client has been written against; others may work but the
+# operator should know they are off the beaten path, so they are refused rather than guessed at.
+SUPPORTED_INTERFACES = ("socketcan", "slcan", "gs_usb", "virtual", "udp_multicast", "pcan", "kvaser")
+SESSION_MODES = ("guard", "monitor")
+
+
+class ConfigError(ValueError):
+    """The configuration file is missing, malformed or inconsistent."""
+
+
+@dataclass(frozen=True, slots=True)
+class ArmConfig:
+    """One Piper on one CAN channel.
+
+    name: label used in logs and the observation order (bimanual: the order of ``arms``).
+    interface: python-can interface ("socketcan", "slcan", "gs_usb", "virtual", "udp_multicast", ...).
+    channel: interface channel ("can0", "can_left", "/dev/ttyACM0", ...).
+    bitrate: CAN bitrate [bit/s]; None leaves it to the interface (socketcan: ``ip link`` sets it).
+    speed_percent: MOVE J speed as a percentage of the rated joint speed (0x151 byte 2).
+    gripper_effort_nm: squeeze-torque limit sent with every gripper target [N·m], 0..5.
+    bus_options: extra keyword arguments for ``can.Bus`` (e.g. ``serial_baudrate`` for slcan).
+    """
+
+    name: str
+    channel: str
+    interface: str = "socketcan"
+    bitrate: int | None = 1_000_000
+    speed_percent: int = 50
+    gripper_effort_nm: float = 1.0
+    bus_options: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not self.name or not self.name.isidentifier():
+            raise ConfigError(f"arm name must be a non-empty identifier, got {self.name!r}")
+        if not self.channel:
+            raise ConfigError(f"arm {self.name!r}: channel must be set")
+        if self.interface not in SUPPORTED_INTERFACES:
+            raise ConfigError(
+                f"arm {self.name!r}: interface {self.interface!r} is not one of {', '.join(SUPPORTED_INTERFACES)}"
+            )
+        if self.bitrate is not None and self.bitrate <= 0:
+            raise ConfigError(f"arm {self.name!r}: bitrate must be positive, got {self.bitrate}")
+        if not 1 <= self.speed_percent <= 100:
+            raise ConfigError(f"arm {self.name!r}: speed_percent must be in 1..100, got {self.speed_percent}")
+        if not 0.0 <= self.gripper_effort_nm <= 5.0:
+            raise ConfigError(
+                f"arm {self.name!r}: gripper_effort_nm must be in 0..5, got {self.gripper_effort_nm}"
+            )
+
+
+@dataclass(frozen=True, slots=True)
+class ControlConfig:
+    """Timing and safety margins of the control loop.
+
+    rate_hz: control rate; the sim and the policies run at 30 Hz.
+    decision_deadline_ms: how long a tick waits for a decision before holding; must leave room in
+        the period for reading feedback and sending commands.
+    feedback_timeout_ms: feedback older than this counts as a lost connection to the arm.
+    enable_timeout_s: how long the enable sequence waits for every motor to report enabled.
+    respawn_tolerance_rad: a respawn trajectory row farther than this from the measured joints (on
+        any joint) is refused: the plan was made for a different pose, or the arm is blocked.
+    """
+
+    rate_hz: float = 30.0
+    decision_deadline_ms: float = 25.0
+    feedback_timeout_ms: float = 100.0
+    enable_timeout_s: float = 5.0
+    respawn_tolerance_rad: float = 0.35
+
+    def __post_init__(self) -> None:
+        if not 1.0 <= self.rate_hz <= 500.0:
+            raise ConfigError(f"rate_hz must be in 1..500, got {self.rate_hz}")
+        if not 0.0 < self.decision_deadline_ms < self.period_s * 1000.0:
+            raise ConfigError(
+                f"decision_deadline_ms must be in (0, {self.period_s * 1000:.1f}) (one period), "
+                f"got {self.decision_deadline_ms}"
+            )
+        if self.feedback_timeout_ms <= 0:
+            raise ConfigError(f"feedback_timeout_ms must be positive, got {self.feedback_timeout_ms}")
+        if self.enable_timeout_s <= 0:
+            raise ConfigError(f"enable_timeout_s must be positive, got {self.enable_timeout_s}")
+        if not 0.0 < self.respawn_tolerance_rad <= math.pi:
+            raise ConfigError(f"respawn_tolerance_rad must be in (0, pi], got {self.respawn_tolerance_rad}")
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+    @property
+    def decision_deadline_s(self) -> float:
+        return self.decision_deadline_ms / 1000.0
+
+    @property
+    def feedback_timeout_s(self) -> float:
+        return self.feedback_timeout_ms / 1000.0
+
+
+@dataclass(frozen=True, slots=True)
+class SafeguardConfig:
+    """Where the safeguard service is and which session to open.
+
+    target: gRPC target ("host:port", "dns:///safeguard:50052" for round-robin over a headless service).
+    token_env: environment variable holding the bearer token ("" for an unauthenticated local demo).
+    checkpoint_db / calibration: artifact references, "name", "name@alias" or "name@<sha256>".
+    mode: "guard" (detect and respawn) or "monitor" (detect and report only).
+    """
+
+    target: str = "localhost:50052"
+    token_env: str = "REWIND_TOKEN"
+    policy_id: str = ""
+    checkpoint_db: str = ""
+    calibration: str = ""
+    mode: str = "guard"
+    max_message_bytes: int = 8 * 1024 * 1024
+
+    def __post_init__(self) -> None:
+        if not self.target:
+            raise ConfigError("safeguard.target must be set")
+        if self.mode not in SESSION_MODES:
+            raise ConfigError(f"safeguard.mode must be one of {SESSION_MODES}, got {self.mode!r}")
+        if self.max_message_bytes <= 0:
+            raise ConfigError("safeguard.max_message_bytes must be positive")
+
+    def token(self) -> str | None:
+        """The bearer token from the environment; None when ``token_env`` is empty or unset."""
+        if not self.token_env:
+            return None
+        return os.environ.get(self.token_env) or None
+
+
+@dataclass(frozen=True, slots=True)
+class CameraConfig:
+    """One OpenCV camera; ``name`` must be the image key the policy was trained with."""
+
+    name: str
+    device: int | str = 0
+    width: int = 640
+    height: int = 480
+
+    def __post_init__(self) -> None:
+        if not self.name:
+            raise ConfigError("camera name must be set")
+        if self.width <= 0 or self.height <= 0:
+            raise ConfigError(f"camera {self.name!r}: width and height must be positive")
+
+
+@dataclass(frozen=True, slots=True)
+class RobotConfig:
+    """The whole file. ``arms`` order is the observation/action order (bimanual: left, then right)."""
+
+    robot_id: str
+    arms: tuple[ArmConfig, ...]
+    control: ControlConfig = field(default_factory=ControlConfig)
+    safeguard: SafeguardConfig = field(default_factory=SafeguardConfig)
+    cameras: tuple[CameraConfig, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.robot_id:
+            raise ConfigError("robot_id must be set")
+        if not 1 <= len(self.arms) <= 2:
+            raise ConfigError(f"one or two arms are supported, got {len(self.arms)}")
+        names = [a.name for a in self.arms]
+        if len(set(names)) != len(names):
+            raise ConfigError(f"arm names must be unique, got {names}")
+        buses = [(a.interface, a.channel) for a in self.arms]
+        if len(set(buses)) != len(buses):
+            # Every Piper uses the same CAN IDs: two arms on one bus cannot be told apart.
+            raise ConfigError("each arm needs its own CAN channel (Pipers share their CAN ids)")
+        cams = [c.name for c in self.cameras]
+        if len(set(cams)) != len(cams):
+            raise ConfigError(f"camera names must be unique, got {cams}")
+
+
+_T = TypeVar("_T")
+
+
+def _build(cls: type[_T], data: Any, where: str) -> _T:
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where} must be a mapping, got {type(data).__name__}")
+    known = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    try:
+        return cls(**data)
+    except TypeError as exc:  # a missing required key
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+def config_from_mapping(data: Any) -> RobotConfig:
+    """Build and validate a RobotConfig from parsed YAML/JSON."""
+    if not isinstance(data, Mapping):
+        raise ConfigError("the configuration must be a mapping at the top level")
+    data = dict(data)
+    arms_raw = data.pop("arms", None)
+    if not isinstance(arms_raw, list) or not arms_raw:
+        raise ConfigError("arms must be a non-empty list")
+    arms = tuple(_build(ArmConfig, a, f"arms[{i}]") for i, a in enumerate(arms_raw))
+    cameras_raw = data.pop("cameras", []) or []
+    if not isinstance(cameras_raw, list):
+        raise ConfigError("cameras must be a list")
+    cameras = tuple(_build(CameraConfig, c, f"cameras[{i}]") for i, c in enumerate(cameras_raw))
+    control = _build(ControlConfig, data.pop("control", {}) or {}, "control")
+    safeguard = _build(SafeguardConfig, data.pop("safeguard", {}) or {}, "safeguard")
+    return _build(
+        RobotConfig,
+        {**data, "arms": arms, "cameras": cameras, "control": control, "safeguard": safeguard},
+        "top level",
+    )
+
+
+def load_config(path: str | Path) -> RobotConfig:
+    """Read a ``.yaml``/``.yml`` or ``.json`` file."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"cannot read config {p}: {exc}") from None
+    suffix = p.suffix.lower()
+    if suffix == ".json":
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"{p}: invalid JSON: {exc}") from None
+    elif suffix in (".yaml", ".yml"):
+        try:
+            import yaml  # lazily: JSON configs need no YAML parser on the robot computer
+        except ImportError:
+            raise ConfigError(
+                f"{p}: reading YAML needs PyYAML (pip install pyyaml), or use a .json file"
+            ) from None
+        try:
+            data = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{p}: invalid YAML: {exc}") from None
+    else:
+        raise ConfigError(f"{p}: config must end in .yaml, .yml or .json")
+    return config_from_mapping(data)

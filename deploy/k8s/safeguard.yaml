@@ -1,0 +1,107 @@
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: safeguard
+  labels:
+    app.kubernetes.io/name: safeguard
+    app.kubernetes.io/part-of: rewind
+spec:
+  replicas: 2
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: safeguard
+  template:
+    metadata:
+      labels:
+        app.kubernetes.io/name: safeguard
+        app.kubernetes.io/part-of: rewind
+    spec:
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        seccompProfile:
+          type: RuntimeDefault
+      terminationGracePeriodSeconds: 15
+      containers:
+        - name: safeguard
+          image: rewind/services:dev
+          args: ["python", "-m", "services.safeguard"]
+          ports:
+            - name: grpc
+              containerPort: 50052
+          envFrom:
+            - configMapRef:
+                name: rewind-config
+          env:
+            - name: REWIND_SAFEGUARD_HOST
+              value: 0.0.0.0
+            - name: REWIND_SAFEGUARD_PORT
+              value: "50052"
+            - name: REWIND_SAFEGUARD_AUTH_TOKEN
+              valueFrom:
+                secretKeyRef:
+                  name: rewind-auth
+                  key: token
+            - name: REWIND_SAFEGUARD_INFERENCE_TOKEN
+              valueFrom:
+                secretKeyRef:
+                  name: rewind-auth
+                  key: token
+            - name: REWIND_SAFEGUARD_ADMIN_TOKEN
+              valueFrom:
+                secretKeyRef:
+                  name: rewind-auth
+                  key: token
+          startupProbe:
+            grpc:
+              port: 50052
+            periodSeconds: 5
+            failureThreshold: 12
+          readinessProbe:
+            grpc:
+              port: 50052
+            periodSeconds: 5
+            timeoutSeconds: 2
+          livenessProbe:
+            grpc:
+              port: 50052
+            periodSeconds: 10
+            timeoutSeconds: 3
+            failureThreshold: 3
+          resources:
+            requests:
+              cpu: 500m
+              memory: 512Mi
+            limits:
+              cpu: "2"
+              memory: 1Gi
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities:
+              drop: ["ALL"]
+          volumeMounts:
+            - name: tmp
+              mountPath: /tmp
+      volumes:
+        - name: tmp
+          emptyDir: {}
+---
+# Headless, for the same reason as inference: robots use dns:///safeguard:50052 and balance per Step.
+apiVersion: v1
+kind: Service
+metadata:
+  name: safeguard
+  labels:
+    app.kubernetes.io/name: safeguard
+    app.kubernetes.io/part-of: rewind
+spec:
+  clusterIP: None
+  selector:
+    app.kubernetes.io/name: safeguard
+  ports:
+    - name: grpc
+      port: 50052
+      targetPort: grpc
+      appProtocol: grpc

@@ -1,0 +1,187 @@
+"""The gRPC adapter against a real in-process server on port 0, and the whole client end to end
+(simulated Pipers, control loop, adapter) against a scripted safeguard."""
+
+import json
+import threading
+from concurrent import futures
+
+import grpc
+import numpy as np
+import pytest
+
+from clients.robot.__main__ import run
+from clients.robot.config import config_from_mapping
+from clients.robot.control import DecisionKind
+from clients.robot.safeguard import SafeguardClient, SafeguardError, decision_from_proto
+from rewind.api.v1 import safeguard_service_pb2 as sg
+from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
+from rewind.api.v1 import types_pb2
+from rewind.observation import Observation
+from services.common.channel import sync_channel
+from services.common.tensors import TensorError, decode_tensor, encode_tensor
+
+TOKEN = "robot-token"
+EPOCH = 7
+
+
+class ScriptedSafeguard(sg_grpc.SafeguardServiceServicer):
+    """ACT back the measured pose every step, a short RESPAWN at step 2; records every request."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.opened: list[sg.OpenSessionRequest] = []
+        self.steps: list[sg.StepRequest] = []
+        self.closed: list[str] = []
+        self.metadata: list[dict] = []
+
+    def OpenSession(self, request, context):
+        with self.lock:
+            self.opened.append(request)
+            self.metadata.append(dict(context.invocation_metadata()))
+        resp = sg.OpenSessionResponse(session_id="s-1", policy_digest="abc", session_epoch=EPOCH)
+        resp.checkpoint_db.name, resp.checkpoint_db.version = "cube", "f" * 64
+        return resp
+
+    def Step(self, request, context):
+        with self.lock:
+            self.steps.append(request)
+        state = decode_tensor(request.observation.state, dtype=np.float32, shape=(None,))
+        n_arms = state.shape[0] // 21
+        pose = np.concatenate([state[21 * i : 21 * i + 7] for i in range(n_arms)]).astype(np.float32)
+        d = types_pb2.Decision(step_index=request.observation.step_index, session_epoch=EPOCH)
+        if request.observation.step_index == 2:
+            d.kind = types_pb2.DECISION_KIND_RESPAWN
+            encode_tensor(np.stack([pose, pose]), out=d.respawn.trajectory)
+            d.respawn.reason = "scripted"
+        else:
+            d.kind = types_pb2.DECISION_KIND_ACT
+            encode_tensor(pose, out=d.action)
+        return sg.StepResponse(decision=d)
+
+    def CloseSession(self, request, context):
+        with self.lock:
+            self.closed.append(request.session_id)
+        return sg.CloseSessionResponse()
+
+
+@pytest.fixture
+def safeguard():
+    servicer = ScriptedSafeguard()
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
+    sg_grpc.add_SafeguardServiceServicer_to_server(servicer, server)
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    yield servicer, f"127.0.0.1:{port}"
+    server.stop(grace=None)
+
+
+def test_open_session_and_step_round_trip(safeguard):
+    servicer, target = safeguard
+    with sync_channel(target) as channel:
+        client = SafeguardClient(channel, action_dim=7, token=TOKEN)
+        session = client.open_session(
+            robot_id="piper-1", checkpoint_db="cube", calibration="cube", mode="monitor"
+        )
+        assert (session.session_id, session.session_epoch) == ("s-1", EPOCH)
+        state = np.arange(21, dtype=np.float32) / 100
+        decision = client(Observation(state=state, step_index=0, timestamp_ns=123), 0.5)
+        assert decision.kind is DecisionKind.ACT
+        np.testing.assert_allclose(decision.action, state[:7])
+        assert (decision.step_index, decision.session_epoch) == (0, EPOCH)
+        client.close_session()
+    opened = servicer.opened[0]
+    assert (opened.robot_id, opened.checkpoint_db, opened.mode) == (
+        "piper-1",
+        "cube",
+        sg.SESSION_MODE_MONITOR,
+    )
+    assert servicer.metadata[0]["authorization"] == f"Bearer {TOKEN}"
+    step = servicer.steps[0]
+    assert step.session_id == "s-1"
+    assert 0 < step.deadline_ms < 500  # the server's budget leaves room for the reply
+    assert step.observation.timestamp_ns == 123
+    assert servicer.closed == ["s-1"]
+
+
+def test_decision_validation():
+    good = types_pb2.Decision(kind=types_pb2.DECISION_KIND_ACT, step_index=4, session_epoch=1)
+    encode_tensor(np.zeros(7, np.float32), out=good.action)
+    assert decision_from_proto(good, 7).step_index == 4
+    with pytest.raises(TensorError, match="expected shape"):
+        decision_from_proto(good, 14)
+    with pytest.raises(SafeguardError, match="unspecified"):
+        decision_from_proto(types_pb2.Decision(), 7)
+    with pytest.raises(SafeguardError, match="neither a respawn plan nor an action row"):
+        decision_from_proto(types_pb2.Decision(kind=types_pb2.DECISION_KIND_RESPAWN), 7)
+    # A continuation step of a streamed respawn: only this step's row, as the action.
+    row = types_pb2.Decision(kind=types_pb2.DECISION_KIND_RESPAWN, step_index=5, session_epoch=1)
+    encode_tensor(np.full(7, 0.25, np.float32), out=row.action)
+    cont = decision_from_proto(row, 7)
+    assert cont.trajectory is not None
+    np.testing.assert_array_equal(cont.trajectory, np.full((1, 7), 0.25, np.float32))
+    nan = types_pb2.Decision(kind=types_pb2.DECISION_KIND_ACT)
+    encode_tensor(np.full(7, np.nan, np.float32), out=nan.action)
+    with pytest.raises(TensorError, match="NaN"):
+        decision_from_proto(nan, 7)
+    hold = decision_from_proto(types_pb2.Decision(kind=types_pb2.DECISION_KIND_HOLD, reason="lost state"), 7)
+    assert (hold.kind, hold.reason, hold.action) == (DecisionKind.HOLD, "lost state", None)
+
+
+def test_unreachable_safeguard_is_a_safeguard_error():
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=1))
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    server.stop(grace=None).wait()  # a port nobody listens on any more
+    with sync_channel(f"127.0.0.1:{port}") as channel:
+        client = SafeguardClient(channel, action_dim=7)
+        with pytest.raises(SafeguardError, match="OpenSession failed"):
+            client.open_session(robot_id="r", timeout_s=0.5)
+
+
+def test_client_end_to_end_on_simulated_arms(safeguard, tmp_path):
+    servicer, target = safeguard
+    config = {
+        "robot_id": "bimanual-1",
+        "arms": [
+            {"name": "left", "interface": "socketcan", "channel": "can_left"},
+            {"name": "right", "interface": "socketcan", "channel": "can_right"},
+        ],
+        "control": {"rate_hz": 30, "decision_deadline_ms": 25},
+        "safeguard": {"target": target, "token_env": "", "checkpoint_db": "cube", "calibration": "cube"},
+    }
+    path = tmp_path / "robot.json"
+    path.write_text(json.dumps(config))
+    assert run(config_from_mapping(json.loads(path.read_text())), simulate=True, max_steps=8) == 0
+    assert len(servicer.opened) == 1
+    assert servicer.closed == ["s-1"]
+    steps = [s.observation.step_index for s in servicer.steps]
+    assert len(steps) >= 2
+    assert steps == sorted(steps)
+    assert len(set(steps)) == len(steps)
+    assert all(tuple(s.observation.state.shape) == (42,) for s in servicer.steps)
+
+
+def test_dropped_safeguard_connection_makes_the_loop_hold(rig):
+    from clients.robot.config import ControlConfig
+    from clients.robot.control import ControlLoop, HoldReason, Outcome
+
+    servicer = ScriptedSafeguard()
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=2))
+    sg_grpc.add_SafeguardServiceServicer_to_server(servicer, server)
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    rig.arm.enable(5.0)
+    assert rig.bus.wait_for(lambda s: s.motor_stamp_s is not None, 5.0) is not None
+    with sync_channel(f"127.0.0.1:{port}") as channel:
+        client = SafeguardClient(channel, action_dim=7)
+        session = client.open_session(robot_id="r")
+        config = ControlConfig(rate_hz=10, decision_deadline_ms=90, feedback_timeout_ms=500)
+        loop = ControlLoop([rig.arm], client, session_epoch=session.session_epoch, config=config)
+        try:
+            assert loop.tick().outcome is Outcome.ACT
+            server.stop(grace=None).wait()
+            report = loop.tick()
+        finally:
+            loop.close()
+    assert report.hold_reason in (HoldReason.DECIDER_ERROR, HoldReason.DEADLINE_MISSED)
+    np.testing.assert_array_equal(report.commands[0].joints_rad, report.feedback[0].positions_rad)
