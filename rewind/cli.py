@@ -15,6 +15,8 @@ from collections.abc import Sequence
 # name -> (module, one-line help). Add a line here when a subcommand lands.
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("rewind.commands.demo", "run the end-to-end demo (what exists so far)"),
+    "demos": ("rewind.commands.demos", "record scripted-expert demonstrations as a LeRobot v3.0 dataset"),
+    "render-tasks": ("rewind.commands.render_tasks", "render a picture of each simulated task (docs/images)"),
 }
 
 
