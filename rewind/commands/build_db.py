@@ -1,0 +1,112 @@
+"""``rewind build-db``: demonstrations -> slot features through the policy's encoder -> `CheckpointDB`.
+
+    rewind build-db --dataset data/pick_place --policy models/pick_place/act \
+        --keyframes heuristic --out models/pick_place/act/checkpoint_db
+
+Slot timestamps come from ``--keyframes``: ``heuristic`` (recorded phase transitions, else
+gripper events; `rewind.keyframes.heuristic_slots`), ``manual`` (an annotation file,
+``--annotations``) or ``vlm`` (an OpenAI-compatible endpoint shown one camera's frames). The
+feature at each slot frame is the policy's encoder feature (the same one the safeguard matches
+online); templates are chosen per slot by the paper's KDE rule (`rewind.templates`). The DB pins
+the policy digest. The annotations used are written next to it (``annotations.json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.progress import track
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--dataset", required=True, type=Path, help="LeRobot v3 dataset of demonstrations")
+    parser.add_argument("--policy", required=True, type=Path, help="policy checkpoint directory")
+    parser.add_argument("--keyframes", choices=("heuristic", "manual", "vlm"), default="heuristic")
+    parser.add_argument("--annotations", type=Path, default=None, help="manual: the annotation JSON file")
+    parser.add_argument("--slots", default="grasped,placed", help="comma-separated slot names, in task order")
+    parser.add_argument("--gripper-dim", type=int, default=6, help="heuristic: action index of the gripper")
+    parser.add_argument(
+        "--mode", choices=("kde", "mean"), default="kde", help="template rule (mean = ablation)"
+    )
+    parser.add_argument("--vlm-url", default=None)
+    parser.add_argument("--vlm-model", default=None)
+    parser.add_argument("--vlm-camera", default=None, help="vlm: camera whose frames are shown")
+    parser.add_argument("--vlm-api-key-file", type=Path, default=None)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--out", required=True, type=Path, help="directory for the checkpoint DB")
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from rewind.data.lerobot import read_dataset
+    from rewind.keyframes import SlotAnnotations, VlmKeyframeClient, heuristic_annotations, load_annotations
+    from rewind.observation import Observation
+    from rewind.policies import load_policy
+    from rewind.templates import build_checkpoint_db
+
+    torch.set_num_threads(args.threads)
+    slot_names = tuple(s.strip() for s in args.slots.split(",") if s.strip())
+    policy = load_policy(args.policy)
+    spec = policy.spec
+    ds = read_dataset(args.dataset)
+    episodes = [ds.episode(i) for i in range(ds.num_episodes)]
+    console = Console()
+    if args.keyframes == "manual":
+        if args.annotations is None:
+            raise SystemExit("--keyframes manual needs --annotations FILE")
+        ann = load_annotations(args.annotations)
+    elif args.keyframes == "heuristic":
+        ann, missing = heuristic_annotations(episodes, slot_names, gripper_dim=args.gripper_dim)
+        if missing:
+            console.print(f"heuristic found too few events in episodes {list(missing)}; left out")
+    else:
+        if not (args.vlm_url and args.vlm_model and args.vlm_camera):
+            raise SystemExit("--keyframes vlm needs --vlm-url, --vlm-model and --vlm-camera")
+        key = args.vlm_api_key_file.read_text().strip() if args.vlm_api_key_file else ""
+        client = VlmKeyframeClient(url=args.vlm_url, model=args.vlm_model, api_key=key)
+        frames = {}
+        for e in track(episodes, description="VLM keyframes"):
+            if args.vlm_camera not in e.images:
+                raise SystemExit(f"episode {e.index} has no camera {args.vlm_camera!r}")
+            frames[e.index] = client.slots_for(e.images[args.vlm_camera], len(slot_names), task=e.task)
+        ann = SlotAnnotations(slot_names, frames, "vlm")
+    by_index = {e.index: e for e in episodes}
+    features, ids = [], []
+    for ep_index, slot_frames in track(sorted(ann.frames.items()), description="slot features"):
+        found = by_index.get(ep_index)
+        if found is None:
+            raise SystemExit(f"annotations name episode {ep_index}, which the dataset does not have")
+        e = found
+        if max(slot_frames) >= e.length:
+            raise SystemExit(
+                f"episode {ep_index}: slot frame {max(slot_frames)} beyond its {e.length} frames"
+            )
+        obs = [
+            Observation(
+                state=e.states[t],
+                environment_state=None if e.environment_states is None else e.environment_states[t],
+                images={c.name: e.images[c.name][t] for c in spec.cameras},
+                step_index=t,
+            )
+            for t in slot_frames
+        ]
+        _, feats = policy.predict_chunks(obs)
+        features.append(feats.astype(np.float64))
+        ids.append(ep_index)
+    if not features:
+        raise SystemExit("no annotated episodes to build the database from")
+    db = build_checkpoint_db(
+        features, policy_digest=spec.digest, slot_names=ann.slot_names, episode_ids=ids, mode=args.mode
+    )
+    args.out.mkdir(parents=True, exist_ok=True)
+    db.save(args.out)
+    ann.save(args.out / "annotations.json")
+    console.print(
+        f"checkpoint DB: {db.n_slots} slots {list(db.slot_names)} from {len(ids)} episodes "
+        f"({ann.source} keyframes), policy {spec.digest[:12]} -> {args.out}"
+    )
+    return 0

@@ -1,0 +1,250 @@
+"""Plain-policy rollouts (no safeguard) and their on-disk record format.
+
+Torch-free: calibration, checkpoint-DB building and evaluation read records with numpy only.
+
+Record format, one pair of files per episode in a rollout directory:
+
+    episode_000007.npz   numpy ``savez`` (read with allow_pickle=False), arrays:
+        chunks     (T, K, D) float32  chunk predicted at step t, real action units
+                                      (zeros where ``queried`` is False)
+        features   (T, d)    float32  encoder feature from the same forward pass (the last
+                                      queried one where ``queried`` is False)
+        actions    (T, D)    float32  action executed at step t
+        positions  (T, D)    float32  observation.state[position_indices] at step t
+        phases     (T,)      int64    task phase label at step t (info.phase; -1 unknown)
+        queried    (T,)      bool     the policy was queried at t (always True with ensembling)
+    episode_000007.json  {"format": "rewind-rollout", "format_version": 1, "episode_index",
+        "task", "seed", "success", "policy_id", "policy_digest", "mode" ("ensemble" | "chunked"),
+        "n_execute", "control_hz", "perturbation_step" (int or null), "steps"}
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import re
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from rewind.ensembler import ActionQueue, TemporalEnsembler
+from rewind.observation import Observation
+from rewind.policies.base import ChunkPolicy
+
+FORMAT = "rewind-rollout"
+FORMAT_VERSION = 1
+_NAME = re.compile(r"^episode_(\d{6})\.npz$")
+F32 = npt.NDArray[np.float32]
+
+
+class ExecutionMode(enum.StrEnum):
+    """ENSEMBLE: query every step, execute ACT's temporal ensemble (what TIDE needs).
+    CHUNKED: query every ``n_execute`` steps and execute the chunk open-loop."""
+
+    ENSEMBLE = "ensemble"
+    CHUNKED = "chunked"
+
+
+@dataclass(frozen=True, slots=True)
+class RolloutMeta:
+    episode_index: int
+    task: str
+    seed: int
+    success: bool
+    policy_id: str
+    policy_digest: str
+    mode: ExecutionMode
+    n_execute: int
+    control_hz: float
+    steps: int
+    perturbation_step: int | None = None
+
+    def to_json(self) -> dict[str, object]:
+        return {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "episode_index": self.episode_index,
+            "task": self.task,
+            "seed": self.seed,
+            "success": self.success,
+            "policy_id": self.policy_id,
+            "policy_digest": self.policy_digest,
+            "mode": self.mode.value,
+            "n_execute": self.n_execute,
+            "control_hz": self.control_hz,
+            "steps": self.steps,
+            "perturbation_step": self.perturbation_step,
+        }
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> RolloutMeta:
+        if data.get("format") != FORMAT or data.get("format_version") != FORMAT_VERSION:
+            raise ValueError(f"not a {FORMAT} v{FORMAT_VERSION} record")
+        ps = data.get("perturbation_step")
+        return cls(
+            episode_index=int(data["episode_index"]),
+            task=str(data["task"]),
+            seed=int(data["seed"]),
+            success=bool(data["success"]),
+            policy_id=str(data["policy_id"]),
+            policy_digest=str(data["policy_digest"]),
+            mode=ExecutionMode(data["mode"]),
+            n_execute=int(data["n_execute"]),
+            control_hz=float(data["control_hz"]),
+            steps=int(data["steps"]),
+            perturbation_step=None if ps is None else int(ps),
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class RolloutRecord:
+    """One rollout (shapes in the module docstring)."""
+
+    meta: RolloutMeta
+    chunks: F32
+    features: F32
+    actions: F32
+    positions: F32
+    phases: npt.NDArray[np.int64]
+    queried: npt.NDArray[np.bool_]
+
+    def __post_init__(self) -> None:
+        t = self.meta.steps
+        if self.chunks.ndim != 3 or self.chunks.shape[0] != t:
+            raise ValueError(f"chunks must be (T={t}, K, D), got {self.chunks.shape}")
+        d = self.chunks.shape[2]
+        if self.actions.shape != (t, d) or self.positions.shape != (t, d):
+            raise ValueError("actions and positions must be (T, D)")
+        if self.features.ndim != 2 or self.features.shape[0] != t:
+            raise ValueError("features must be (T, d)")
+        if self.phases.shape != (t,) or self.queried.shape != (t,):
+            raise ValueError("phases and queried must be (T,)")
+
+
+def record_paths(directory: Path, index: int) -> tuple[Path, Path]:
+    return directory / f"episode_{index:06d}.npz", directory / f"episode_{index:06d}.json"
+
+
+def write_rollout(directory: str | Path, record: RolloutRecord) -> None:
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    npz, meta = record_paths(directory, record.meta.episode_index)
+    with npz.open("wb") as f:
+        np.savez(
+            f,
+            chunks=record.chunks.astype(np.float32, copy=False),
+            features=record.features.astype(np.float32, copy=False),
+            actions=record.actions.astype(np.float32, copy=False),
+            positions=record.positions.astype(np.float32, copy=False),
+            phases=record.phases.astype(np.int64, copy=False),
+            queried=record.queried.astype(np.bool_, copy=False),
+        )
+    meta.write_text(json.dumps(record.meta.to_json(), indent=2) + "\n")
+
+
+def read_rollout(npz_path: str | Path) -> RolloutRecord:
+    """Read one record (raises ValueError on a malformed one; never unpickles)."""
+    npz_path = Path(npz_path)
+    meta = RolloutMeta.from_json(json.loads(npz_path.with_suffix(".json").read_text()))
+    with np.load(npz_path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in ("chunks", "features", "actions", "positions", "phases", "queried")}
+    return RolloutRecord(meta=meta, **arrays)
+
+
+def read_rollouts(directory: str | Path) -> Iterator[RolloutRecord]:
+    """Every record of a rollout directory, in episode order."""
+    paths = sorted(p for p in Path(directory).iterdir() if _NAME.match(p.name))
+    if not paths:
+        raise FileNotFoundError(f"{directory}: no rollout records (episode_XXXXXX.npz)")
+    for p in paths:
+        yield read_rollout(p)
+
+
+class StepInfo(Protocol):
+    phase: int
+    success: bool
+
+
+class RolloutEnv(Protocol):
+    """What a rollout needs from an environment (``rewind.sim`` environments satisfy it)."""
+
+    def reset(self, seed: int) -> Observation: ...
+
+    def step(self, action: F32) -> tuple[Observation, float, bool, bool, Any]: ...
+
+
+def run_episode(
+    env: RolloutEnv,
+    policy: ChunkPolicy,
+    *,
+    seed: int,
+    episode_index: int,
+    task: str,
+    max_steps: int,
+    mode: ExecutionMode = ExecutionMode.ENSEMBLE,
+    n_execute: int = 1,
+    on_step: Callable[[int, Observation], Observation] | None = None,
+) -> RolloutRecord:
+    """Run the plain policy for one episode and record every step.
+
+    on_step(t, obs) may replace the observation before the policy sees it (a test hook; the
+    sim's own perturbations report their step through ``info.perturbed_at_step``).
+    The episode ends when the environment terminates or truncates, or after ``max_steps``.
+    """
+    spec = policy.spec
+    k, d = spec.chunk_size, spec.action_size
+    if mode is ExecutionMode.ENSEMBLE:
+        agg: TemporalEnsembler | ActionQueue = TemporalEnsembler(k, d)
+    else:
+        agg = ActionQueue(k, d, n_execute)
+    pos_idx = np.asarray(spec.position_indices)
+    chunks = np.zeros((max_steps, k, d), np.float32)
+    feats = np.zeros((max_steps, spec.feature_dim), np.float32)
+    actions = np.zeros((max_steps, d), np.float32)
+    positions = np.zeros((max_steps, d), np.float32)
+    phases = np.full(max_steps, -1, np.int64)
+    queried = np.zeros(max_steps, np.bool_)
+    policy.reset()
+    obs = env.reset(seed)
+    success = False
+    perturbation_step: int | None = None
+    t = 0
+    while t < max_steps:
+        if on_step is not None:
+            obs = on_step(t, obs)
+        positions[t] = obs.state[pos_idx]
+        if isinstance(agg, TemporalEnsembler) or agg.needs_chunk:
+            chunk, feature = policy.predict_chunk(obs)
+            chunks[t], feats[t], queried[t] = chunk, feature, True
+            action = agg.update(chunk)
+        else:
+            action = agg.pop()
+            feats[t] = feats[t - 1]
+        actions[t] = action
+        obs, _, terminated, truncated, info = env.step(action.astype(np.float32))
+        phases[t] = int(getattr(info, "phase", -1))
+        success = bool(getattr(info, "success", False))
+        perturbation_step = (
+            getattr(info, "perturbed_at_step", None) if perturbation_step is None else perturbation_step
+        )
+        t += 1
+        if terminated or truncated:
+            break
+    meta = RolloutMeta(
+        episode_index=episode_index,
+        task=task,
+        seed=seed,
+        success=success,
+        policy_id=spec.policy_id,
+        policy_digest=spec.digest,
+        mode=mode,
+        n_execute=n_execute,
+        control_hz=spec.control_hz,
+        steps=t,
+        perturbation_step=perturbation_step,
+    )
+    return RolloutRecord(meta, chunks[:t], feats[:t], actions[:t], positions[:t], phases[:t], queried[:t])

@@ -1,0 +1,221 @@
+"""`rewind rollout` and `rewind calibrate` end to end on a tiny policy in the real sim."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from rewind.cli import main
+from rewind.conformal import Calibration
+from rewind.policies.base import PolicyKind
+from rewind.policies.checkpoint import PolicyMetadata, save_checkpoint
+from rewind.policies.configuration_act import ACTConfig
+from rewind.policies.modeling_act import ACTModel
+from rewind.policies.normalization import Normalization, Stats
+from rewind.policies.rollout import read_rollouts
+from rewind.policies.spec import read_spec
+
+sim_env = pytest.importorskip("rewind.sim.env")
+
+
+@pytest.fixture
+def tiny_sim_policy(tmp_path: Path) -> Path:
+    with sim_env.make_env("pick_place") as env:
+        spec = env.spec
+    cfg = ACTConfig(
+        kind=PolicyKind.ACT_FLOW,
+        state_dim=spec.state_dim,
+        action_dim=spec.action_dim,
+        environment_state_dim=spec.env_state_dim,
+        chunk_size=8,
+        d_model=16,
+        n_heads=2,
+        dim_feedforward=32,
+        n_encoder_layers=1,
+        flow_steps=2,
+    )
+    torch.manual_seed(0)
+    mid = ((spec.action_low + spec.action_high) / 2).astype(np.float32)
+    norm = Normalization(
+        state=Stats(np.zeros(spec.state_dim, np.float32), np.ones(spec.state_dim, np.float32)),
+        action=Stats(mid, np.full(spec.action_dim, 0.01, np.float32)),
+        environment_state=Stats(
+            np.zeros(spec.env_state_dim, np.float32), np.ones(spec.env_state_dim, np.float32)
+        ),
+    )
+    meta = PolicyMetadata(spec.state_names, spec.action_names, spec.position_indices, float(spec.control_hz))
+    save_checkpoint(tmp_path / "policy", ACTModel(cfg), norm, meta, policy_id="tiny/fm")
+    return tmp_path / "policy"
+
+
+def test_rollout_then_calibrate(tmp_path: Path, tiny_sim_policy: Path) -> None:
+    runs = tmp_path / "runs"
+    rc = main(
+        [
+            "rollout",
+            "--task",
+            "pick_place",
+            "--policy",
+            str(tiny_sim_policy),
+            "--episodes",
+            "2",
+            "--max-steps",
+            "40",
+            "--out",
+            str(runs),
+        ]
+    )
+    assert rc == 0
+    summary = json.loads((runs / "summary.json").read_text())
+    assert summary["episodes"] == 2
+    assert summary["policy_digest"] == read_spec(tiny_sim_policy).digest
+    records = list(read_rollouts(runs))
+    assert [r.meta.seed for r in records] == [100_000, 100_001]
+    assert all(r.meta.steps == 40 for r in records)
+
+    # A random policy fails; calibration uses successes only, so mark these as successful.
+    for r in records:
+        meta_path = runs / f"episode_{r.meta.episode_index:06d}.json"
+        meta = json.loads(meta_path.read_text())
+        meta["success"] = True
+        meta_path.write_text(json.dumps(meta))
+    out = tmp_path / "cal"
+    rc = main(
+        [
+            "calibrate",
+            "--rollouts",
+            str(runs),
+            "--policy",
+            str(tiny_sim_policy),
+            "--alpha",
+            "0.1",
+            "--trim",
+            "5",
+            "--out",
+            str(out),
+        ]
+    )
+    assert rc == 0
+    pooled = Calibration.load(out / "pooled.json")
+    assert pooled.policy_digest == read_spec(tiny_sim_policy).digest
+    assert pooled.n_scores == 2 * (40 - 10)
+    assert np.isfinite(pooled.threshold)
+    per_episode = Calibration.load(out / "episode_max.json")
+    assert per_episode.n_scores == 2
+    assert not np.isfinite(per_episode.threshold)  # 2 scores cannot support alpha 0.1
+
+
+def test_calibrate_refuses_records_of_another_policy(tmp_path: Path, tiny_sim_policy: Path) -> None:
+    runs = tmp_path / "runs"
+    main(
+        [
+            "rollout",
+            "--task",
+            "pick_place",
+            "--policy",
+            str(tiny_sim_policy),
+            "--episodes",
+            "1",
+            "--max-steps",
+            "5",
+            "--out",
+            str(runs),
+        ]
+    )
+    meta_path = runs / "episode_000000.json"
+    meta = json.loads(meta_path.read_text())
+    meta["policy_digest"] = "c" * 64
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(SystemExit, match="another policy"):
+        main(
+            [
+                "calibrate",
+                "--rollouts",
+                str(runs),
+                "--policy",
+                str(tiny_sim_policy),
+                "--out",
+                str(tmp_path / "c"),
+            ]
+        )
+
+
+def test_train_command_on_a_recorded_dataset(tmp_path: Path) -> None:
+    data = tmp_path / "demos"
+    assert main(["demos", "--task", "pick_place", "--episodes", "3", "--out", str(data), "--no-cameras"]) == 0
+    out = tmp_path / "models" / "pick_place" / "act"
+    args = ["train", "--dataset", str(data), "--policy", "act", "--out", str(out), "--steps", "12"]
+    tiny = ["--d-model", "16", "--dim-feedforward", "32", "--n-encoder-layers", "1", "--chunk-size", "8"]
+    assert main([*args, *tiny, "--checkpoint-every", "6", "--log-every", "3", "--val-fraction", "0.34"]) == 0
+    spec = read_spec(out)
+    assert spec.policy_id == "pick_place/act"
+    assert spec.kind is PolicyKind.ACT_CVAE
+    assert spec.environment_state_size == 9  # state-only mode reads the object state by default
+    assert spec.control_hz == 30.0
+    assert spec.position_indices == tuple(range(7))
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["provenance"]["train_steps"] == 12
+    assert manifest["provenance"]["val_episodes"] == 2
+    # Resume with a larger budget continues from step 12.
+    assert (
+        main(
+            [
+                *args[:-1],
+                "18",
+                *tiny,
+                "--checkpoint-every",
+                "6",
+                "--log-every",
+                "3",
+                "--val-fraction",
+                "0.34",
+                "--resume",
+            ]
+        )
+        == 0
+    )
+    assert json.loads((out / "manifest.json").read_text())["provenance"]["train_steps"] == 18
+
+
+def test_build_db_from_demonstrations(tmp_path: Path, tiny_sim_policy: Path) -> None:
+    from rewind.templates import CheckpointDB
+
+    data = tmp_path / "demos"
+    assert main(["demos", "--task", "pick_place", "--episodes", "3", "--out", str(data), "--no-cameras"]) == 0
+    out = tmp_path / "db"
+    rc = main(
+        [
+            "build-db",
+            "--dataset",
+            str(data),
+            "--policy",
+            str(tiny_sim_policy),
+            "--keyframes",
+            "heuristic",
+            "--out",
+            str(out),
+        ]
+    )
+    assert rc == 0
+    db = CheckpointDB.load(out)
+    assert db.slot_names == ("grasped", "placed")
+    assert db.policy_digest == read_spec(tiny_sim_policy).digest
+    assert db.templates.shape == (2, 16)
+    with pytest.raises(SystemExit, match="needs --annotations"):
+        main(
+            [
+                "build-db",
+                "--dataset",
+                str(data),
+                "--policy",
+                str(tiny_sim_policy),
+                "--keyframes",
+                "manual",
+                "--out",
+                str(out),
+            ]
+        )
