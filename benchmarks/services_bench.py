@@ -1,0 +1,337 @@
+"""Service benchmarks -> results/services_bench.json (``python -m benchmarks.services_bench``).
+
+Every server runs as its own process (``python -m services.<name>``) on loopback; the load
+generator runs in this process on the same 2-core machine, so it competes with the servers for
+CPU and the numbers are pessimistic for a deployment where the robot is another machine.
+
+- step: one ``Evaluate`` round trip (chunk + feature in, decision out), memory and Redis stores.
+- tick: one ``Step`` including inference of the policy (the repository ships no trained default
+  policy yet: a default-sized state-only ACT, d_model 128, chunk 50, random weights, is used).
+- sessions_30hz: the largest number of concurrent sessions one safeguard serves over Evaluate at
+  30 Hz each with no reply later than 33 ms, probed in steps of 25 for 3 s each.
+- inference_batching_speedup_32: throughput with 32 concurrent clients / one request at a time.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rewind.api.v1 import inference_service_pb2 as inf_pb2
+from rewind.api.v1 import inference_service_pb2_grpc as inf_grpc
+from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
+from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
+from rewind.conformal import Calibration, CalibrationMode
+from rewind.observation import Observation
+from rewind.templates import CheckpointDB, normalize_rows
+from rewind.tide import TideSettings
+from services.common.channel import aio_channel, sync_channel
+from services.common.convert import encode_observation
+from services.common.tensors import encode_tensor
+
+REPO = Path(__file__).resolve().parents[1]
+log = logging.getLogger("services_bench")
+K, D, FD = 50, 14, 128
+
+
+def _percentiles(ms: list[float]) -> tuple[float, float]:
+    a = np.asarray(ms)
+    return float(np.percentile(a, 50)), float(np.percentile(a, 99))
+
+
+def _spawn(module: str, env: dict[str, str]) -> tuple[subprocess.Popen[str], str]:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", module], cwd=REPO, env={**os.environ, **env}, stderr=subprocess.PIPE, text=True
+    )
+    assert proc.stderr is not None
+    for line in proc.stderr:
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if rec.get("msg") == "grpc server listening":
+            addr = rec["address"]
+            if module == "services.inference":  # serving only after the policies loaded
+                for line2 in proc.stderr:
+                    if "policies loaded" in line2:
+                        break
+            return proc, addr
+    raise RuntimeError(f"{module} exited with {proc.wait()}")
+
+
+def _stop(proc: subprocess.Popen[str]) -> None:
+    proc.terminate()
+    proc.wait(timeout=20)
+
+
+def _policy(root: Path) -> tuple[str, str]:
+    import torch
+
+    from rewind.policies.base import PolicyKind
+    from rewind.policies.checkpoint import PolicyMetadata, save_checkpoint
+    from rewind.policies.configuration_act import ACTConfig
+    from rewind.policies.modeling_act import ACTModel
+    from rewind.policies.normalization import Normalization, Stats
+
+    torch.manual_seed(0)
+    cfg = ACTConfig(kind=PolicyKind.ACT_CVAE, state_dim=2 * D + 14, action_dim=D, chunk_size=K, d_model=FD)
+    s = cfg.state_dim
+    norm = Normalization(
+        state=Stats(np.zeros(s, np.float32), np.ones(s, np.float32)),
+        action=Stats(np.zeros(D, np.float32), np.ones(D, np.float32)),
+    )
+    meta = PolicyMetadata(
+        tuple(f"s{i}" for i in range(s)), tuple(f"a{i}" for i in range(D)), tuple(range(D)), 30.0
+    )
+    path = root / "policy"
+    digest = save_checkpoint(path, ACTModel(cfg), norm, meta, policy_id="bench/act")
+    return str(path), digest
+
+
+def _artifacts(root: Path, digest: str) -> None:
+    cal = Calibration(
+        mode=CalibrationMode.POOLED, alpha=0.01, n_scores=1000, threshold=1e9, trim=0,
+        tide=TideSettings(action_scale=np.ones(D, np.float32)), chunk_size=K, policy_digest=digest,
+    )  # fmt: skip
+    (root / "calibrations" / "cal").mkdir(parents=True)
+    (root / "calibrations" / "cal" / "calibration.json").write_text(cal.to_json() + "\n")
+    rng = np.random.default_rng(0)
+    db = CheckpointDB(tuple(f"slot{i}" for i in range(4)), normalize_rows(rng.normal(size=(4, FD))), digest)
+    db.save(root / "checkpoint-dbs" / "db")
+
+
+def _eval_requests(sid: str, n: int, offset: int = 0) -> list[sg_pb2.EvaluateRequest]:
+    rng = np.random.default_rng(1)
+    out = []
+    for t in range(n):
+        chunk = np.sin((t + np.arange(K))[:, None] / 30.0 + np.arange(D)).astype(np.float32)
+        out.append(
+            sg_pb2.EvaluateRequest(
+                session_id=sid, step_index=offset + t, chunk=encode_tensor(chunk),
+                feature=encode_tensor(rng.normal(size=FD).astype(np.float32)), proprio=encode_tensor(chunk[0]),
+            )
+        )  # fmt: skip
+    return out
+
+
+def _open(stub: sg_grpc.SafeguardServiceStub, policy: bool = False) -> str:
+    req = sg_pb2.OpenSessionRequest(robot_id="bench", checkpoint_db="db", calibration="cal", mode=1)
+    return str(stub.OpenSession(req).session_id)
+
+
+def bench_step(address: str, n: int = 3000) -> tuple[float, float]:
+    with sync_channel(address) as ch:
+        stub = sg_grpc.SafeguardServiceStub(ch)
+        sid = _open(stub)
+        reqs = _eval_requests(sid, n + 200)
+        for r in reqs[:200]:  # warm-up
+            stub.Evaluate(r)
+        ms = []
+        for r in reqs[200:]:
+            t0 = time.perf_counter()
+            stub.Evaluate(r)
+            ms.append((time.perf_counter() - t0) * 1000)
+    return _percentiles(ms)
+
+
+def bench_tick(address: str, n: int = 600) -> tuple[float, float]:
+    rng = np.random.default_rng(2)
+    with sync_channel(address) as ch:
+        stub = sg_grpc.SafeguardServiceStub(ch)
+        sid = _open(stub)
+        ms = []
+        for t in range(n + 50):
+            obs = encode_observation(
+                Observation(state=rng.normal(size=2 * D + 14).astype(np.float32), step_index=t)
+            )
+            t0 = time.perf_counter()
+            stub.Step(sg_pb2.StepRequest(session_id=sid, observation=obs, deadline_ms=1000))
+            if t >= 50:
+                ms.append((time.perf_counter() - t0) * 1000)
+    return _percentiles(ms)
+
+
+async def _sessions_at(address: str, n: int, seconds: float = 3.0) -> tuple[bool, float]:
+    period = 1 / 30
+    async with aio_channel(address) as ch:
+        stub = sg_grpc.SafeguardServiceStub(ch)
+        sids = [
+            (
+                await stub.OpenSession(
+                    sg_pb2.OpenSessionRequest(robot_id=f"r{i}", checkpoint_db="db", calibration="cal", mode=1)
+                )
+            ).session_id
+            for i in range(n)
+        ]
+        steps = int(seconds * 30)
+        warmup = 15  # the first half second is not counted (connection and cache warm-up)
+        latencies: list[float] = []
+        # Built before the clock starts so that building them never stalls the event loop mid-run.
+        all_reqs = [_eval_requests(sid, steps + warmup) for sid in sids]
+        t_start = time.perf_counter() + 0.1
+
+        async def robot(i: int, reqs: list[sg_pb2.EvaluateRequest]) -> None:
+            start = t_start + i * period / n  # spread the robots over the period
+            for t, r in enumerate(reqs):
+                due = start + t * period
+                delay = due - time.perf_counter()
+                if delay > 0:
+                    await asyncio.sleep(delay)  # the 30 Hz clock of the simulated robot
+                t0 = time.perf_counter()
+                await stub.Evaluate(r)
+                if t >= warmup:
+                    latencies.append((time.perf_counter() - t0) * 1000)
+
+        await asyncio.gather(*(robot(i, r) for i, r in enumerate(all_reqs)))
+        for s in sids:
+            await stub.CloseSession(sg_pb2.CloseSessionRequest(session_id=s))
+    worst = max(latencies)
+    return worst <= 33.0, float(np.percentile(latencies, 99))
+
+
+def bench_sessions(address: str) -> tuple[int, float]:
+    best, best_p99 = 0, float("nan")
+    for n in range(25, 1001, 25):
+        ok, p99 = asyncio.run(_sessions_at(address, n))
+        log.info("%d sessions at 30 Hz: %s (p99 %.2f ms)", n, "ok" if ok else "missed", p99)
+        if not ok:
+            break
+        best, best_p99 = n, p99
+    return best, best_p99
+
+
+async def _inference_throughput(address: str, clients: int, seconds: float = 4.0) -> float:
+    rng = np.random.default_rng(3)
+    async with aio_channel(address) as ch:
+        stub = inf_grpc.InferenceServiceStub(ch)
+        obs = encode_observation(Observation(state=rng.normal(size=2 * D + 14).astype(np.float32)))
+        req = inf_pb2.PredictChunkRequest(observation=obs)
+        for _ in range(5):
+            await stub.PredictChunk(req)
+        done = 0
+        end = time.perf_counter() + seconds
+
+        async def client() -> None:
+            nonlocal done
+            while time.perf_counter() < end:
+                await stub.PredictChunk(req)
+                done += 1
+
+        t0 = time.perf_counter()
+        await asyncio.gather(*(client() for _ in range(clients)))
+        return done / (time.perf_counter() - t0)
+
+
+def main() -> int:
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    if shutil.which("redis-server") is None:
+        log.error("redis-server is required (make setup installs it)")
+        return 1
+    tmp = Path(tempfile.mkdtemp(prefix="rewind-bench-"))
+    procs: list[subprocess.Popen[str]] = []
+    try:
+        policy_path, digest = _policy(tmp)
+        _artifacts(tmp / "artifacts", digest)
+        base = {"REWIND_SAFEGUARD_PORT": "0", "REWIND_SAFEGUARD_ARTIFACTS_DIR": str(tmp / "artifacts"),
+                "REWIND_SAFEGUARD_LOG_LEVEL": "WARNING", "REWIND_INFERENCE_LOG_LEVEL": "INFO"}  # fmt: skip
+        inf, inf_addr = _spawn("services.inference", {**base, "REWIND_INFERENCE_PORT": "0",
+                               "REWIND_INFERENCE_POLICIES": policy_path, "REWIND_INFERENCE_TORCH_THREADS": "1"})  # fmt: skip
+        procs.append(inf)
+        base["REWIND_SAFEGUARD_LOG_LEVEL"] = "INFO"
+        sg, sg_addr = _spawn("services.safeguard", {**base, "REWIND_SAFEGUARD_INFERENCE_TARGET": inf_addr})
+        procs.append(sg)
+        step_p50, step_p99 = bench_step(sg_addr)
+        tick_p50, tick_p99 = bench_tick(sg_addr)
+        sessions, sessions_p99 = bench_sessions(sg_addr)
+        one = asyncio.run(_inference_throughput(inf_addr, 1))
+        many = asyncio.run(_inference_throughput(inf_addr, 32))
+        _stop(sg)
+        procs.remove(sg)
+        port = str(_free_port())
+        (tmp / "redis").mkdir()
+        redis_proc = subprocess.Popen(
+            [
+                "redis-server",
+                "--port",
+                port,
+                "--bind",
+                "127.0.0.1",
+                "--save",
+                "",
+                "--dir",
+                str(tmp / "redis"),
+            ],
+            stdout=subprocess.DEVNULL,
+        )
+        try:
+            _wait_redis(int(port))
+            sgr, sgr_addr = _spawn(
+                "services.safeguard", {**base, "REWIND_SAFEGUARD_STATE_URL": f"redis://127.0.0.1:{port}/0"}
+            )
+            procs.append(sgr)
+            _, step_redis_p99 = bench_step(sgr_addr)
+        finally:
+            redis_proc.terminate()
+            redis_proc.wait(timeout=10)
+        log.info("step %.3f/%.3f ms, redis p99 %.3f ms, tick %.2f/%.2f ms, batching %.1f/s -> %.1f/s",
+                 step_p50, step_p99, step_redis_p99, tick_p50, tick_p99, one, many)  # fmt: skip
+        result = {
+            "step_p50_ms": round(step_p50, 3),
+            "step_p99_ms": round(step_p99, 3),
+            "step_redis_p99_ms": round(step_redis_p99, 3),
+            "tick_p50_ms": round(tick_p50, 3),
+            "tick_p99_ms": round(tick_p99, 3),
+            "sessions_30hz": sessions,
+            "sessions_30hz_p99_ms": round(sessions_p99, 3) if sessions else None,
+            "inference_batching_speedup_32": round(many / one, 2),
+            "notes": (
+                "2-core machine; servers are separate processes, the load generator shares the machine. "
+                "tick uses a default-sized random-weight state-only ACT (d_model 128, chunk 50, D 14): "
+                "no trained default policy is shipped yet."
+            ),
+        }
+        out = REPO / "results" / "services_bench.json"
+        out.parent.mkdir(exist_ok=True)
+        out.write_text(json.dumps(result, indent=2) + "\n")
+        log.info("wrote %s", out)
+        return 0
+    finally:
+        for p in procs:
+            _stop(p)
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _wait_redis(port: int) -> None:
+    import redis
+
+    client = redis.Redis(port=port, socket_connect_timeout=0.2)
+    deadline = time.monotonic() + 10
+    while True:
+        try:
+            if client.ping():
+                return
+        except redis.ConnectionError:
+            if time.monotonic() > deadline:
+                raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,30 @@
+"""``python -m services.inference``: serve until SIGTERM/SIGINT (settings: ``REWIND_INFERENCE_*``)."""
+
+from __future__ import annotations
+
+import asyncio
+
+from services.common.logging import configure_logging
+from services.inference.server import create_server
+from services.inference.settings import InferenceSettings
+
+
+async def _serve(settings: InferenceSettings) -> None:
+    server = create_server(settings)
+    await server.start()
+    try:
+        await server.grpc.serve_until_signal()
+    finally:
+        for b in server.batchers.values():
+            await b.stop()
+        server.executor.shutdown(wait=False, cancel_futures=True)
+
+
+def main() -> None:
+    settings = InferenceSettings()
+    configure_logging(settings.log_level, json_format=settings.log_json)
+    asyncio.run(_serve(settings))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,231 @@
+"""The session store over Redis: one hash + one trace list per session, compare-and-set in Lua.
+
+Layout (both keys share the ``{session_id}`` hash tag, so one script touches one Cluster slot):
+
+    <prefix>:s:{<id>}        hash: meta (JSON), version, epoch, state (core blob), steps, alarms,
+                             respawns, holds, max_tide, last_step, updated_ms
+    <prefix>:s:{<id>}:trace  list of TraceEntry JSON, capped
+    <prefix>:sessions        sorted set id -> created ms (listing only; members whose hash
+                             expired are dropped when listed)
+
+A commit is one EVALSHA round trip: check ``version``, write the step, bump ``version``, refresh
+both TTLs. Redis replication is asynchronous, so a failover can lose acknowledged writes; the
+version check makes that visible to the writer (the store went back in time) instead of letting it
+act on an old state. Timeouts are short and there are no client-side retries: a step that cannot
+reach the store must become a HOLD within its deadline, not wait for a reconnect.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import redis.asyncio as aioredis
+from redis.asyncio.retry import Retry
+from redis.backoff import NoBackoff
+from redis.exceptions import ConnectionError as RedisConnectionError
+from redis.exceptions import RedisError
+from redis.exceptions import TimeoutError as RedisTimeoutError
+
+from services.safeguard.model import SessionMeta, SessionSummary, StoredSession, TraceEntry
+from services.safeguard.store import (
+    Commit,
+    SessionNotFound,
+    SessionStore,
+    StoreUnavailable,
+    VersionConflict,
+    now_unix_ms,
+)
+
+# KEYS: hash, trace. ARGV: expected version, ttl ms, epoch, has_state, state, steps, alarms,
+# respawns, holds, max_tide, last_step, updated_ms, trace entry ('' = none), trace cap.
+_COMMIT = """
+local cur = redis.call('HGET', KEYS[1], 'version')
+if not cur then return {2, 0} end
+cur = tonumber(cur)
+if cur ~= tonumber(ARGV[1]) then return {1, cur} end
+local v = cur + 1
+redis.call('HSET', KEYS[1], 'version', v, 'epoch', ARGV[3], 'steps', ARGV[6], 'alarms', ARGV[7],
+  'respawns', ARGV[8], 'holds', ARGV[9], 'max_tide', ARGV[10], 'last_step', ARGV[11],
+  'updated_ms', ARGV[12])
+if ARGV[4] == '1' then redis.call('HSET', KEYS[1], 'state', ARGV[5]) end
+redis.call('PEXPIRE', KEYS[1], ARGV[2])
+if ARGV[13] ~= '' then
+  redis.call('RPUSH', KEYS[2], ARGV[13])
+  redis.call('LTRIM', KEYS[2], -tonumber(ARGV[14]), -1)
+end
+redis.call('PEXPIRE', KEYS[2], ARGV[2])
+return {0, v}
+"""
+
+# KEYS: hash, trace. ARGV: ttl ms, meta, epoch, state, now ms. Refuses to overwrite.
+_CREATE = """
+if redis.call('EXISTS', KEYS[1]) == 1 then return tonumber(redis.call('HGET', KEYS[1], 'version') or '0') end
+redis.call('DEL', KEYS[2])
+redis.call('HSET', KEYS[1], 'meta', ARGV[2], 'version', 1, 'epoch', ARGV[3], 'state', ARGV[4],
+  'steps', 0, 'alarms', 0, 'respawns', 0, 'holds', 0, 'max_tide', '0', 'last_step', -1,
+  'updated_ms', ARGV[5])
+redis.call('PEXPIRE', KEYS[1], ARGV[1])
+return -1
+"""
+
+_FIELDS = (b"meta", b"version", b"epoch", b"steps", b"alarms", b"respawns", b"holds", b"max_tide")
+_FIELDS_TAIL = (b"last_step", b"updated_ms")
+
+
+class RedisSessionStore(SessionStore):
+    """`SessionStore` over Redis (``redis://host:port/db``); see the module docstring."""
+
+    holds_state = True
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        ttl_s: float,
+        trace_length: int,
+        timeout_s: float = 0.25,
+        prefix: str = "rewind",
+    ) -> None:
+        if ttl_s <= 0 or trace_length < 1 or timeout_s <= 0:
+            raise ValueError("ttl_s and timeout_s must be > 0, trace_length >= 1")
+        self._client: aioredis.Redis = aioredis.Redis.from_url(
+            url,
+            socket_timeout=timeout_s,
+            socket_connect_timeout=timeout_s,
+            retry=Retry(NoBackoff(), 0),
+            decode_responses=False,
+        )
+        self._ttl_ms = int(ttl_s * 1000)
+        self._trace_length = trace_length
+        self._prefix = prefix
+        self._index = f"{prefix}:sessions"
+        self._commit = self._client.register_script(_COMMIT)
+        self._create = self._client.register_script(_CREATE)
+
+    def _keys(self, session_id: str) -> tuple[str, str]:
+        h = f"{self._prefix}:s:{{{session_id}}}"
+        return h, f"{h}:trace"
+
+    async def _call(self, coro: Any) -> Any:
+        try:
+            return await coro
+        except (RedisConnectionError, RedisTimeoutError, OSError) as exc:
+            raise StoreUnavailable(f"redis unreachable: {exc}") from exc
+        except RedisError as exc:
+            raise StoreUnavailable(f"redis error: {exc}") from exc
+
+    async def create(self, meta: SessionMeta, state: bytes, *, epoch: int = 1) -> StoredSession:
+        h, t = self._keys(meta.session_id)
+        now = now_unix_ms()
+        found = int(
+            await self._call(
+                self._create(keys=[h, t], args=[self._ttl_ms, meta.to_json(), epoch, state, now])
+            )
+        )
+        if found >= 0:
+            raise VersionConflict(0, found)
+        await self._call(self._client.zadd(self._index, {meta.session_id: meta.created_unix_ms}))
+        return StoredSession(meta, 1, epoch, state, SessionSummary(), -1, now)
+
+    @staticmethod
+    def _record(values: list[bytes | None], state: bytes) -> StoredSession:
+        meta, version, epoch, steps, alarms, respawns, holds, max_tide, last_step, updated = values
+        if meta is None or version is None:
+            raise StoreUnavailable("session hash without meta/version: not written by this store")
+        return StoredSession(
+            meta=SessionMeta.from_json(meta),
+            version=int(version),
+            epoch=int(epoch or 1),
+            state=state,
+            summary=SessionSummary(
+                steps=int(steps or 0),
+                alarms=int(alarms or 0),
+                respawns=int(respawns or 0),
+                holds=int(holds or 0),
+                max_tide=float(max_tide or 0.0),
+            ),
+            last_step=int(last_step if last_step is not None else -1),
+            updated_unix_ms=int(updated or 0),
+        )
+
+    async def load(self, session_id: str) -> StoredSession:
+        h, _ = self._keys(session_id)
+        values = await self._call(self._client.hmget(h, [*_FIELDS, *_FIELDS_TAIL, b"state"]))
+        if values[0] is None or values[1] is None:
+            raise SessionNotFound(session_id)
+        return self._record(values[:-1], values[-1] or b"")
+
+    async def commit(self, session_id: str, commit: Commit) -> int:
+        h, t = self._keys(session_id)
+        s = commit.summary
+        max_tide = s.max_tide if math.isfinite(s.max_tide) else 0.0
+        status, value = await self._call(
+            self._commit(
+                keys=[h, t],
+                args=[
+                    commit.expected_version,
+                    self._ttl_ms,
+                    commit.epoch,
+                    b"0" if commit.state is None else b"1",
+                    commit.state or b"",
+                    s.steps,
+                    s.alarms,
+                    s.respawns,
+                    s.holds,
+                    repr(max_tide),
+                    commit.last_step,
+                    now_unix_ms(),
+                    "" if commit.trace is None else commit.trace.to_json(),
+                    self._trace_length,
+                ],
+            )
+        )
+        if int(status) == 0:
+            return int(value)
+        raise VersionConflict(commit.expected_version, int(value) if int(status) == 1 else None)
+
+    async def delete(self, session_id: str) -> StoredSession:
+        h, t = self._keys(session_id)
+        async with self._client.pipeline(transaction=True) as pipe:
+            pipe.hmget(h, [*_FIELDS, *_FIELDS_TAIL])
+            pipe.delete(h, t)
+            values, _ = await self._call(pipe.execute())
+        await self._call(self._client.zrem(self._index, session_id))
+        if values[0] is None or values[1] is None:
+            raise SessionNotFound(session_id)
+        return self._record(values, b"")
+
+    async def list_sessions(self, limit: int = 100) -> list[StoredSession]:
+        ids = await self._call(self._client.zrevrange(self._index, 0, max(limit, 1) - 1))
+        if not ids:
+            return []
+        async with self._client.pipeline(transaction=False) as pipe:
+            for sid in ids:
+                pipe.hmget(self._keys(sid.decode())[0], [*_FIELDS, *_FIELDS_TAIL])
+            rows = await self._call(pipe.execute())
+        out, gone = [], []
+        for sid, values in zip(ids, rows, strict=True):
+            if values[0] is None or values[1] is None:
+                gone.append(sid)
+            else:
+                out.append(self._record(values, b""))
+        if gone:
+            await self._call(self._client.zrem(self._index, *gone))
+        return out
+
+    async def trace(self, session_id: str, limit: int = 1000) -> list[TraceEntry]:
+        h, t = self._keys(session_id)
+        async with self._client.pipeline(transaction=False) as pipe:
+            pipe.exists(h)
+            pipe.lrange(t, -max(limit, 1), -1)
+            exists, items = await self._call(pipe.execute())
+        if not exists:
+            raise SessionNotFound(session_id)
+        return [TraceEntry.from_json(x) for x in items]
+
+    async def ping(self) -> None:
+        await self._call(self._client.ping())
+
+    async def close(self) -> None:
+        await self._client.aclose()

@@ -1,0 +1,135 @@
+"""The SafeguardService servicer: decode, call `SessionManager`, encode. Nothing else."""
+
+from __future__ import annotations
+
+import functools
+import logging
+from collections.abc import AsyncIterator, Awaitable, Callable
+from typing import Any, TypeVar
+
+import grpc
+import grpc.aio
+import numpy as np
+
+from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
+from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
+from services.common.convert import ConversionError
+from services.common.tensors import TensorError, decode_tensor
+from services.safeguard import convert
+from services.safeguard.sessions import ErrorKind, SessionError, SessionManager
+
+log = logging.getLogger(__name__)
+_T = TypeVar("_T")
+
+STATUS = {
+    ErrorKind.INVALID_ARGUMENT: grpc.StatusCode.INVALID_ARGUMENT,
+    ErrorKind.NOT_FOUND: grpc.StatusCode.NOT_FOUND,
+    ErrorKind.FAILED_PRECONDITION: grpc.StatusCode.FAILED_PRECONDITION,
+    ErrorKind.UNAVAILABLE: grpc.StatusCode.UNAVAILABLE,
+    ErrorKind.ABORTED: grpc.StatusCode.ABORTED,
+}
+
+
+def _status(exc: Exception) -> tuple[grpc.StatusCode, str]:
+    if isinstance(exc, SessionError):
+        return STATUS[exc.kind], exc.message
+    if isinstance(exc, ConversionError | TensorError):
+        return grpc.StatusCode.INVALID_ARGUMENT, str(exc)
+    # Anything else is a bug: the traceback stays in the log, the client gets no internals.
+    log.exception("unhandled error in a safeguard RPC")
+    return grpc.StatusCode.INTERNAL, "internal error (see the safeguard log)"
+
+
+def _unary(
+    fn: Callable[[Any, Any, grpc.aio.ServicerContext], Awaitable[_T]],
+) -> Callable[[Any, Any, grpc.aio.ServicerContext], Awaitable[_T]]:
+    @functools.wraps(fn)
+    async def wrapper(self: Any, request: Any, context: grpc.aio.ServicerContext) -> _T:
+        try:
+            return await fn(self, request, context)
+        except Exception as exc:
+            code, message = _status(exc)
+            await context.abort(code, message)
+            raise  # pragma: no cover - abort raises
+
+    return wrapper
+
+
+class SafeguardServicer(sg_grpc.SafeguardServiceServicer):
+    def __init__(self, manager: SessionManager) -> None:
+        self._m = manager
+
+    @_unary
+    async def OpenSession(
+        self, request: sg_pb2.OpenSessionRequest, context: grpc.aio.ServicerContext
+    ) -> sg_pb2.OpenSessionResponse:
+        meta, epoch = await self._m.open(convert.open_request(request))
+        resp = sg_pb2.OpenSessionResponse(session_id=meta.session_id, policy_digest=meta.policy_digest)
+        convert.encode_pin(meta.checkpoint_db, resp.checkpoint_db)
+        convert.encode_pin(meta.calibration, resp.calibration)
+        resp.session_epoch = epoch
+        return resp
+
+    async def _step(self, request: sg_pb2.StepRequest | sg_pb2.StreamStepsRequest) -> sg_pb2.StepResponse:
+        if not request.HasField("observation"):
+            raise ConversionError("observation is required")
+        result = await self._m.step(request.session_id, request.observation, request.deadline_ms)
+        resp = sg_pb2.StepResponse()
+        convert.encode_decision(result, resp.decision, request.observation.step_index)
+        return resp
+
+    @_unary
+    async def Step(
+        self, request: sg_pb2.StepRequest, context: grpc.aio.ServicerContext
+    ) -> sg_pb2.StepResponse:
+        return await self._step(request)
+
+    async def StreamSteps(
+        self, request_iterator: AsyncIterator[sg_pb2.StreamStepsRequest], context: grpc.aio.ServicerContext
+    ) -> AsyncIterator[sg_pb2.StreamStepsResponse]:
+        async for request in request_iterator:
+            try:
+                step = await self._step(request)
+            except Exception as exc:
+                code, message = _status(exc)
+                await context.abort(code, message)
+            yield sg_pb2.StreamStepsResponse(decision=step.decision)
+
+    @_unary
+    async def Evaluate(
+        self, request: sg_pb2.EvaluateRequest, context: grpc.aio.ServicerContext
+    ) -> sg_pb2.EvaluateResponse:
+        for name in ("chunk", "feature", "proprio"):
+            if not request.HasField(name):
+                raise ConversionError(f"{name} is required")
+        chunk = decode_tensor(request.chunk, name="chunk", dtype=np.float32, shape=(None, None))
+        feature = decode_tensor(request.feature, name="feature", dtype=np.float32, shape=(None,))
+        proprio = decode_tensor(request.proprio, name="proprio", dtype=np.float32, shape=(None,))
+        result = await self._m.evaluate(
+            request.session_id,
+            request.step_index,
+            chunk,  # type: ignore[arg-type]
+            feature,  # type: ignore[arg-type]
+            proprio,  # type: ignore[arg-type]
+        )
+        resp = sg_pb2.EvaluateResponse()
+        convert.encode_decision(result, resp.decision, request.step_index)
+        return resp
+
+    @_unary
+    async def GetSession(
+        self, request: sg_pb2.GetSessionRequest, context: grpc.aio.ServicerContext
+    ) -> sg_pb2.GetSessionResponse:
+        rec = await self._m.get(request.session_id)
+        resp = sg_pb2.GetSessionResponse()
+        convert.encode_session(rec, resp.session)
+        return resp
+
+    @_unary
+    async def CloseSession(
+        self, request: sg_pb2.CloseSessionRequest, context: grpc.aio.ServicerContext
+    ) -> sg_pb2.CloseSessionResponse:
+        summary = await self._m.close(request.session_id)
+        resp = sg_pb2.CloseSessionResponse()
+        convert.encode_summary(summary, resp.summary)
+        return resp

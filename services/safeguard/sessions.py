@@ -1,0 +1,584 @@
+"""Session lifecycle and the per-step loop: the safeguard service's logic, free of protobuf types
+except the observation it forwards to inference untouched.
+
+Per step: validate, (call inference), run the core `SafeguardSession`, commit to the store with a
+compare-and-set on the version, answer. The core is only ever advanced on a state the store
+vouches for; a step that cannot be committed is answered HOLD (never ACT) and its in-process copy
+is dropped, so the next step reloads what the store has.
+
+Service-level HOLDs (inference missed the deadline or is down, the store is unreachable, lost or
+stale state) leave the core state as it was: the robot held, so the plan did not advance either.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import enum
+import logging
+import math
+import time
+import uuid
+from collections.abc import Awaitable
+from dataclasses import dataclass
+from typing import TypeVar
+
+import numpy as np
+import numpy.typing as npt
+
+from rewind.api.v1 import types_pb2
+from rewind.conformal import Calibration
+from rewind.policies.base import PolicySpec
+from rewind.safeguard import Decision, DecisionKind, SafeguardConfig, SafeguardSession
+from rewind.templates import CheckpointDB
+from services.common.artifacts import ArtifactKind
+from services.common.convert import ConversionError, decode_state
+from services.safeguard.artifacts import (
+    ArtifactInvalid,
+    ArtifactNotFound,
+    ArtifactResolver,
+    ArtifactUnavailable,
+)
+from services.safeguard.inference_client import InferenceClient, InferenceError, InferenceFailure
+from services.safeguard.model import (
+    OverrideValue,
+    SessionMeta,
+    SessionMode,
+    SessionSummary,
+    StoredSession,
+    TraceEntry,
+    TraceKind,
+)
+from services.safeguard.store import (
+    Commit,
+    SessionNotFound,
+    SessionStore,
+    StoreUnavailable,
+    VersionConflict,
+    now_unix_ms,
+)
+
+log = logging.getLogger(__name__)
+F32 = npt.NDArray[np.float32]
+_T = TypeVar("_T")
+
+
+class ErrorKind(enum.Enum):
+    INVALID_ARGUMENT = "INVALID_ARGUMENT"
+    NOT_FOUND = "NOT_FOUND"
+    FAILED_PRECONDITION = "FAILED_PRECONDITION"
+    UNAVAILABLE = "UNAVAILABLE"
+    ABORTED = "ABORTED"
+
+
+class SessionError(Exception):
+    """A request the safeguard refuses; ``kind`` maps to a gRPC status, state is unchanged."""
+
+    def __init__(self, kind: ErrorKind, message: str) -> None:
+        super().__init__(message)
+        self.kind = kind
+        self.message = message
+
+
+@dataclass(frozen=True, slots=True)
+class OpenRequest:
+    robot_id: str
+    policy_id: str
+    checkpoint_db: str
+    calibration: str
+    overrides: tuple[tuple[str, OverrideValue], ...]
+    mode: SessionMode
+
+
+@dataclass(frozen=True, slots=True)
+class StepResult:
+    """A decision with the session's epoch and where the time went."""
+
+    decision: Decision
+    epoch: int
+    inference_ms: float
+    safeguard_us: int
+
+
+@dataclass(frozen=True, slots=True)
+class Artifacts:
+    calibration: Calibration
+    db: CheckpointDB
+    config: SafeguardConfig
+
+
+class _Live:
+    """A session this process is serving: the core object and the store version it matches."""
+
+    __slots__ = (
+        "artifacts",
+        "core",
+        "epoch",
+        "last_step",
+        "meta",
+        "position_idx",
+        "stale",
+        "summary",
+        "version",
+    )
+
+    def __init__(
+        self, meta: SessionMeta, core: SafeguardSession, artifacts: Artifacts, rec: StoredSession
+    ) -> None:
+        self.meta = meta
+        self.core = core
+        self.artifacts = artifacts
+        self.version = rec.version
+        self.epoch = rec.epoch
+        self.summary = rec.summary
+        self.last_step = rec.last_step
+        self.position_idx: npt.NDArray[np.intp] | None = None
+        # Set when a commit could not be confirmed: the core may be ahead of the store.
+        self.stale = False
+
+    def refresh(self, core: SafeguardSession, rec: StoredSession) -> None:
+        self.core = core
+        self.version = rec.version
+        self.epoch = rec.epoch
+        self.summary = rec.summary
+        self.last_step = rec.last_step
+        self.stale = False
+
+
+def _kind(kind: DecisionKind) -> TraceKind:
+    return TraceKind(int(kind))
+
+
+class SessionManager:
+    """Opens, steps and closes sessions; one per safeguard process."""
+
+    def __init__(
+        self,
+        store: SessionStore,
+        artifacts: ArtifactResolver,
+        inference: InferenceClient | None,
+        *,
+        default_deadline_ms: int = 33,
+        max_deadline_ms: int = 2_000,
+    ) -> None:
+        self.store = store
+        self.artifacts = artifacts
+        self.inference = inference
+        self._live: dict[str, _Live] = {}
+        self._locks: dict[str, asyncio.Lock] = {}
+        self._default_deadline_ms = default_deadline_ms
+        self._max_deadline_ms = max_deadline_ms
+
+    # --- open / get / close -------------------------------------------------------------------
+    async def open(self, req: OpenRequest) -> tuple[SessionMeta, int]:
+        if not req.robot_id:
+            raise SessionError(ErrorKind.INVALID_ARGUMENT, "robot_id must be non-empty")
+        keys = [k for k, _ in req.overrides]
+        if len(set(keys)) != len(keys):
+            raise SessionError(ErrorKind.INVALID_ARGUMENT, f"duplicate config override keys in {keys}")
+        spec = await self._spec(req.policy_id) if self.inference is not None else None
+        try:
+            db_pin = await self.artifacts.resolve(ArtifactKind.CHECKPOINT_DB, req.checkpoint_db)
+            cal_pin = await self.artifacts.resolve(ArtifactKind.CALIBRATION, req.calibration)
+            db = await self.artifacts.checkpoint_db(db_pin)
+            cal = await self.artifacts.calibration(cal_pin)
+        except ValueError as exc:
+            raise SessionError(ErrorKind.INVALID_ARGUMENT, f"bad artifact reference: {exc}") from None
+        except ArtifactNotFound as exc:
+            raise SessionError(ErrorKind.NOT_FOUND, str(exc)) from None
+        except ArtifactUnavailable as exc:
+            raise SessionError(ErrorKind.UNAVAILABLE, str(exc)) from None
+        except ArtifactInvalid as exc:
+            raise SessionError(ErrorKind.FAILED_PRECONDITION, str(exc)) from None
+        digest = spec.digest if spec is not None else cal.policy_digest
+        self._check_compatible(spec, digest, db, cal)
+        overrides = req.overrides
+        if spec is not None and "control_hz" not in keys:
+            # Pinned in the session record so a restart rebuilds the same config without the spec.
+            overrides = (("control_hz", float(spec.control_hz)), *overrides)
+        meta = SessionMeta(
+            session_id=uuid.uuid4().hex,
+            robot_id=req.robot_id,
+            policy_id=spec.policy_id if spec is not None else req.policy_id,
+            policy_digest=digest,
+            checkpoint_db=db_pin,
+            calibration=cal_pin,
+            mode=req.mode,
+            overrides=overrides,
+            created_unix_ms=now_unix_ms(),
+        )
+        artifacts = self._artifacts(meta, db, cal)
+        core = self._new_core(meta, artifacts)
+        state = core.to_bytes() if self.store.holds_state else b""
+        rec = await self._store(self.store.create(meta, state))
+        live = _Live(meta, core, artifacts, rec)
+        if spec is not None:
+            live.position_idx = np.asarray(spec.position_indices, dtype=np.intp)
+        self._live[meta.session_id] = live
+        log.info("session opened", extra={"session_id": meta.session_id, "robot_id": meta.robot_id})
+        return meta, rec.epoch
+
+    @staticmethod
+    def _check_compatible(spec: PolicySpec | None, digest: str, db: CheckpointDB, cal: Calibration) -> None:
+        problems = []
+        if cal.policy_digest != digest:
+            problems.append(
+                f"calibration was made for policy {cal.policy_digest[:12]}, session uses {digest[:12]}"
+            )
+        if db.policy_digest != digest:
+            problems.append(
+                f"checkpoint DB was built for policy {db.policy_digest[:12]}, session uses {digest[:12]}"
+            )
+        if spec is not None:
+            if db.feature_dim != spec.feature_dim:
+                problems.append(
+                    f"checkpoint DB feature_dim {db.feature_dim} != policy feature_dim {spec.feature_dim}"
+                )
+            if cal.chunk_size != spec.chunk_size:
+                problems.append(
+                    f"calibration chunk_size {cal.chunk_size} != policy chunk_size {spec.chunk_size}"
+                )
+            if cal.action_dim != spec.action_size:
+                problems.append(
+                    f"calibration action_dim {cal.action_dim} != policy action_dim {spec.action_size}"
+                )
+        if problems:
+            raise SessionError(ErrorKind.FAILED_PRECONDITION, "; ".join(problems))
+
+    @staticmethod
+    def _artifacts(meta: SessionMeta, db: CheckpointDB, cal: Calibration) -> Artifacts:
+        try:
+            config = SafeguardConfig().with_overrides(dict(meta.overrides))
+        except (ValueError, TypeError) as exc:
+            raise SessionError(ErrorKind.INVALID_ARGUMENT, f"config_overrides: {exc}") from None
+        return Artifacts(cal, db, config)
+
+    @staticmethod
+    def _new_core(meta: SessionMeta, artifacts: Artifacts) -> SafeguardSession:
+        config = artifacts.config
+        db: CheckpointDB | None = artifacts.db
+        if meta.mode is SessionMode.MONITOR:
+            # Monitor mode detects and reports only: without slots and with no_peak_policy=act the
+            # core can never respawn or hold; similarities are computed beside it (`_monitor_sims`).
+            db = None
+            config = config.with_overrides({"no_peak_policy": "act", "use_similarity_gates": False})
+        try:
+            return SafeguardSession(config, artifacts.calibration, db)
+        except ValueError as exc:
+            raise SessionError(ErrorKind.INVALID_ARGUMENT, f"session configuration: {exc}") from None
+
+    async def get(self, session_id: str) -> StoredSession:
+        try:
+            return await self._store(self.store.load(session_id))
+        except SessionNotFound:
+            raise SessionError(ErrorKind.NOT_FOUND, f"no session {session_id!r}") from None
+
+    async def close(self, session_id: str) -> SessionSummary:
+        try:
+            rec = await self._store(self.store.delete(session_id))
+        except SessionNotFound:
+            raise SessionError(ErrorKind.NOT_FOUND, f"no session {session_id!r}") from None
+        self._live.pop(session_id, None)
+        self._locks.pop(session_id, None)
+        log.info("session closed", extra={"session_id": session_id, "steps": rec.summary.steps})
+        return rec.summary
+
+    async def aclose(self) -> None:
+        await self.store.close()
+        await self.artifacts.close()
+        if self.inference is not None:
+            await self.inference.close()
+
+    # --- helpers ----------------------------------------------------------------------------
+    async def _store(self, coro: Awaitable[_T]) -> _T:
+        try:
+            return await coro
+        except StoreUnavailable as exc:
+            raise SessionError(ErrorKind.UNAVAILABLE, f"session store unavailable: {exc}") from None
+
+    async def _spec(self, policy_id: str) -> PolicySpec:
+        assert self.inference is not None
+        try:
+            return await self.inference.policy_spec(policy_id)
+        except InferenceError as exc:
+            kind = ErrorKind.NOT_FOUND if exc.failure is InferenceFailure.NOT_FOUND else ErrorKind.UNAVAILABLE
+            raise SessionError(kind, str(exc)) from None
+
+    async def _acquire(self, session_id: str) -> tuple[_Live, str | None]:
+        """The live session (the core restored from the store when needed) and, when the store
+        cannot be reached but this process knows the session, why it must HOLD."""
+        live = self._live.get(session_id)
+        if live is not None and not live.stale:
+            return live, None
+        if not session_id:
+            raise SessionError(ErrorKind.INVALID_ARGUMENT, "session_id must be non-empty")
+        try:
+            rec = await self.store.load(session_id)
+        except SessionNotFound:
+            self._live.pop(session_id, None)
+            raise SessionError(ErrorKind.NOT_FOUND, f"no session {session_id!r}") from None
+        except StoreUnavailable as exc:
+            if live is None:
+                raise SessionError(ErrorKind.UNAVAILABLE, f"session store unavailable: {exc}") from None
+            return live, f"UNAVAILABLE: session store unreachable ({exc})"
+        if not rec.state:
+            raise SessionError(
+                ErrorKind.NOT_FOUND, f"session {session_id!r} has no state this process can resume"
+            )
+        meta = rec.meta
+        if live is not None:
+            artifacts = live.artifacts
+        else:
+            try:
+                db = await self.artifacts.checkpoint_db(meta.checkpoint_db)
+                cal = await self.artifacts.calibration(meta.calibration)
+            except (ArtifactNotFound, ArtifactInvalid) as exc:
+                raise SessionError(ErrorKind.FAILED_PRECONDITION, f"pinned artifact: {exc}") from None
+            except ArtifactUnavailable as exc:
+                raise SessionError(ErrorKind.UNAVAILABLE, str(exc)) from None
+            artifacts = self._artifacts(meta, db, cal)
+        core = self._new_core(meta, artifacts)
+        try:
+            core.load_bytes(rec.state)
+        except ValueError as exc:
+            raise SessionError(
+                ErrorKind.FAILED_PRECONDITION, f"stored session state unusable: {exc}"
+            ) from None
+        if live is not None:
+            live.refresh(core, rec)
+            return live, None
+        return self._live.setdefault(session_id, _Live(meta, core, artifacts, rec)), None
+
+    def _deadline_s(self, deadline_ms: int) -> float:
+        ms = deadline_ms or self._default_deadline_ms
+        if ms > self._max_deadline_ms:
+            raise SessionError(
+                ErrorKind.INVALID_ARGUMENT, f"deadline_ms {ms} exceeds the limit of {self._max_deadline_ms}"
+            )
+        return ms / 1000.0
+
+    # --- the step ---------------------------------------------------------------------------
+    async def step(self, session_id: str, observation: types_pb2.Observation, deadline_ms: int) -> StepResult:
+        """Step with inference: observation in, decision out (HOLD past the deadline)."""
+        t0 = time.perf_counter()
+        if self.inference is None:
+            raise SessionError(
+                ErrorKind.FAILED_PRECONDITION, "this safeguard has no inference service (use Evaluate)"
+            )
+        budget = self._deadline_s(deadline_ms)
+        async with self._session_lock(session_id):
+            live, unreachable = await self._acquire(session_id)
+            spec = await self._spec(live.meta.policy_id)
+            if live.position_idx is None:
+                live.position_idx = np.asarray(spec.position_indices, dtype=np.intp)
+            try:
+                state = decode_state(observation, spec)
+            except ConversionError as exc:
+                raise SessionError(ErrorKind.INVALID_ARGUMENT, str(exc)) from None
+            position: F32 = state[live.position_idx]
+            step_index = observation.step_index
+            if unreachable is not None:
+                return self._result(live, self._hold(live, position, unreachable), t0, 0.0)
+            self._check_order(live, step_index)
+            inference_ms = 0.0
+            chunk = feature = None
+            if live.core.needs_chunk:
+                remaining = budget - (time.perf_counter() - t0)
+                try:
+                    if remaining <= 0:
+                        raise InferenceError(InferenceFailure.DEADLINE, "no time left for inference")
+                    t_inf = time.perf_counter()
+                    pred = await self.inference.predict(spec, observation, timeout_s=remaining)
+                    inference_ms = (time.perf_counter() - t_inf) * 1000.0
+                except InferenceError as exc:
+                    if exc.failure is InferenceFailure.INVALID_ARGUMENT:
+                        raise SessionError(ErrorKind.INVALID_ARGUMENT, exc.message) from None
+                    return await self._service_hold(live, position, step_index, str(exc), t0, inference_ms)
+                if pred.policy_digest != live.meta.policy_digest:
+                    return await self._service_hold(
+                        live, position, step_index,
+                        f"FAILED_PRECONDITION: inference now serves policy {pred.policy_digest[:12]}, "
+                        f"the session pinned {live.meta.policy_digest[:12]}", t0, inference_ms,
+                    )  # fmt: skip
+                chunk, feature = pred.chunk, pred.feature
+            return await self._advance(live, chunk, feature, position, step_index, t0, inference_ms)
+
+    async def evaluate(
+        self, session_id: str, step_index: int, chunk: F32, feature: F32, proprio: F32
+    ) -> StepResult:
+        """Bring-your-own-policy step: chunk (K, D), feature (d,), proprio (D,) float32, validated here."""
+        t0 = time.perf_counter()
+        async with self._session_lock(session_id):
+            live, unreachable = await self._acquire(session_id)
+            a = live.artifacts
+            k, d, fd = a.calibration.chunk_size, a.calibration.action_dim, a.db.feature_dim
+            for name, arr, want in (
+                ("chunk", chunk, (k, d)),
+                ("feature", feature, (fd,)),
+                ("proprio", proprio, (d,)),
+            ):
+                if arr.shape != want:
+                    raise SessionError(
+                        ErrorKind.INVALID_ARGUMENT, f"{name}: expected shape {want}, got {arr.shape}"
+                    )
+            if unreachable is not None:
+                return self._result(live, self._hold(live, proprio, unreachable), t0, 0.0)
+            self._check_order(live, step_index)
+            return await self._advance(live, chunk, feature, proprio, step_index, t0, 0.0)
+
+    def _session_lock(self, session_id: str) -> asyncio.Lock:
+        """Serializes the steps of one session within this process (replicas race via the CAS)."""
+        lock = self._locks.get(session_id)
+        if lock is None:
+            lock = self._locks[session_id] = asyncio.Lock()
+        return lock
+
+    @staticmethod
+    def _result(live: _Live, decision: Decision, t0: float, inference_ms: float) -> StepResult:
+        return StepResult(
+            decision, live.epoch, inference_ms, int((time.perf_counter() - t0) * 1e6 - inference_ms * 1e3)
+        )
+
+    @staticmethod
+    def _check_order(live: _Live, step_index: int) -> None:
+        if step_index <= live.last_step:
+            raise SessionError(
+                ErrorKind.ABORTED,
+                f"step_index {step_index} is not after the last committed step {live.last_step} "
+                "(a retried, duplicated or reordered step)",
+            )
+
+    def _monitor_sims(self, live: _Live, feature: F32 | None) -> F32:
+        templates = live.artifacts.db.templates
+        if feature is None:
+            return np.full(templates.shape[0], np.nan, dtype=np.float32)
+        norm = float(np.linalg.norm(feature))
+        if not (norm > 0 and math.isfinite(norm)):
+            raise SessionError(ErrorKind.INVALID_ARGUMENT, "feature must be finite and non-zero")
+        return (templates @ (feature / norm)).astype(np.float32)
+
+    async def _advance(
+        self,
+        live: _Live,
+        chunk: F32 | None,
+        feature: F32 | None,
+        position: F32,
+        step_index: int,
+        t0: float,
+        inference_ms: float,
+    ) -> StepResult:
+        monitor = live.meta.mode is SessionMode.MONITOR
+        sims = self._monitor_sims(live, feature) if monitor else None
+        try:
+            decision = live.core.step(chunk, feature, position)
+        except (ValueError, TypeError) as exc:
+            # The core validates before it mutates: the session is unchanged.
+            raise SessionError(ErrorKind.INVALID_ARGUMENT, str(exc)) from None
+        if sims is not None:
+            decision = Decision(
+                kind=decision.kind, action=decision.action, tide=decision.tide, threshold=decision.threshold,
+                failing=decision.failing, similarities=sims, step_index=decision.step_index,
+                reason=decision.reason,
+            )  # fmt: skip
+        summary = live.summary.after(
+            failing=decision.failing,
+            respawn=decision.respawn is not None,
+            hold=decision.kind is DecisionKind.HOLD,
+            tide=decision.tide,
+        )
+        state = live.core.to_bytes() if self.store.holds_state else None
+        hold = await self._commit(live, state, summary, step_index, decision, position)
+        if hold is not None:
+            decision = hold
+        return self._result(live, decision, t0, inference_ms)
+
+    async def _service_hold(
+        self, live: _Live, position: F32, step_index: int, reason: str, t0: float, inference_ms: float
+    ) -> StepResult:
+        decision = self._hold(live, position, reason)
+        summary = live.summary.after(failing=False, respawn=False, hold=True, tide=math.nan)
+        override = await self._commit(live, None, summary, step_index, decision, position)
+        return self._result(live, override or decision, t0, inference_ms)
+
+    @staticmethod
+    def _hold(live: _Live, position: F32, reason: str) -> Decision:
+        n = live.artifacts.db.n_slots
+        return Decision(
+            kind=DecisionKind.HOLD,
+            action=np.array(position, dtype=np.float32),
+            tide=math.nan,
+            threshold=live.artifacts.calibration.threshold_at(live.core.step_index),
+            failing=False,
+            similarities=np.full(n, np.nan, dtype=np.float32),
+            step_index=live.core.step_index,
+            reason=reason,
+        )
+
+    async def _commit(
+        self,
+        live: _Live,
+        state: bytes | None,
+        summary: SessionSummary,
+        step_index: int,
+        decision: Decision,
+        position: F32,
+    ) -> Decision | None:
+        """Commit one step; on failure returns the HOLD to answer instead (None: committed)."""
+        sid = live.meta.session_id
+        trace = TraceEntry(
+            step_index=step_index,
+            kind=_kind(decision.kind),
+            tide=decision.tide,
+            threshold=decision.threshold,
+            failing=decision.failing,
+            similarities=tuple(float(s) for s in decision.similarities),
+            unix_ms=now_unix_ms(),
+            reason=decision.reason,
+        )
+        commit = Commit(live.version, live.epoch, state, summary, step_index, trace)
+        try:
+            live.version = await self.store.commit(sid, commit)
+        except StoreUnavailable as exc:
+            # The core may have advanced past what the store holds: reload it before the next step.
+            live.stale = True
+            log.warning("store unavailable; holding", extra={"session_id": sid, "error": str(exc)})
+            return self._hold(live, position, f"UNAVAILABLE: session store unreachable ({exc})")
+        except VersionConflict as conflict:
+            self._live.pop(sid, None)
+            return await self._on_conflict(live, conflict, position)
+        live.summary = summary
+        live.last_step = step_index
+        return None
+
+    async def _on_conflict(self, live: _Live, conflict: VersionConflict, position: F32) -> Decision:
+        sid = live.meta.session_id
+        if conflict.found is None:
+            log.error("session state lost from the store", extra={"session_id": sid})
+            return self._hold(live, position, "session state lost from the store; reopen the session")
+        if conflict.found > conflict.expected:
+            raise SessionError(
+                ErrorKind.ABORTED,
+                f"session {sid} was advanced by another replica (store version {conflict.found}, "
+                f"this replica had {conflict.expected}); retry on one replica",
+            )
+        # The store went back in time (a failover lost acknowledged writes): that state is stale
+        # and must not be acted on. Start a fresh core at a new epoch; clients drop older epochs.
+        fresh = self._new_core(live.meta, live.artifacts)
+        epoch = live.epoch + 1
+        state = fresh.to_bytes() if self.store.holds_state else None
+        recreate = Commit(conflict.found, epoch, state, live.summary, live.last_step, None)
+        try:
+            version = await self.store.commit(sid, recreate)
+        except (StoreUnavailable, VersionConflict) as exc:
+            return self._hold(live, position, f"UNAVAILABLE: stale session state, re-creation failed ({exc})")
+        rec = StoredSession(live.meta, version, epoch, b"", live.summary, live.last_step, now_unix_ms())
+        renewed = _Live(live.meta, fresh, live.artifacts, rec)
+        renewed.position_idx = live.position_idx
+        self._live[sid] = renewed
+        live.epoch = epoch
+        log.error("stale session state detected; re-created", extra={"session_id": sid, "epoch": epoch})
+        return self._hold(
+            renewed,
+            position,
+            f"stale session state detected (store version {conflict.found} < {conflict.expected}); "
+            f"state re-created at epoch {epoch}",
+        )

@@ -1,0 +1,303 @@
+"""The safeguard service over real gRPC (port 0): lifecycle over Evaluate, Step and StreamSteps,
+bad inputs with precise status codes and no change of state. Memory store; Redis is in
+test_safeguard_redis.py."""
+
+from __future__ import annotations
+
+import math
+
+import grpc
+import grpc.aio
+import numpy as np
+import pytest
+from svc_helpers import TINY_POLICY, episode, local_setup
+
+from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
+from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
+from rewind.api.v1 import types_pb2
+from rewind.observation import Observation
+from rewind.policies import read_spec
+from rewind.safeguard import DecisionKind, SafeguardConfig, SafeguardSession
+from services.common.auth import auth_metadata
+from services.common.channel import aio_channel
+from services.common.convert import encode_observation
+from services.common.tensors import decode_tensor, encode_tensor
+from services.inference.server import create_server as create_inference
+from services.inference.settings import InferenceSettings
+from services.safeguard.server import create_server
+from services.safeguard.settings import SafeguardSettings
+
+DIGEST = "ab" * 32
+TOKEN = "sg-token"
+
+
+@pytest.fixture
+def setup(tmp_path):
+    return local_setup(tmp_path / "artifacts", DIGEST, chunk_size=8, action_dim=4, feature_dim=12)
+
+
+@pytest.fixture
+async def safeguard(setup):
+    server = create_server(
+        SafeguardSettings(port=0, artifacts_dir=setup.root, auth_token=TOKEN, max_message_bytes=256 * 1024)
+    )
+    await server.start()
+    channel = aio_channel(server.address)
+    yield sg_grpc.SafeguardServiceStub(channel)
+    await channel.close()
+    await server.stop(0)
+
+
+MD = auth_metadata(TOKEN)
+
+
+def open_req(**kw) -> sg_pb2.OpenSessionRequest:
+    base = {
+        "robot_id": "arm-1",
+        "checkpoint_db": "db",
+        "calibration": "cal",
+        "mode": sg_pb2.SESSION_MODE_GUARD,
+    }
+    base.update(kw)
+    return sg_pb2.OpenSessionRequest(**base)
+
+
+def eval_req(sid: str, t: int, chunk, feature, proprio) -> sg_pb2.EvaluateRequest:
+    return sg_pb2.EvaluateRequest(
+        session_id=sid,
+        step_index=t,
+        chunk=encode_tensor(chunk),
+        feature=encode_tensor(feature),
+        proprio=encode_tensor(proprio),
+    )
+
+
+def reference(setup, steps, mode_monitor=False, control_hz=None):
+    cfg = SafeguardConfig() if control_hz is None else SafeguardConfig(control_hz=control_hz)
+    core = SafeguardSession(cfg, setup.calibration, None if mode_monitor else setup.db)
+    return [core.step(c, f, p) for c, f, p in steps]
+
+
+def same(decision: types_pb2.Decision, ref) -> None:
+    assert decision.kind == int(ref.kind)
+    np.testing.assert_array_equal(decode_tensor(decision.action), ref.action)
+    assert (math.isnan(decision.tide) and math.isnan(ref.tide)) or decision.tide == ref.tide
+    assert decision.failing == ref.failing
+    assert decision.step_index == ref.step_index  # the tests step 0, 1, 2, ...: the core's count too
+
+
+async def test_evaluate_lifecycle_matches_the_core(safeguard, setup):
+    opened = await safeguard.OpenSession(open_req(), metadata=MD)
+    assert opened.session_epoch == 1
+    assert opened.policy_digest == DIGEST  # pinned from the calibration: no inference configured
+    assert opened.checkpoint_db.requested == "db"
+    assert len(opened.checkpoint_db.version) == 64
+    steps = episode(setup, 70, jump_at=45)
+    ref = reference(setup, steps)
+    kinds = []
+    for t, (c, f, p) in enumerate(steps):
+        resp = await safeguard.Evaluate(eval_req(opened.session_id, t, c, f, p), metadata=MD)
+        same(resp.decision, ref[t])
+        assert len(resp.decision.slot_similarities) == setup.db.n_slots
+        assert resp.decision.session_epoch == 1
+        kinds.append(resp.decision.kind)
+    assert types_pb2.DECISION_KIND_RESPAWN in kinds  # the jump was detected and respawned
+    info = (
+        await safeguard.GetSession(sg_pb2.GetSessionRequest(session_id=opened.session_id), metadata=MD)
+    ).session
+    assert info.summary.steps == 70
+    assert info.summary.respawns == 1
+    assert info.summary.alarms >= 1
+    assert info.mode == sg_pb2.SESSION_MODE_GUARD
+    assert info.robot_id == "arm-1"
+    closed = await safeguard.CloseSession(
+        sg_pb2.CloseSessionRequest(session_id=opened.session_id), metadata=MD
+    )
+    assert closed.summary.steps == 70
+    with pytest.raises(grpc.aio.AioRpcError) as err:
+        await safeguard.GetSession(sg_pb2.GetSessionRequest(session_id=opened.session_id), metadata=MD)
+    assert err.value.code() == grpc.StatusCode.NOT_FOUND
+
+
+async def test_decision_echoes_the_clients_step_index_across_gaps(safeguard, setup):
+    # A robot that skipped ticks (it held on stale feedback) still recognises each answer.
+    opened = await safeguard.OpenSession(open_req(), metadata=MD)
+    steps = episode(setup, 4)
+    ref = reference(setup, steps)
+    for client_step, (c, f, p), r in zip((0, 1, 5, 9), steps, ref, strict=True):
+        resp = await safeguard.Evaluate(eval_req(opened.session_id, client_step, c, f, p), metadata=MD)
+        assert resp.decision.step_index == client_step
+        np.testing.assert_array_equal(decode_tensor(resp.decision.action), r.action)
+
+
+async def test_monitor_mode_acts_and_counts_alarms(safeguard, setup):
+    opened = await safeguard.OpenSession(open_req(mode=sg_pb2.SESSION_MODE_MONITOR), metadata=MD)
+    steps = episode(setup, 60, jump_at=45)
+    for t, (c, f, p) in enumerate(steps):
+        d = (await safeguard.Evaluate(eval_req(opened.session_id, t, c, f, p), metadata=MD)).decision
+        assert d.kind == types_pb2.DECISION_KIND_ACT
+        assert len(d.slot_similarities) == setup.db.n_slots
+    info = (
+        await safeguard.GetSession(sg_pb2.GetSessionRequest(session_id=opened.session_id), metadata=MD)
+    ).session
+    assert info.summary.alarms >= 1
+    assert info.summary.respawns == 0
+
+
+async def test_bad_inputs_get_precise_codes_and_change_nothing(safeguard, setup):
+    async def code(coro) -> grpc.StatusCode:
+        with pytest.raises(grpc.aio.AioRpcError) as err:
+            await coro
+        return err.value.code()
+
+    INV, NF = grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.NOT_FOUND
+    assert (
+        await code(safeguard.OpenSession(open_req(mode=sg_pb2.SESSION_MODE_UNSPECIFIED), metadata=MD)) == INV
+    )
+    assert await code(safeguard.OpenSession(open_req(checkpoint_db="db@"), metadata=MD)) == INV
+    assert await code(safeguard.OpenSession(open_req(checkpoint_db="nope"), metadata=MD)) == NF
+    assert await code(safeguard.OpenSession(open_req(calibration="cal@" + "0" * 64), metadata=MD)) == NF
+    assert await code(safeguard.OpenSession(open_req(calibration="cal@staging"), metadata=MD)) == NF
+    bad_override = open_req(config_overrides=[sg_pb2.ConfigOverride(key="peak_gap_s", string_value="soon")])
+    assert await code(safeguard.OpenSession(bad_override, metadata=MD)) == INV
+    unknown = open_req(config_overrides=[sg_pb2.ConfigOverride(key="warp_speed", number_value=9)])
+    assert await code(safeguard.OpenSession(unknown, metadata=MD)) == INV
+    assert await code(safeguard.OpenSession(open_req())) == grpc.StatusCode.UNAUTHENTICATED
+    assert await code(safeguard.OpenSession(open_req(), metadata=auth_metadata("wrong"))) == (
+        grpc.StatusCode.UNAUTHENTICATED
+    )
+
+    opened = await safeguard.OpenSession(open_req(), metadata=MD)
+    sid = opened.session_id
+    steps = episode(setup, 4)
+    c, f, p = steps[0]
+    await safeguard.Evaluate(eval_req(sid, 0, c, f, p), metadata=MD)
+    c, f, p = steps[1]
+    nan_chunk = c.copy()
+    nan_chunk[0, 0] = np.nan
+    k, d = c.shape
+    cases = {
+        "wrong chunk shape": eval_req(sid, 1, c[:-1], f, p),
+        "wrong feature shape": eval_req(sid, 1, c, f[:-1], p),
+        "NaN chunk": eval_req(sid, 1, nan_chunk, f, p),
+        "float64 proprio": eval_req(sid, 1, c, f, p.astype(np.float64)),
+        "zero feature": eval_req(sid, 1, c, np.zeros_like(f), p),
+    }
+    for name, req in cases.items():
+        assert await code(safeguard.Evaluate(req, metadata=MD)) == INV, name
+    unspecified = eval_req(sid, 1, c, f, p)
+    unspecified.chunk.dtype = types_pb2.DATA_TYPE_UNSPECIFIED
+    assert await code(safeguard.Evaluate(unspecified, metadata=MD)) == INV
+    truncated = eval_req(sid, 1, c, f, p)
+    truncated.chunk.data = truncated.chunk.data[:-4]
+    assert await code(safeguard.Evaluate(truncated, metadata=MD)) == INV
+    assert await code(safeguard.Evaluate(eval_req("no-such-session", 1, c, f, p), metadata=MD)) == NF
+    # A replayed step index is a sequencing conflict, not a new step.
+    assert await code(safeguard.Evaluate(eval_req(sid, 0, c, f, p), metadata=MD)) == grpc.StatusCode.ABORTED
+    huge = eval_req(sid, 1, np.zeros((k * 4000, d), np.float32), f, p)
+    assert await code(safeguard.Evaluate(huge, metadata=MD)) == grpc.StatusCode.RESOURCE_EXHAUSTED
+    assert await code(safeguard.Step(sg_pb2.StepRequest(session_id=sid), metadata=MD)) in (
+        INV,
+        grpc.StatusCode.FAILED_PRECONDITION,
+    )
+
+    info = (await safeguard.GetSession(sg_pb2.GetSessionRequest(session_id=sid), metadata=MD)).session
+    assert info.summary.steps == 1  # none of the bad requests counted
+    # ... and the session continues exactly as an undisturbed one.
+    ref = reference(setup, steps)
+    for t in range(1, 4):
+        c, f, p = steps[t]
+        same((await safeguard.Evaluate(eval_req(sid, t, c, f, p), metadata=MD)).decision, ref[t])
+
+
+# --- Step and StreamSteps with a real inference service --------------------------------------
+
+
+@pytest.fixture
+async def stack(tmp_path):
+    spec = read_spec(TINY_POLICY)
+    setup = local_setup(
+        tmp_path / "artifacts",
+        spec.digest,
+        chunk_size=spec.chunk_size,
+        action_dim=spec.action_size,
+        feature_dim=spec.feature_dim,
+    )
+    inference = create_inference(InferenceSettings(port=0, policies=str(TINY_POLICY), max_wait_ms=0.5))
+    await inference.start()
+    server = create_server(
+        SafeguardSettings(port=0, artifacts_dir=setup.root, inference_target=inference.address)
+    )
+    await server.start()
+    channel = aio_channel(server.address)
+    yield sg_grpc.SafeguardServiceStub(channel), spec, setup, inference
+    await channel.close()
+    await server.stop(0)
+    await inference.stop(0)
+
+
+def observations(spec, n: int, seed: int = 0) -> list[types_pb2.Observation]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for t in range(n):
+        state = (np.linspace(0, 1, spec.state_size) * np.sin(t / 10)).astype(np.float32)
+        state += rng.normal(0, 0.01, spec.state_size).astype(np.float32)
+        images = {c.name: rng.integers(0, 255, (c.height, c.width, 3), dtype=np.uint8) for c in spec.cameras}
+        env = np.zeros(spec.environment_state_size, np.float32) if spec.environment_state_size else None
+        obs = Observation(state=state, environment_state=env, images=images, step_index=t, timestamp_ns=t)
+        out.append(encode_observation(obs, encoding=types_pb2.IMAGE_ENCODING_PNG if t % 2 else 1))
+    return out
+
+
+async def test_step_and_stream_lifecycle(stack):
+    stub, spec, _setup, _ = stack
+    obs = observations(spec, 12)
+    a = await stub.OpenSession(open_req(policy_id=spec.policy_id))
+    assert a.policy_digest == spec.digest
+    unary = []
+    for o in obs:
+        d = (
+            await stub.Step(sg_pb2.StepRequest(session_id=a.session_id, observation=o, deadline_ms=1000))
+        ).decision
+        assert d.kind in (types_pb2.DECISION_KIND_ACT, types_pb2.DECISION_KIND_RESPAWN), d.reason
+        assert d.timings.inference_ms > 0
+        unary.append(d)
+    b = await stub.OpenSession(open_req())  # the default policy
+
+    async def requests():
+        for o in obs:
+            yield sg_pb2.StreamStepsRequest(session_id=b.session_id, observation=o, deadline_ms=1000)
+
+    streamed = [r.decision async for r in stub.StreamSteps(requests())]
+    assert len(streamed) == len(unary)
+    for u, s in zip(unary, streamed, strict=True):
+        assert u.kind == s.kind
+        assert u.step_index == s.step_index
+        np.testing.assert_allclose(decode_tensor(u.action), decode_tensor(s.action), rtol=1e-5, atol=1e-6)
+    for sid in (a.session_id, b.session_id):
+        summary = (await stub.CloseSession(sg_pb2.CloseSessionRequest(session_id=sid))).summary
+        assert summary.steps == len(obs)
+
+
+async def test_step_holds_at_the_current_position_when_inference_is_down(stack):
+    stub, spec, _, inference = stack
+    obs = observations(spec, 3)
+    s = await stub.OpenSession(open_req())
+    await stub.Step(sg_pb2.StepRequest(session_id=s.session_id, observation=obs[0], deadline_ms=1000))
+    bad = sg_pb2.StepRequest(session_id=s.session_id, observation=obs[1], deadline_ms=1000)
+    bad.observation.state.shape[:] = [spec.state_size + 1]
+    with pytest.raises(grpc.aio.AioRpcError) as err:
+        await stub.Step(bad)
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    await inference.stop(0)
+    d = (
+        await stub.Step(sg_pb2.StepRequest(session_id=s.session_id, observation=obs[1], deadline_ms=200))
+    ).decision
+    assert d.kind == types_pb2.DECISION_KIND_HOLD
+    assert "UNAVAILABLE" in d.reason or "DEADLINE" in d.reason
+    state = decode_tensor(obs[1].state)
+    np.testing.assert_array_equal(decode_tensor(d.action), state[list(spec.position_indices)])
+    info = (await stub.GetSession(sg_pb2.GetSessionRequest(session_id=s.session_id))).session
+    assert info.summary.holds == 1
+    assert info.summary.steps == 2
+    assert d.kind == DecisionKind.HOLD

@@ -1,0 +1,100 @@
+"""Helpers for the service tests: tiny calibrations and checkpoint DBs, synthetic episodes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from rewind.conformal import Calibration, CalibrationMode
+from rewind.templates import CheckpointDB, normalize_rows
+from rewind.tide import TideSettings
+from services.common.artifacts import ArtifactKind, artifact_digest
+
+REPO = Path(__file__).resolve().parents[2]
+TINY_POLICY = REPO / "tests" / "artifacts" / "policies" / "act_cvae_tiny" / "checkpoint"
+
+
+def make_calibration(digest: str, *, action_dim: int, chunk_size: int, threshold: float) -> Calibration:
+    return Calibration(
+        mode=CalibrationMode.POOLED,
+        alpha=0.01,
+        n_scores=1000,
+        threshold=threshold,
+        trim=0,
+        tide=TideSettings(action_scale=np.ones(action_dim, dtype=np.float32)),
+        chunk_size=chunk_size,
+        policy_digest=digest,
+    )
+
+
+def make_db(digest: str, *, feature_dim: int, n_slots: int = 2, seed: int = 0) -> CheckpointDB:
+    rng = np.random.default_rng(seed)
+    return CheckpointDB(
+        slot_names=tuple(f"slot{i}" for i in range(n_slots)),
+        templates=normalize_rows(rng.normal(size=(n_slots, feature_dim))),
+        policy_digest=digest,
+    )
+
+
+def db_files(db: CheckpointDB, tmp: Path) -> dict[str, bytes]:
+    db.save(tmp)
+    return {f: (tmp / f).read_bytes() for f in ArtifactKind.CHECKPOINT_DB.files}
+
+
+def cal_files(cal: Calibration) -> dict[str, bytes]:
+    return {"calibration.json": (cal.to_json() + "\n").encode()}
+
+
+def write_local(root: Path, kind: ArtifactKind, name: str, files: dict[str, bytes]) -> str:
+    d = root / kind.value / name
+    d.mkdir(parents=True, exist_ok=True)
+    for f, data in files.items():
+        (d / f).write_bytes(data)
+    return artifact_digest(files)
+
+
+@dataclass(frozen=True)
+class Setup:
+    """Artifacts in a local directory for a policy with K, D, d."""
+
+    root: Path
+    digest: str
+    chunk_size: int
+    action_dim: int
+    feature_dim: int
+    calibration: Calibration
+    db: CheckpointDB
+
+
+def local_setup(
+    root: Path, digest: str, *, chunk_size: int, action_dim: int, feature_dim: int, threshold: float = 0.05
+) -> Setup:
+    cal = make_calibration(digest, action_dim=action_dim, chunk_size=chunk_size, threshold=threshold)
+    db = make_db(digest, feature_dim=feature_dim)
+    write_local(root, ArtifactKind.CALIBRATION, "cal", cal_files(cal))
+    write_local(root, ArtifactKind.CHECKPOINT_DB, "db", db_files(db, root / "_db_tmp"))
+    return Setup(root, digest, chunk_size, action_dim, feature_dim, cal, db)
+
+
+def episode(setup: Setup, steps: int, *, seed: int = 0, jump_at: int | None = None):
+    """Synthetic (chunk (K, D), feature (d,), proprio (D,)) float32 per step.
+
+    A smooth plan whose chunks agree step to step; features sit near template 0 early on (so slot 0
+    peaks) and wander later; ``jump_at`` shifts every chunk from then on (a TIDE spike: a failure).
+    """
+    rng = np.random.default_rng(seed)
+    k, d, fd = setup.chunk_size, setup.action_dim, setup.feature_dim
+    t0 = setup.db.templates[0]
+    out = []
+    for t in range(steps):
+        times = (t + np.arange(k))[:, None] / 30.0
+        chunk = np.sin(times + np.arange(d)[None, :]).astype(np.float32)
+        if jump_at is not None and t >= jump_at:
+            chunk = chunk + 1.0
+        w = max(0.0, 1.0 - abs(t - 5) / 10.0)
+        feature = (w * t0 + (1 - w) * rng.normal(size=fd) * 0.3 + 0.01).astype(np.float32)
+        proprio = chunk[0].copy()
+        out.append((chunk, feature, proprio))
+    return out
