@@ -1,0 +1,116 @@
+"""The client's side of the safeguard contract: open a session, step it, close it.
+
+Every failure mode of the link (deadline exceeded, service gone, a decision for another step or
+epoch) comes back as ``None``: the caller then holds its position. A client never replays an old
+plan.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import grpc
+
+from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
+from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
+from rewind.api.v1 import types_pb2
+from services.common.auth import auth_metadata
+from services.common.channel import sync_channel
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class SessionRefs:
+    """What a session pins: the policy, a checkpoint DB and a calibration (``name@version|alias``)."""
+
+    robot_id: str
+    policy_id: str
+    checkpoint_db: str
+    calibration: str
+    guard: bool = True
+
+
+@dataclass(frozen=True, slots=True)
+class OpenedSession:
+    session_id: str
+    epoch: int
+    policy_digest: str
+    checkpoint_db_version: str
+    calibration_version: str
+
+
+class SafeguardLink:
+    """A blocking gRPC link to the safeguard service (one per robot)."""
+
+    def __init__(self, target: str, *, token: str | None = None, timeout_s: float = 10.0) -> None:
+        self._channel = sync_channel(target)
+        self._stub = sg_grpc.SafeguardServiceStub(self._channel)
+        self._metadata = auth_metadata(token)
+        self._timeout_s = timeout_s
+        self._session: OpenedSession | None = None
+        self._request = sg_pb2.StepRequest()
+
+    def open(self, refs: SessionRefs) -> OpenedSession:
+        mode = sg_pb2.SESSION_MODE_GUARD if refs.guard else sg_pb2.SESSION_MODE_MONITOR
+        resp = self._stub.OpenSession(
+            sg_pb2.OpenSessionRequest(
+                robot_id=refs.robot_id,
+                policy_id=refs.policy_id,
+                checkpoint_db=refs.checkpoint_db,
+                calibration=refs.calibration,
+                mode=mode,
+            ),
+            metadata=self._metadata,
+            timeout=self._timeout_s,
+        )
+        self._session = OpenedSession(
+            session_id=resp.session_id,
+            epoch=resp.session_epoch,
+            policy_digest=resp.policy_digest,
+            checkpoint_db_version=resp.checkpoint_db.version,
+            calibration_version=resp.calibration.version,
+        )
+        return self._session
+
+    def step(self, observation: types_pb2.Observation, deadline_ms: int) -> types_pb2.Decision | None:
+        """One control step; ``None`` means: hold (and the reason was logged)."""
+        session = self._session
+        if session is None:
+            raise RuntimeError("open a session first")
+        req = self._request
+        req.session_id = session.session_id
+        req.observation.CopyFrom(observation)
+        req.deadline_ms = deadline_ms
+        try:
+            resp = self._stub.Step(req, metadata=self._metadata, timeout=deadline_ms / 1000.0)
+        except grpc.RpcError as err:
+            log.warning("step %d failed (%s: %s), holding", observation.step_index, err.code(), err.details())
+            return None
+        decision = resp.decision
+        if decision.step_index != observation.step_index or decision.session_epoch < session.epoch:
+            log.warning(
+                "decision for step %d epoch %d answers step %d epoch %d: holding",
+                decision.step_index, decision.session_epoch, observation.step_index, session.epoch,
+            )  # fmt: skip
+            return None
+        return decision
+
+    def close(self) -> sg_pb2.SessionSummary | None:
+        session, self._session = self._session, None
+        if session is None:
+            return None
+        try:
+            resp = self._stub.CloseSession(
+                sg_pb2.CloseSessionRequest(session_id=session.session_id),
+                metadata=self._metadata,
+                timeout=self._timeout_s,
+            )
+        except grpc.RpcError as err:
+            log.warning("close failed", extra={"code": str(err.code())})
+            return None
+        return resp.summary
+
+    def shutdown(self) -> None:
+        self._channel.close()

@@ -1,0 +1,184 @@
+"""Runs sim episodes against the safeguard and records what happened at every control step."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from clients.sim.link import SafeguardLink
+from rewind.api.v1 import types_pb2
+from rewind.sim import TaskEnv
+from services.common.convert import encode_observation
+from services.common.tensors import TensorError, decode_tensor
+
+KIND_ACT, KIND_RESPAWN, KIND_HOLD = (
+    types_pb2.DECISION_KIND_ACT,
+    types_pb2.DECISION_KIND_RESPAWN,
+    types_pb2.DECISION_KIND_HOLD,
+)
+
+
+@dataclass(slots=True)
+class EpisodeRecord:
+    """Per-step record of one episode (T control steps).
+
+    kinds: (T,) int8 decision kind per step (KIND_HOLD also when the link failed).
+    tide, threshold: (T,) float64, NaN where no decision was made.
+    similarities: (T, S) float32, NaN rows where no decision was made.
+    tick_ms: (T,) float64 round-trip time of the Step call, NaN where none was made.
+    phases: (T,) int64 task phase after the step.
+    """
+
+    seed: int
+    guard: bool
+    perturbation: str | None
+    kinds: list[int] = field(default_factory=list)
+    tide: list[float] = field(default_factory=list)
+    threshold: list[float] = field(default_factory=list)
+    failing: list[bool] = field(default_factory=list)
+    similarities: list[list[float]] = field(default_factory=list)
+    tick_ms: list[float] = field(default_factory=list)
+    phases: list[int] = field(default_factory=list)
+    success: bool = False
+    perturbed_at_step: int | None = None
+    alarms: int = 0
+    respawns: int = 0
+    holds: int = 0
+    link_failures: int = 0
+    respawn_steps: list[int] = field(default_factory=list)
+
+    @property
+    def steps(self) -> int:
+        return len(self.kinds)
+
+    def summary(self) -> dict[str, object]:
+        ticks = np.asarray([t for t in self.tick_ms if t == t], dtype=np.float64)
+        return {
+            "seed": self.seed,
+            "guard": self.guard,
+            "perturbation": self.perturbation,
+            "success": self.success,
+            "steps": self.steps,
+            "alarms": self.alarms,
+            "respawns": self.respawns,
+            "holds": self.holds,
+            "link_failures": self.link_failures,
+            "perturbed_at_step": self.perturbed_at_step,
+            "respawn_steps": self.respawn_steps,
+            "tick_p50_ms": float(np.percentile(ticks, 50)) if ticks.size else None,
+            "tick_p99_ms": float(np.percentile(ticks, 99)) if ticks.size else None,
+        }
+
+    def arrays(self) -> dict[str, npt.NDArray[np.generic]]:
+        width = max((len(s) for s in self.similarities), default=0)
+        sims = np.full((self.steps, width), np.nan, dtype=np.float32)
+        for i, s in enumerate(self.similarities):
+            sims[i, : len(s)] = s
+        return {
+            "kinds": np.asarray(self.kinds, dtype=np.int8),
+            "tide": np.asarray(self.tide, dtype=np.float64),
+            "threshold": np.asarray(self.threshold, dtype=np.float64),
+            "failing": np.asarray(self.failing, dtype=bool),
+            "similarities": sims,
+            "tick_ms": np.asarray(self.tick_ms, dtype=np.float64),
+            "phases": np.asarray(self.phases, dtype=np.int64),
+        }
+
+    def save(self, directory: Path, name: str) -> None:
+        directory.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(directory / f"{name}.npz", allow_pickle=False, **self.arrays())
+        (directory / f"{name}.json").write_text(json.dumps(self.summary(), indent=2))
+
+
+@dataclass(frozen=True, slots=True)
+class RunOptions:
+    realtime: bool = True
+    deadline_ms: int = 30
+    max_steps: int | None = None
+
+
+StepCallback = Callable[[EpisodeRecord, types_pb2.Decision | None], None]
+
+
+def run_episode(
+    env: TaskEnv,
+    link: SafeguardLink,
+    seed: int,
+    *,
+    guard: bool,
+    options: RunOptions,
+    on_step: StepCallback | None = None,
+) -> EpisodeRecord:
+    """One episode: Step every tick and actuate the decision; HOLD (or no decision) stays put."""
+    spec = env.spec
+    period_s = 1.0 / spec.control_hz
+    position_idx = np.asarray(spec.position_indices, dtype=np.intp)
+    dim = spec.action_dim
+    record = EpisodeRecord(
+        seed=seed, guard=guard, perturbation=env.perturbation.name if env.perturbation else None
+    )
+    obs = env.reset(seed)
+    msg = types_pb2.Observation()
+    max_steps = options.max_steps or spec.max_steps
+    next_tick = time.monotonic()
+    done = False
+    while not done and record.steps < max_steps:
+        encode_observation(obs, out=msg)
+        t0 = time.perf_counter()
+        decision = link.step(msg, options.deadline_ms)
+        tick_ms = (time.perf_counter() - t0) * 1e3
+        action, kind = _execute(decision, obs.state[position_idx], dim)
+        if decision is None:
+            record.link_failures += 1
+        record.kinds.append(kind)
+        record.tide.append(decision.tide if decision is not None else float("nan"))
+        record.threshold.append(decision.threshold if decision is not None else float("nan"))
+        record.failing.append(bool(decision.failing) if decision is not None else False)
+        record.similarities.append(list(decision.slot_similarities) if decision is not None else [])
+        record.tick_ms.append(tick_ms)
+        record.alarms += int(decision is not None and decision.failing)
+        record.holds += int(kind == KIND_HOLD)
+        if decision is not None and decision.HasField("respawn"):
+            record.respawns += 1
+            record.respawn_steps.append(record.steps - 1)
+        obs, _reward, terminated, truncated, info = env.step(action)
+        record.phases.append(info.phase)
+        record.success = info.success
+        record.perturbed_at_step = info.perturbed_at_step
+        done = terminated or truncated
+        if on_step is not None:
+            on_step(record, decision)
+        if options.realtime:
+            next_tick += period_s
+            delay = next_tick - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                next_tick = time.monotonic()
+    return record
+
+
+def _execute(
+    decision: types_pb2.Decision | None, position: npt.NDArray[np.float32], dim: int
+) -> tuple[npt.NDArray[np.float32], int]:
+    """The action to execute now and the kind to record.
+
+    ACT and RESPAWN both carry this step's joint command in ``decision.action`` (during a respawn
+    the safeguard streams one trajectory row per step), so the client needs no plan of its own
+    and has nothing stale to replay. position: (D,) measured joint position, the hold target
+    whenever the decision is missing or unusable.
+    """
+    hold = np.array(position, dtype=np.float32)
+    if decision is None or decision.kind not in (KIND_ACT, KIND_RESPAWN):
+        return hold, KIND_HOLD
+    try:
+        action = decode_tensor(decision.action, name="action", dtype=np.float32, shape=(dim,))
+    except TensorError:
+        return hold, KIND_HOLD
+    return np.array(action), int(decision.kind)
