@@ -144,8 +144,12 @@ class _Live:
         self.stale = False
 
 
+# A dict lookup, not an Enum(value) call: this runs on every 30 Hz step.
+_TRACE_KINDS = {DecisionKind(k.value): k for k in TraceKind}
+
+
 def _kind(kind: DecisionKind) -> TraceKind:
-    return TraceKind(int(kind))
+    return _TRACE_KINDS[kind]
 
 
 class SessionManager:
