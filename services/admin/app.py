@@ -1,6 +1,8 @@
-"""The admin HTTP API (FastAPI): artifact versions and aliases, the sessions view, health, metrics.
+"""The admin HTTP API (FastAPI): artifact versions and aliases, server-side checkpoint-DB builds
+as background jobs, the sessions view, health, metrics.
 
-Thin: requests are parsed here, `Catalog` stores, `validate` checks, the session store is read.
+Thin: requests are parsed here, `publish` validates and stores, `BuildRunner` builds, the session
+store is read.
 """
 
 from __future__ import annotations
@@ -12,18 +14,21 @@ import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 from fastapi import Depends, FastAPI, File, Form, HTTPException, Request, Response, UploadFile
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, PlainTextResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from starlette.concurrency import run_in_threadpool
 
-from services.admin.catalog import Catalog, Conflict, NotFound, validate
+from rewind.templates import TemplateMode
+from services.admin.builds import BuildRejected, BuildRunner, BuildSpec, resolve_under_roots
+from services.admin.catalog import Catalog, Conflict, NotFound, publish
+from services.admin.jobs import LOST, JobStatus, JobStore
 from services.admin.metrics import Metrics
 from services.admin.settings import AdminSettings
-from services.common.artifacts import ArtifactInvalid, ArtifactKind
+from services.common.artifacts import NAME_RE, VERSION_RE, ArtifactInvalid, ArtifactKind
 from services.safeguard.model import StoredSession, TraceEntry
 from services.safeguard.redis_store import RedisSessionStore
 from services.safeguard.store import SessionNotFound, SessionStore, StoreUnavailable
@@ -37,6 +42,47 @@ Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_BEARER)]
 
 class AliasBody(BaseModel):
     version: str = Field(pattern=r"^[0-9a-f]{64}$", description="sha-256 of the version to point at")
+
+
+class BuildBody(BaseModel):
+    """A server-side checkpoint-DB build. Paths are on the admin server, inside its build roots."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    dataset: str = Field(max_length=4096, description="LeRobot v3 dataset directory of demonstrations")
+    policy: str = Field(
+        max_length=4096, description="policy checkpoint directory; the DB is pinned to its digest"
+    )
+    keyframes: Literal["heuristic", "manual"] = "heuristic"
+    annotations: str | None = Field(
+        default=None, max_length=4096, description="manual: a rewind.keyframes/1 JSON file"
+    )
+    slots: list[str] = Field(
+        default=["grasped", "placed"], min_length=1, max_length=64, description="heuristic: slot names"
+    )
+    gripper_dim: int = Field(default=6, ge=0, description="heuristic: action index of the gripper")
+    mode: Literal["kde", "mean"] = Field(default="kde", description="template rule (mean = ablation)")
+    alias: str | None = Field(default=None, description="move this alias to the built version")
+
+    @field_validator("slots")
+    @classmethod
+    def _slots(cls, v: list[str]) -> list[str]:
+        if any(not s.strip() for s in v) or len(set(v)) != len(v):
+            raise ValueError("slot names must be distinct and non-empty")
+        return v
+
+    @field_validator("alias")
+    @classmethod
+    def _alias(cls, v: str | None) -> str | None:
+        if v is not None and (not NAME_RE.match(v) or VERSION_RE.match(v)):
+            raise ValueError(f"alias must match {NAME_RE.pattern} and not look like a version")
+        return v
+
+    @model_validator(mode="after")
+    def _annotations(self) -> BuildBody:
+        if (self.keyframes == "manual") != (self.annotations is not None):
+            raise ValueError("annotations is required with keyframes=manual and not allowed otherwise")
+        return self
 
 
 def _num(x: float) -> float | str | None:
@@ -85,14 +131,26 @@ def create_app(settings: AdminSettings, *, session_store: SessionStore | None = 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         catalog = Catalog(settings.data_dir)
+        jobs = JobStore(settings.data_dir)
+        lost = jobs.fail_unfinished(LOST)
+        if lost:
+            log.warning("marked %d unfinished job(s) from a previous run failed", lost)
+        builds = BuildRunner(
+            catalog, jobs, threads=settings.build_threads, max_pending=settings.max_pending_builds
+        )
         store = session_store
         if store is None and settings.state_url:
             store = RedisSessionStore(
                 settings.state_url, ttl_s=3600, trace_length=900, prefix=settings.redis_prefix
             )
         app.state.catalog = catalog
+        app.state.jobs = jobs
+        app.state.builds = builds
         app.state.store = store
         yield
+        await run_in_threadpool(builds.close)  # a running build stops at its next episode
+        jobs.fail_unfinished(LOST)
+        jobs.close()
         catalog.close()
         if store is not None and session_store is None:
             await store.close()
@@ -125,6 +183,16 @@ def create_app(settings: AdminSettings, *, session_store: SessionStore | None = 
     def catalog(request: Request) -> Catalog:
         return request.app.state.catalog
 
+    def jobs(request: Request) -> JobStore:
+        return request.app.state.jobs
+
+    def require_builds() -> None:
+        if not settings.build_roots:
+            raise HTTPException(
+                403,
+                "server-side builds are disabled: set REWIND_ADMIN_BUILD_ROOTS to the directories they may read",
+            )
+
     def store(request: Request) -> SessionStore:
         s = request.app.state.store
         if s is None:
@@ -147,6 +215,10 @@ def create_app(settings: AdminSettings, *, session_store: SessionStore | None = 
     @app.exception_handler(Conflict)
     async def _conflict(_: Request, exc: Conflict) -> JSONResponse:
         return JSONResponse({"detail": str(exc)}, 409)
+
+    @app.exception_handler(BuildRejected)
+    async def _rejected(_: Request, exc: BuildRejected) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, exc.status)
 
     @app.exception_handler(ArtifactInvalid)
     async def _invalid(_: Request, exc: ArtifactInvalid) -> JSONResponse:
@@ -178,6 +250,9 @@ def create_app(settings: AdminSettings, *, session_store: SessionStore | None = 
     @app.get("/metrics", tags=["health"], response_class=PlainTextResponse)
     async def prometheus(request: Request) -> PlainTextResponse:
         gauges: dict[str, tuple[str, float]] = {}
+        counts = await run_in_threadpool(jobs(request).counts)
+        for status in (JobStatus.QUEUED, JobStatus.RUNNING):
+            gauges[f"rewind_admin_jobs_{status.value}"] = (f"Build jobs {status.value}.", counts[status])
         s = request.app.state.store
         if s is not None:
             try:
@@ -240,15 +315,59 @@ def create_app(settings: AdminSettings, *, session_store: SessionStore | None = 
         cat = catalog(request)
 
         def work() -> dict[str, object]:
-            summary = validate(
-                kind, blobs, expect_policy_digest=expect_policy_digest, expect_feature_dim=expect_feature_dim
-            )
-            info = cat.put(kind, name, blobs, summary)
-            if alias:
-                info = cat.set_alias(kind, name, alias, info.version)
-            return info.to_json()
+            return publish(
+                cat,
+                kind,
+                name,
+                blobs,
+                expect_policy_digest=expect_policy_digest,
+                expect_feature_dim=expect_feature_dim,
+                alias=alias,
+            ).to_json()
 
         return await run_in_threadpool(work)
+
+    # --- server-side builds and jobs (before /v1/{kind}, which would match /v1/jobs) ---------
+    @app.post(
+        "/v1/checkpoint-dbs/{name}/builds",
+        status_code=202,
+        tags=["jobs"],
+        dependencies=[Write, Depends(require_builds)],
+    )
+    async def build(request: Request, name: str, body: BuildBody) -> JSONResponse:
+        """Build a checkpoint DB on the server as a background job (dataset -> keyframes -> policy
+        features -> templates), stored like an upload. Answers 202 with the job; poll ``Location``."""
+        if not NAME_RE.match(name):
+            raise HTTPException(422, f"name {name!r} must match {NAME_RE.pattern}")
+        roots = settings.build_roots
+
+        def work() -> dict[str, object]:
+            spec = BuildSpec(
+                dataset=resolve_under_roots(body.dataset, roots, what="dataset", is_dir=True),
+                policy=resolve_under_roots(body.policy, roots, what="policy", is_dir=True),
+                keyframes=body.keyframes,
+                annotations=None
+                if body.annotations is None
+                else resolve_under_roots(body.annotations, roots, what="annotations", is_dir=False),
+                slot_names=tuple(body.slots),
+                gripper_dim=body.gripper_dim,
+                mode=TemplateMode(body.mode),
+            )
+            builds: BuildRunner = request.app.state.builds
+            return builds.submit(name, spec, body.alias).to_json()
+
+        job = await run_in_threadpool(work)  # path checks touch the filesystem
+        return JSONResponse(job, 202, headers={"Location": f"/v1/jobs/{job['id']}"})
+
+    @app.get("/v1/jobs", tags=["jobs"], dependencies=[Read])
+    def list_jobs(request: Request, limit: int = 100) -> dict[str, list[dict[str, object]]]:
+        """Most recent first."""
+        return {"jobs": [j.to_json() for j in jobs(request).list(max(1, min(limit, 1000)))]}
+
+    @app.get("/v1/jobs/{job_id}", tags=["jobs"], dependencies=[Read])
+    def get_job(request: Request, job_id: str) -> dict[str, object]:
+        """Status (queued | running | succeeded | failed), stage, progress, message, version."""
+        return jobs(request).get(job_id).to_json()
 
     @app.get("/v1/{kind}", tags=["artifacts"], dependencies=[Read])
     def list_names(request: Request, kind: ArtifactKind) -> dict[str, list[str]]:

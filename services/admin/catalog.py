@@ -39,6 +39,7 @@ CREATE TABLE IF NOT EXISTS aliases (
   updated_unix_ms INTEGER NOT NULL, PRIMARY KEY (kind, name, alias),
   FOREIGN KEY (kind, name, version) REFERENCES versions (kind, name, version));
 """
+CATALOG_FILE = "catalog.sqlite3"  # also holds the jobs table (`services.admin.jobs`)
 
 
 class CatalogError(Exception):
@@ -140,6 +141,27 @@ def validate(
     return summary
 
 
+def publish(
+    catalog: Catalog,
+    kind: ArtifactKind,
+    name: str,
+    files: Mapping[str, bytes],
+    *,
+    expect_policy_digest: str | None = None,
+    expect_feature_dim: int | None = None,
+    alias: str | None = None,
+) -> VersionInfo:
+    """The one way a version becomes visible (uploads and server-side builds): validate, store
+    content-addressed, then move ``alias`` (if given) to it in one transaction. Blocking."""
+    summary = validate(
+        kind, files, expect_policy_digest=expect_policy_digest, expect_feature_dim=expect_feature_dim
+    )
+    info = catalog.put(kind, name, files, summary)
+    if alias:
+        info = catalog.set_alias(kind, name, alias, info.version)
+    return info
+
+
 class Catalog:
     """Thread-safe (one lock; the admin's writes are rare and small)."""
 
@@ -147,9 +169,7 @@ class Catalog:
         self.root = data_dir
         (self.root / "blobs").mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
-        self._db = sqlite3.connect(
-            self.root / "catalog.sqlite3", check_same_thread=False, isolation_level=None
-        )
+        self._db = sqlite3.connect(self.root / CATALOG_FILE, check_same_thread=False, isolation_level=None)
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.execute("PRAGMA foreign_keys=ON")

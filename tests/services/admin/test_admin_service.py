@@ -3,17 +3,14 @@ the sessions view and metrics; and a safeguard that fetches its artifacts from i
 
 from __future__ import annotations
 
-import threading
-
 import httpx
 import numpy as np
 import pytest
-import uvicorn
+from admin_helpers import AdminServer
 from svc_helpers import cal_files, db_files, episode, make_calibration, make_db
 
 from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
 from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
-from services.admin.app import create_app
 from services.admin.settings import AdminSettings
 from services.common.artifacts import artifact_digest
 from services.common.channel import aio_channel
@@ -24,26 +21,6 @@ from services.safeguard.settings import SafeguardSettings
 TOKEN = "admin-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 DIGEST = "ef" * 32
-
-
-class AdminServer:
-    def __init__(self, settings: AdminSettings) -> None:
-        config = uvicorn.Config(
-            create_app(settings), host="127.0.0.1", port=0, log_config=None, lifespan="on"
-        )
-        self.server = uvicorn.Server(config)
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-        self.thread.start()
-        while not self.server.started:  # wait on the condition, bounded by pytest-timeout
-            if not self.thread.is_alive():
-                raise RuntimeError("admin server failed to start")
-            self.thread.join(0.01)
-        port = self.server.servers[0].sockets[0].getsockname()[1]
-        self.url = f"http://127.0.0.1:{port}"
-
-    def stop(self) -> None:
-        self.server.should_exit = True
-        self.thread.join(10)
 
 
 @pytest.fixture
