@@ -35,12 +35,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--task", default="pick_place")
     parser.add_argument("--policy", default="act", help="shipped policy under rewind/artifacts/<task>/")
     parser.add_argument("--episodes", type=int, default=4, help="episodes per arm of the comparison")
-    parser.add_argument("--seed", type=int, default=5000)
+    parser.add_argument("--seed", type=int, default=7004, help="seed of the first episode (then +1 each)")
     parser.add_argument("--perturbation", default="knock_cube", help="'none' for undisturbed episodes")
     parser.add_argument(
         "--calibration",
         default="calibration/smoothed/pooled.json",
         help="calibration file relative to the shipped policy directory",
+    )
+    parser.add_argument(
+        "--checkpoint-db",
+        default="checkpoint_db",
+        help="checkpoint DB directory relative to the shipped policy directory (or absolute)",
     )
     parser.add_argument("--out", type=Path, default=None, help="run directory (default runs/demo-<time>)")
     parser.add_argument("--as-fast-as-possible", action="store_true", help="no 30 Hz real-time pacing")
@@ -57,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
     name = f"{args.task}-{args.policy}"
-    stage_artifacts(policy_dir, out / "artifacts", name, args.calibration)
+    stage_artifacts(policy_dir, out / "artifacts", name, args.calibration, args.checkpoint_db)
     token = secrets.token_urlsafe(24)  # the demo exercises auth end to end
     ports = {k: free_port() for k in ("inference", "safeguard", "admin")}
     inference_addr = f"127.0.0.1:{ports['inference']}"
@@ -130,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
     from rewind.eval.report import write_demo_report
     from rewind.templates import CheckpointDB
 
-    slots = CheckpointDB.load(policy_dir / "checkpoint_db").slot_names
+    slots = CheckpointDB.load(policy_dir / args.checkpoint_db).slot_names
     summaries, report = write_demo_report(runs, out / "report", slot_names=tuple(slots))
     table = Table(title=f"{args.task}, perturbation: {perturbation or 'none'}")
     for col in ("run", "success", "alarms", "respawns", "holds", "tick p50 ms", "tick p99 ms"):

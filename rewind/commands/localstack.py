@@ -88,12 +88,14 @@ def wait_http_ok(proc: ServiceProcess, url: str, timeout_s: float) -> None:
     raise TimeoutError(f"{proc.name} at {url} not ready after {timeout_s:.0f} s (log: {proc.log_path})")
 
 
-def stage_artifacts(policy_dir: Path, dest: Path, name: str, calibration: str) -> None:
+def stage_artifacts(
+    policy_dir: Path, dest: Path, name: str, calibration: str, checkpoint_db: str = "checkpoint_db"
+) -> None:
     """Lay the shipped DB and calibration out as the safeguard's local artifact directory."""
     db_dir = dest / "checkpoint-dbs" / name
     cal_dir = dest / "calibrations" / name
     db_dir.mkdir(parents=True)
     cal_dir.mkdir(parents=True)
     for f in ("checkpoint_db.json", "checkpoint_db.safetensors"):
-        shutil.copy2(policy_dir / "checkpoint_db" / f, db_dir / f)
+        shutil.copy2(policy_dir / checkpoint_db / f, db_dir / f)
     shutil.copy2(policy_dir / calibration, cal_dir / "calibration.json")
