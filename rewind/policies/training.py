@@ -372,7 +372,7 @@ def train_policy(
         "lr": tc.lr,
         "train_episodes": len(train_ids),
         "val_episodes": len(val_ids),
-        "final_train_loss": last_train,
+        "final_train_loss": None if math.isnan(last_train) else last_train,  # NaN: no step ran
         "final_val_loss": last_val,
         "params": params,
         "torch": torch.__version__,

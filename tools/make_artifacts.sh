@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# `make artifacts`: every task's ACT and ACT-FM model (plus pick_place/act_vision), each with
+# its measured success (results/policies.json), calibration and checkpoint DB, shipped as
+# package data under rewind/artifacts/<task>/<name>/ (fp16 weights).
+# Re-running resumes each training run in models/ (a finished one is just re-exported).
+# Long: ~10-15 min of training per state-only model and ~15-30 min for act_vision on 2 CPU threads.
+# Override with TASKS="pick_place" ACT_STEPS=12000 FM_STEPS=10000 VISION_STEPS=8000 EPISODES=50.
+set -euo pipefail
+PY=${PYTHON:-.venv/bin/python}
+R="$PY -m rewind.cli"
+TASKS=${TASKS:-"pick_place drawer handover"}
+ACT_STEPS=${ACT_STEPS:-12000}
+FM_STEPS=${FM_STEPS:-10000}
+VISION_STEPS=${VISION_STEPS:-8000}
+EPISODES=${EPISODES:-50}
+
+ship() {  # ship <task> <name> <models dir> <dataset>
+  local task=$1 name=$2 src=$3 data=$4 dst=rewind/artifacts/$1/$2
+  rm -rf "$dst"
+  $PY -m rewind.policies.export "$src" "$dst" --dtype float16
+  $R rollout --task "$task" --policy "$dst" --episodes "$EPISODES" --out "runs/$task/$name/eval" \
+    --results results/policies.json
+  $R rollout --task "$task" --policy "$dst" --episodes "$EPISODES" --seed-start 300000 --out "runs/$task/$name/calib"
+  $R calibrate --rollouts "runs/$task/$name/calib" --policy "$dst" --alpha 0.001 --out "$dst/calibration"
+  $R calibrate --rollouts "runs/$task/$name/calib" --policy "$dst" --alpha 0.05 --out "$dst/calibration/alpha_0.05"
+  # The smoothed statistic the demo alarms on (EMA 0.98), from its own held-out rollouts.
+  $R rollout --task "$task" --policy "$dst" --episodes 40 --seed-start 200000 --out "runs/$task/$name/calib_smoothed"
+  $R calibrate --rollouts "runs/$task/$name/calib_smoothed" --policy "$dst" --alpha 0.001 --ema 0.98 \
+    --modes pooled,episode_max --out "$dst/calibration/smoothed"
+  $R build-db --dataset "$data" --policy "$dst" --keyframes heuristic --out "$dst/checkpoint_db"
+}
+
+for task in $TASKS; do
+  [ -d "data/$task" ] || $R demos --task "$task" --episodes 50 --out "data/$task" --no-cameras
+  $R train --dataset "data/$task" --policy act --out "models/$task/act" --steps "$ACT_STEPS" --threads 1 --resume
+  ship "$task" act "models/$task/act" "data/$task"
+  $R train --dataset "data/$task" --policy act_fm --out "models/$task/act_fm" --steps "$FM_STEPS" --threads 1 --resume
+  ship "$task" act_fm "models/$task/act_fm" "data/$task"
+done
+
+if [[ " $TASKS " == *" pick_place "* ]]; then
+  [ -d data/pick_place_vision ] || $R demos --task pick_place --episodes 50 --out data/pick_place_vision --cameras
+  $R train --dataset data/pick_place_vision --policy act --cameras scene --out models/pick_place/act_vision \
+    --steps "$VISION_STEPS" --resume
+  ship pick_place act_vision models/pick_place/act_vision data/pick_place_vision
+fi
