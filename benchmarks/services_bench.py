@@ -5,16 +5,19 @@ generator runs in this process on the same 2-core machine, so it competes with t
 CPU and the numbers are pessimistic for a deployment where the robot is another machine.
 
 - step: one ``Evaluate`` round trip (chunk + feature in, decision out), memory and Redis stores.
-- tick: one ``Step`` including inference of the policy (the repository ships no trained default
-  policy yet: a default-sized state-only ACT, d_model 128, chunk 50, random weights, is used).
+- tick: one ``Step`` including inference of the shipped default policy (pick_place/act, with its
+  shipped checkpoint DB and smoothed calibration), fed real sim observations of the task.
+  step and sessions_30hz use an Evaluate-only safeguard (no inference target) with synthetic
+  artifacts (K 50, D 14, d 128), which is exactly the safeguard's own overhead.
 - sessions_30hz: the largest number of concurrent sessions one safeguard serves over Evaluate at
-  30 Hz each with no reply later than 33 ms, probed in steps of 25 for 3 s each.
+  30 Hz each with no reply later than 33 ms, probed in steps of 10 for 3 s each.
 - inference_batching_speedup_32: throughput with 32 concurrent clients / one request at a time.
 """
 
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import json
 import logging
 import os
@@ -31,6 +34,7 @@ from rewind.api.v1 import inference_service_pb2 as inf_pb2
 from rewind.api.v1 import inference_service_pb2_grpc as inf_grpc
 from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
 from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
+from rewind.commands.localstack import stage_artifacts
 from rewind.conformal import Calibration, CalibrationMode
 from rewind.observation import Observation
 from rewind.templates import CheckpointDB, normalize_rows
@@ -74,30 +78,6 @@ def _stop(proc: subprocess.Popen[str]) -> None:
     proc.wait(timeout=20)
 
 
-def _policy(root: Path) -> tuple[str, str]:
-    import torch
-
-    from rewind.policies.base import PolicyKind
-    from rewind.policies.checkpoint import PolicyMetadata, save_checkpoint
-    from rewind.policies.configuration_act import ACTConfig
-    from rewind.policies.modeling_act import ACTModel
-    from rewind.policies.normalization import Normalization, Stats
-
-    torch.manual_seed(0)
-    cfg = ACTConfig(kind=PolicyKind.ACT_CVAE, state_dim=2 * D + 14, action_dim=D, chunk_size=K, d_model=FD)
-    s = cfg.state_dim
-    norm = Normalization(
-        state=Stats(np.zeros(s, np.float32), np.ones(s, np.float32)),
-        action=Stats(np.zeros(D, np.float32), np.ones(D, np.float32)),
-    )
-    meta = PolicyMetadata(
-        tuple(f"s{i}" for i in range(s)), tuple(f"a{i}" for i in range(D)), tuple(range(D)), 30.0
-    )
-    path = root / "policy"
-    digest = save_checkpoint(path, ACTModel(cfg), norm, meta, policy_id="bench/act")
-    return str(path), digest
-
-
 def _artifacts(root: Path, digest: str) -> None:
     cal = Calibration(
         mode=CalibrationMode.POOLED, alpha=0.01, n_scores=1000, threshold=1e9, trim=0,
@@ -124,8 +104,10 @@ def _eval_requests(sid: str, n: int, offset: int = 0) -> list[sg_pb2.EvaluateReq
     return out
 
 
-def _open(stub: sg_grpc.SafeguardServiceStub, policy: bool = False) -> str:
-    req = sg_pb2.OpenSessionRequest(robot_id="bench", checkpoint_db="db", calibration="cal", mode=1)
+def _open(stub: sg_grpc.SafeguardServiceStub) -> str:
+    req = sg_pb2.OpenSessionRequest(
+        robot_id="bench", checkpoint_db="db", calibration="cal", mode=sg_pb2.SESSION_MODE_GUARD
+    )
     return str(stub.OpenSession(req).session_id)
 
 
@@ -144,19 +126,46 @@ def bench_step(address: str, n: int = 3000) -> tuple[float, float]:
     return _percentiles(ms)
 
 
-def bench_tick(address: str, n: int = 600) -> tuple[float, float]:
-    rng = np.random.default_rng(2)
+def _sim_observations(n: int) -> list[Observation]:
+    """n observations of pick_place as the scripted expert drives it (episodes back to back)."""
+    from rewind.sim import make_env
+    from rewind.sim.experts import make_expert
+
+    out: list[Observation] = []
+    with make_env("pick_place") as env:
+        seed = 0
+        while len(out) < n:
+            obs = env.reset(seed)
+            expert = make_expert("pick_place", env)
+            expert.reset(obs)
+            done = False
+            while not done and len(out) < n:
+                out.append(obs)
+                obs, _r, term, trunc, _info = env.step(expert.act(obs))
+                done = term or trunc
+            seed += 1
+    return out
+
+
+def bench_tick(address: str, observations: list[Observation], db: str, cal: str) -> tuple[float, float]:
+    warmup = 50
     with sync_channel(address) as ch:
         stub = sg_grpc.SafeguardServiceStub(ch)
-        sid = _open(stub)
-        ms = []
-        for t in range(n + 50):
-            obs = encode_observation(
-                Observation(state=rng.normal(size=2 * D + 14).astype(np.float32), step_index=t)
+        sid = stub.OpenSession(
+            sg_pb2.OpenSessionRequest(
+                robot_id="bench", checkpoint_db=db, calibration=cal, mode=sg_pb2.SESSION_MODE_GUARD
             )
+        ).session_id
+        msgs = []
+        for t, o in enumerate(observations):
+            m = encode_observation(o)
+            m.step_index = t
+            msgs.append(m)
+        ms = []
+        for t, m in enumerate(msgs):
             t0 = time.perf_counter()
-            stub.Step(sg_pb2.StepRequest(session_id=sid, observation=obs, deadline_ms=1000))
-            if t >= 50:
+            stub.Step(sg_pb2.StepRequest(session_id=sid, observation=m, deadline_ms=1000))
+            if t >= warmup:
                 ms.append((time.perf_counter() - t0) * 1000)
     return _percentiles(ms)
 
@@ -168,7 +177,12 @@ async def _sessions_at(address: str, n: int, seconds: float = 3.0) -> tuple[bool
         sids = [
             (
                 await stub.OpenSession(
-                    sg_pb2.OpenSessionRequest(robot_id=f"r{i}", checkpoint_db="db", calibration="cal", mode=1)
+                    sg_pb2.OpenSessionRequest(
+                        robot_id=f"r{i}",
+                        checkpoint_db="db",
+                        calibration="cal",
+                        mode=sg_pb2.SESSION_MODE_GUARD,
+                    )
                 )
             ).session_id
             for i in range(n)
@@ -201,7 +215,7 @@ async def _sessions_at(address: str, n: int, seconds: float = 3.0) -> tuple[bool
 
 def bench_sessions(address: str) -> tuple[int, float]:
     best, best_p99 = 0, float("nan")
-    for n in range(25, 1001, 25):
+    for n in range(10, 1001, 10):
         ok, p99 = asyncio.run(_sessions_at(address, n))
         log.info("%d sessions at 30 Hz: %s (p99 %.2f ms)", n, "ok" if ok else "missed", p99)
         if not ok:
@@ -210,11 +224,12 @@ def bench_sessions(address: str) -> tuple[int, float]:
     return best, best_p99
 
 
-async def _inference_throughput(address: str, clients: int, seconds: float = 4.0) -> float:
-    rng = np.random.default_rng(3)
+async def _inference_throughput(
+    address: str, clients: int, observation: Observation, seconds: float = 4.0
+) -> float:
     async with aio_channel(address) as ch:
         stub = inf_grpc.InferenceServiceStub(ch)
-        obs = encode_observation(Observation(state=rng.normal(size=2 * D + 14).astype(np.float32)))
+        obs = encode_observation(observation)
         req = inf_pb2.PredictChunkRequest(observation=obs)
         for _ in range(5):
             await stub.PredictChunk(req)
@@ -240,23 +255,29 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="rewind-bench-"))
     procs: list[subprocess.Popen[str]] = []
     try:
-        policy_path, digest = _policy(tmp)
-        _artifacts(tmp / "artifacts", digest)
+        load_start = os.getloadavg()[0]
+        # An Evaluate-only safeguard pins the policy digest from the calibration; any digest will do.
+        _artifacts(tmp / "artifacts", hashlib.sha256(b"services-bench").hexdigest())
+        shipped = REPO / "rewind" / "artifacts" / "pick_place" / "act"
+        stage_artifacts(shipped, tmp / "artifacts", "shipped", "calibration/smoothed/pooled.json")
         base = {"REWIND_SAFEGUARD_PORT": "0", "REWIND_SAFEGUARD_ARTIFACTS_DIR": str(tmp / "artifacts"),
-                "REWIND_SAFEGUARD_LOG_LEVEL": "WARNING", "REWIND_INFERENCE_LOG_LEVEL": "INFO"}  # fmt: skip
-        inf, inf_addr = _spawn("services.inference", {**base, "REWIND_INFERENCE_PORT": "0",
-                               "REWIND_INFERENCE_POLICIES": policy_path, "REWIND_INFERENCE_TORCH_THREADS": "1"})  # fmt: skip
-        procs.append(inf)
-        base["REWIND_SAFEGUARD_LOG_LEVEL"] = "INFO"
-        sg, sg_addr = _spawn("services.safeguard", {**base, "REWIND_SAFEGUARD_INFERENCE_TARGET": inf_addr})
+                "REWIND_SAFEGUARD_LOG_LEVEL": "INFO"}  # fmt: skip
+        sg, sg_addr = _spawn("services.safeguard", base)  # Evaluate only: the safeguard's own cost
         procs.append(sg)
         step_p50, step_p99 = bench_step(sg_addr)
-        tick_p50, tick_p99 = bench_tick(sg_addr)
         sessions, sessions_p99 = bench_sessions(sg_addr)
-        one = asyncio.run(_inference_throughput(inf_addr, 1))
-        many = asyncio.run(_inference_throughput(inf_addr, 32))
         _stop(sg)
         procs.remove(sg)
+        inf, inf_addr = _spawn("services.inference", {"REWIND_INFERENCE_PORT": "0",
+                               "REWIND_INFERENCE_POLICIES": str(shipped), "REWIND_INFERENCE_TORCH_THREADS": "1",
+                               "REWIND_INFERENCE_LOG_LEVEL": "INFO"})  # fmt: skip
+        procs.append(inf)
+        sgi, sgi_addr = _spawn("services.safeguard", {**base, "REWIND_SAFEGUARD_INFERENCE_TARGET": inf_addr})
+        procs.append(sgi)
+        observations = _sim_observations(650)
+        tick_p50, tick_p99 = bench_tick(sgi_addr, observations, "shipped", "shipped")
+        one = asyncio.run(_inference_throughput(inf_addr, 1, observations[60]))
+        many = asyncio.run(_inference_throughput(inf_addr, 32, observations[60]))
         port = str(_free_port())
         (tmp / "redis").mkdir()
         redis_proc = subprocess.Popen(
@@ -295,10 +316,13 @@ def main() -> int:
             "sessions_30hz_p99_ms": round(sessions_p99, 3) if sessions else None,
             "inference_batching_speedup_32": round(many / one, 2),
             "notes": (
-                "2-core machine; servers are separate processes, the load generator shares the machine. "
-                "tick uses a default-sized random-weight state-only ACT (d_model 128, chunk 50, D 14): "
-                "no trained default policy is shipped yet."
+                "2-core machine; servers are separate processes, the load generator (one asyncio "
+                "process) shares the machine. step/sessions: Evaluate-only safeguard, synthetic K 50, "
+                "D 14, d 128. tick: Step with inference of the shipped pick_place/act (one torch "
+                "thread) on scripted-expert observations."
             ),
+            "loadavg_1min_at_start": round(load_start, 2),
+            "loadavg_1min_at_end": round(os.getloadavg()[0], 2),
         }
         out = REPO / "results" / "services_bench.json"
         out.parent.mkdir(exist_ok=True)
