@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
 from rich.console import Console
 from rich.progress import track
 
@@ -44,8 +43,8 @@ def run(args: argparse.Namespace) -> int:
 
     from rewind.data.lerobot import read_dataset
     from rewind.keyframes import SlotAnnotations, VlmKeyframeClient, heuristic_annotations, load_annotations
-    from rewind.observation import Observation
     from rewind.policies import load_policy
+    from rewind.policies.features import frame_features
     from rewind.templates import build_checkpoint_db
 
     torch.set_num_threads(args.threads)
@@ -81,21 +80,10 @@ def run(args: argparse.Namespace) -> int:
         if found is None:
             raise SystemExit(f"annotations name episode {ep_index}, which the dataset does not have")
         e = found
-        if max(slot_frames) >= e.length:
-            raise SystemExit(
-                f"episode {ep_index}: slot frame {max(slot_frames)} beyond its {e.length} frames"
-            )
-        obs = [
-            Observation(
-                state=e.states[t],
-                environment_state=None if e.environment_states is None else e.environment_states[t],
-                images={c.name: e.images[c.name][t] for c in spec.cameras},
-                step_index=t,
-            )
-            for t in slot_frames
-        ]
-        _, feats = policy.predict_chunks(obs)
-        features.append(feats.astype(np.float64))
+        try:
+            features.append(frame_features(policy, e, slot_frames))
+        except ValueError as exc:
+            raise SystemExit(str(exc)) from None
         ids.append(ep_index)
     if not features:
         raise SystemExit("no annotated episodes to build the database from")

@@ -122,8 +122,8 @@ def build_checkpoint_db_files(
     # Imported here: pyarrow and torch load with the first build, not with the admin.
     from rewind.data.lerobot import read_dataset
     from rewind.keyframes import heuristic_slots, load_annotations
-    from rewind.observation import Observation
     from rewind.policies import load_policy
+    from rewind.policies.features import frame_features
     from rewind.templates import build_checkpoint_db
 
     progress("loading policy")
@@ -161,19 +161,10 @@ def build_checkpoint_db_files(
         if frames is None:
             left_out.append(ep_index)
             continue
-        if max(frames) >= e.length:
-            raise BuildFailed(f"episode {ep_index}: slot frame {max(frames)} is beyond its {e.length} frames")
-        obs = [
-            Observation(
-                state=e.states[t],
-                environment_state=None if e.environment_states is None else e.environment_states[t],
-                images={c.name: e.images[c.name][t] for c in pspec.cameras},
-                step_index=t,
-            )
-            for t in frames
-        ]
-        _, feats = policy.predict_chunks(obs)
-        features.append(feats.astype(np.float64))
+        try:
+            features.append(frame_features(policy, e, frames))
+        except ValueError as exc:
+            raise BuildFailed(str(exc)) from None
         ids.append(ep_index)
     progress("slot features", len(todo), len(todo))
     if not features:
