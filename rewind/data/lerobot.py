@@ -6,13 +6,22 @@ Layout (as lerobot 0.6.x writes it, FACTS §4)::
     meta/episodes/chunk-000/file-000.parquet     one row per episode
     data/chunk-000/file-000.parquet              many episodes per file
 
-Images are ``image`` features stored inside the data parquet as ``{bytes: PNG, path: null}``
-structs (no video: mp4 would need PyAV, which this project does not depend on). The reader loads
-``image`` features and refuses ``video`` features with a clear error.
+    videos/<video_key>/chunk-000/file-000.mp4    many episodes per file (video datasets)
+
+Cameras are written by default as ``image`` features stored inside the data parquet as
+``{bytes: PNG, path: null}`` structs (lossless). With ``video_codec=...`` the writer stores them
+instead as ``video`` features: one mp4 per camera (and file index) shared by many episodes, each
+episode's frames at presentation times ``[from_timestamp, to_timestamp)`` as recorded in the
+``videos/<key>/...`` columns of ``meta/episodes``. Video is lossy (yuv420p chroma subsampling and
+the codec's quantisation), so frames read back are close to, not equal to, what was written.
+
+The reader loads both ``image`` and ``video`` features; decoding/encoding video needs PyAV
+(``av``, in the ``sim`` extra), imported only when a video feature is met.
 """
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
@@ -20,8 +29,10 @@ import os
 import shutil
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from fractions import Fraction
 from pathlib import Path
 from types import MappingProxyType
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -32,6 +43,10 @@ from PIL import Image
 
 from rewind.data.episode import Episode
 
+if TYPE_CHECKING:
+    from av.container import OutputContainer
+    from av.video.stream import VideoStream
+
 CODEBASE_VERSION = "v3.0"
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
@@ -41,6 +56,15 @@ STATE, ENV_STATE, ACTION, PHASE = "observation.state", "observation.environment_
 _BOOKKEEPING = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 _QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 _IMAGE_STRUCT = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+VIDEO_PIX_FMT = "yuv420p"
+# Encoder options per codec: near-transparent quality for training data (a few grey levels of error).
+_VIDEO_OPTIONS: Mapping[str, Mapping[str, str]] = MappingProxyType(
+    {
+        "mpeg4": {"qmin": "1", "qmax": "4"},
+        "libx264": {"crf": "18"},
+        "libsvtav1": {"crf": "30"},
+    }
+)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -49,11 +73,16 @@ _IMAGE_STRUCT = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
 
 @dataclass(frozen=True, slots=True)
 class FeatureInfo:
-    """One ``info.json`` feature: dtype (e.g. "float32", "int64", "image", "video"), shape, names."""
+    """One ``info.json`` feature: dtype (e.g. "float32", "int64", "image", "video"), shape, names.
+
+    info: the ``info`` block lerobot attaches to ``video`` features (``video.codec``, ``video.fps``,
+    ``video.pix_fmt``, ...), or None.
+    """
 
     dtype: str
     shape: tuple[int, ...]
     names: tuple[str, ...] | None = None
+    info: Mapping[str, object] | None = None
 
     def __post_init__(self) -> None:
         if not self.dtype:
@@ -62,11 +91,14 @@ class FeatureInfo:
             raise ValueError(f"feature shape must be positive, got {self.shape}")
 
     def to_json(self) -> dict[str, object]:
-        return {
+        out: dict[str, object] = {
             "dtype": self.dtype,
             "shape": list(self.shape),
             "names": None if self.names is None else list(self.names),
         }
+        if self.info is not None:
+            out["info"] = dict(self.info)
+        return out
 
     @staticmethod
     def from_json(raw: Mapping[str, object]) -> FeatureInfo:
@@ -82,7 +114,13 @@ class FeatureInfo:
             only = next(iter(names.values()))
             if isinstance(only, list):
                 flat = tuple(str(n) for n in only)
-        return FeatureInfo(str(raw["dtype"]), tuple(int(s) for s in shape), flat)
+        info = raw.get("info")
+        return FeatureInfo(
+            str(raw["dtype"]),
+            tuple(int(s) for s in shape),
+            flat,
+            MappingProxyType(dict(info)) if isinstance(info, dict) else None,
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -164,8 +202,22 @@ class EpisodeMetadata:
 
 
 @dataclass(frozen=True, slots=True)
+class VideoSegment:
+    """Where one episode's frames of one video feature live: the mp4 at (chunk_index, file_index),
+    frames whose presentation time (seconds) lies in ``[from_timestamp, to_timestamp)``."""
+
+    chunk_index: int
+    file_index: int
+    from_timestamp: float
+    to_timestamp: float
+
+
+@dataclass(frozen=True, slots=True)
 class EpisodeRecord:
-    """One row of ``meta/episodes``: where an episode lives and what is known about it."""
+    """One row of ``meta/episodes``: where an episode lives and what is known about it.
+
+    videos: video feature key -> its segment (empty for datasets without video features).
+    """
 
     episode_index: int
     tasks: tuple[str, ...]
@@ -176,6 +228,7 @@ class EpisodeRecord:
     dataset_to_index: int
     success: bool | None
     metadata: EpisodeMetadata
+    videos: Mapping[str, VideoSegment] = field(default_factory=lambda: MappingProxyType({}))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -285,11 +338,65 @@ def _tasks_table(tasks: Sequence[str]) -> pa.Table:
     return table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
 
 
+def _import_av() -> Any:
+    try:
+        import av
+    except ImportError as exc:  # pragma: no cover - av is in the sim extra
+        raise ImportError(
+            "video features need PyAV: pip install 'av>=12' (or the rewind-il[sim] extra)"
+        ) from exc
+    return av
+
+
+def _video_rate(fps: float) -> Fraction:
+    return Fraction(fps).limit_denominator(1_000_000)
+
+
+class _VideoFile:
+    """One open mp4 of one video feature: frames appended at pts = frame count / fps."""
+
+    def __init__(self, path: Path, codec: str, fps: float, height: int, width: int) -> None:
+        av = _import_av()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self.frames = 0
+        self._container: OutputContainer = av.open(str(path), mode="w")
+        rate = _video_rate(fps)
+        self._stream: VideoStream = self._container.add_stream(codec, rate=rate)
+        self._stream.width, self._stream.height = width, height
+        self._stream.pix_fmt = VIDEO_PIX_FMT
+        self._stream.time_base = 1 / rate
+        self._stream.options = dict(_VIDEO_OPTIONS.get(codec, {}))
+        self._av = av
+
+    def append(self, frames: npt.NDArray[np.uint8]) -> None:
+        for rgb in frames:
+            frame = self._av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24")
+            frame.pts = self.frames
+            self._container.mux(self._stream.encode(frame))
+            self.frames += 1
+
+    def size(self) -> int:
+        return self.path.stat().st_size if self.path.exists() else 0
+
+    def close(self) -> None:
+        try:
+            self._container.mux(self._stream.encode(None))
+        finally:
+            self._container.close()
+
+
 class LeRobotWriter:
     """Streams episodes into a LeRobot v3.0 dataset; nothing but the current episode stays in memory.
 
     Writes into ``<root>.partial`` and moves it to ``root`` on ``close()``, so a crashed run never
     leaves something that looks like a finished dataset.
+
+    video_codec: None (default) stores cameras losslessly as PNG ``image`` features in the data
+    parquet. A codec name (e.g. ``"mpeg4"``, which every FFmpeg build has, or ``"libx264"`` /
+    ``"libsvtav1"`` where the PyAV build has them) stores them as ``video`` features: lossy mp4
+    (yuv420p, so height and width must be even) under ``videos/``, many episodes per file, a new
+    file once one reaches ``video_file_size_mb``.
     """
 
     def __init__(
@@ -302,11 +409,27 @@ class LeRobotWriter:
         data_file_size_mb: float = 100.0,
         chunks_size: int = 1000,
         overwrite: bool = False,
+        video_codec: str | None = None,
+        video_file_size_mb: float = 500.0,
     ) -> None:
         if not (fps > 0 and math.isfinite(fps)):
             raise ValueError(f"fps must be positive, got {fps}")
-        if data_file_size_mb <= 0 or chunks_size <= 0:
-            raise ValueError("data_file_size_mb and chunks_size must be positive")
+        if data_file_size_mb <= 0 or chunks_size <= 0 or video_file_size_mb <= 0:
+            raise ValueError("data_file_size_mb, video_file_size_mb and chunks_size must be positive")
+        video_info: dict[str, object] = {}
+        if video_codec is not None:
+            av = _import_av()
+            try:
+                codec = av.codec.Codec(video_codec, "w")
+            except Exception as exc:
+                raise ValueError(f"video codec {video_codec!r} is not available in this PyAV build") from exc
+            if codec.type != "video":
+                raise ValueError(f"{video_codec!r} is not a video codec")
+            for cam, (h, w) in features.cameras.items():
+                if h % 2 or w % 2:
+                    raise ValueError(f"camera {cam!r} is {h}x{w}: {VIDEO_PIX_FMT} video needs even sizes")
+            # lerobot records the stream's codec name as probed back (e.g. "h264" for libx264).
+            video_info = {"codec": codec.canonical_name, "fps": int(fps) if float(fps).is_integer() else fps}
         self.root = Path(root)
         if self.root.exists() and any(self.root.iterdir()) and not overwrite:
             raise FileExistsError(f"{self.root} exists and is not empty (pass overwrite=True to replace it)")
@@ -318,6 +441,30 @@ class LeRobotWriter:
         self._robot_type = robot_type
         self._features = features
         self._info_features = features.info_features()
+        self._video_codec = video_codec
+        self._video_keys: tuple[str, ...] = ()
+        if video_codec is not None:
+            for cam, (h, w) in features.cameras.items():
+                self._info_features[IMAGE_PREFIX + cam] = FeatureInfo(
+                    "video",
+                    (h, w, 3),
+                    ("height", "width", "channels"),
+                    {
+                        "video.height": h,
+                        "video.width": w,
+                        "video.codec": video_info["codec"],
+                        "video.pix_fmt": VIDEO_PIX_FMT,
+                        "video.is_depth_map": False,
+                        "video.fps": video_info["fps"],
+                        "video.channels": 3,
+                        "has_audio": False,
+                    },
+                )
+            self._video_keys = tuple(IMAGE_PREFIX + cam for cam in features.cameras)
+        self._video_max_bytes = int(video_file_size_mb * 1024 * 1024)
+        # video key -> (chunk_index, file_index) of its current mp4, and the open file.
+        self._video_pos = dict.fromkeys(self._video_keys, (0, 0))
+        self._videos: dict[str, _VideoFile] = {}
         self._max_bytes = int(data_file_size_mb * 1024 * 1024)
         self._chunks_size = chunks_size
         self._schema = self._make_schema()
@@ -328,15 +475,17 @@ class LeRobotWriter:
         self._episode_rows: list[dict[str, object]] = []
         self._frames = 0
         self._stats = {
-            name: _RunningStats((3, 1, 1) if f.dtype == "image" else f.shape)
+            name: _RunningStats((3, 1, 1) if f.dtype in ("image", "video") else f.shape)
             for name, f in self._info_features.items()
-            if f.dtype in ("float32", "image", "int64")
+            if f.dtype in ("float32", "image", "video", "int64")
         }
         self._closed = False
 
     def _make_schema(self) -> pa.Schema:
         fields = []
         for name, f in self._info_features.items():
+            if f.dtype == "video":
+                continue  # stored in videos/, not in the data parquet
             if f.dtype == "image":
                 fields.append(pa.field(name, _IMAGE_STRUCT))
             elif name in (STATE, ENV_STATE, ACTION):
@@ -395,7 +544,7 @@ class LeRobotWriter:
         if episode.environment_states is not None:
             columns[ENV_STATE] = _fixed_list(episode.environment_states.astype(np.float32))
         columns[ACTION] = _fixed_list(episode.actions.astype(np.float32))
-        for cam in self._features.cameras:
+        for cam in self._features.cameras if self._video_codec is None else ():
             frames = episode.images[cam]
             columns[IMAGE_PREFIX + cam] = pa.array(
                 [{"bytes": _png(frames[t]), "path": None} for t in range(n)], type=_IMAGE_STRUCT
@@ -424,6 +573,16 @@ class LeRobotWriter:
             path.parent.mkdir(parents=True, exist_ok=True)
             self._writer = pq.ParquetWriter(path, self._schema)
         self._writer.write_table(table)
+        video_columns: dict[str, object] = {}
+        for key in self._video_keys:
+            video = self._video_file(key)
+            start = video.frames
+            video.append(episode.images[key[len(IMAGE_PREFIX) :]])
+            chunk_index, file_index = self._video_pos[key]
+            video_columns[f"videos/{key}/chunk_index"] = chunk_index
+            video_columns[f"videos/{key}/file_index"] = file_index
+            video_columns[f"videos/{key}/from_timestamp"] = start / self._fps
+            video_columns[f"videos/{key}/to_timestamp"] = (start + n) / self._fps
 
         row: dict[str, object] = {
             "episode_index": episode.index,
@@ -439,6 +598,7 @@ class LeRobotWriter:
             "seed": meta.seed,
             "perturbation": meta.perturbation,
             "perturbed_at_step": meta.perturbed_at_step,
+            **video_columns,
         }
         for name, values, axes in self._stat_inputs(episode, frame_index, task_index):
             for stat, value in self._stats[name].episode_stats(values, axes).items():
@@ -466,6 +626,28 @@ class LeRobotWriter:
         yield "index", (frame_index + self._frames).astype(np.float64)[:, None], (0,)
         yield "task_index", np.full((n, 1), float(task_index)), (0,)
 
+    def _video_file(self, key: str) -> _VideoFile:
+        """The mp4 the next episode of ``key`` goes into (a new one once the current is full)."""
+        video = self._videos.get(key)
+        if video is not None and video.size() >= self._video_max_bytes:
+            video.close()
+            chunk_index, file_index = self._video_pos[key]
+            file_index += 1
+            if file_index >= self._chunks_size:
+                chunk_index, file_index = chunk_index + 1, 0
+            self._video_pos[key] = (chunk_index, file_index)
+            video = None
+        if video is None:
+            chunk_index, file_index = self._video_pos[key]
+            path = self._tmp / VIDEO_PATH.format(
+                video_key=key, chunk_index=chunk_index, file_index=file_index
+            )
+            h, w, _ = self._info_features[key].shape
+            assert self._video_codec is not None
+            video = _VideoFile(path, self._video_codec, self._fps, h, w)
+            self._videos[key] = video
+        return video
+
     def _current_path(self) -> Path:
         return self._tmp / DATA_PATH.format(chunk_index=self._chunk, file_index=self._file)
 
@@ -477,6 +659,9 @@ class LeRobotWriter:
             raise ValueError("no episodes were added")
         if self._writer is not None:
             self._writer.close()
+        for video in self._videos.values():
+            video.close()
+        self._videos.clear()
         meta = self._tmp / "meta"
         pq.write_table(_tasks_table(self._tasks), meta / "tasks.parquet")
         episodes_path = self._tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
@@ -493,11 +678,11 @@ class LeRobotWriter:
             "total_tasks": len(self._tasks),
             "chunks_size": self._chunks_size,
             "data_files_size_in_mb": self._max_bytes / (1024 * 1024),
-            "video_files_size_in_mb": 500,
+            "video_files_size_in_mb": self._video_max_bytes / (1024 * 1024),
             "fps": int(self._fps) if self._fps.is_integer() else self._fps,
             "splits": {"train": f"0:{n_ep}"},
             "data_path": DATA_PATH,
-            "video_path": None,
+            "video_path": VIDEO_PATH if self._video_keys else None,
             "features": {name: f.to_json() for name, f in self._info_features.items()},
         }
         (meta / "info.json").write_text(json.dumps(info, indent=4))
@@ -510,6 +695,10 @@ class LeRobotWriter:
         """Drop everything written so far."""
         if self._writer is not None:
             self._writer.close()
+        for video in self._videos.values():
+            with contextlib.suppress(Exception):  # dropping the files anyway
+                video.close()
+        self._videos.clear()
         shutil.rmtree(self._tmp, ignore_errors=True)
         self._closed = True
 
@@ -531,9 +720,17 @@ def write_dataset(
     robot_type: str,
     features: DatasetFeatures,
     overwrite: bool = False,
+    video_codec: str | None = None,
 ) -> None:
-    """Write in-memory episodes (indices 0..N-1) as one dataset."""
-    with LeRobotWriter(root, fps=fps, robot_type=robot_type, features=features, overwrite=overwrite) as w:
+    """Write in-memory episodes (indices 0..N-1) as one dataset (``video_codec``: see ``LeRobotWriter``)."""
+    with LeRobotWriter(
+        root,
+        fps=fps,
+        robot_type=robot_type,
+        features=features,
+        overwrite=overwrite,
+        video_codec=video_codec,
+    ) as w:
         for ep in episodes:
             w.add_episode(ep)
 
@@ -560,6 +757,48 @@ def _decode_images(column: pa.ChunkedArray) -> npt.NDArray[np.uint8]:
     blobs = arr.field("bytes").to_pylist()
     frames = [np.asarray(Image.open(io.BytesIO(b)).convert("RGB")) for b in blobs]
     return np.stack(frames).astype(np.uint8)
+
+
+def _decode_video(
+    path: Path, segment: VideoSegment, fps: float, length: int, shape: tuple[int, ...], key: str
+) -> npt.NDArray[np.uint8]:
+    """The frames of ``path`` whose presentation time lies in [from_timestamp, to_timestamp), as
+    (T, H, W, 3) uint8 RGB; exactly ``length`` of them or a ValueError."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{key}: video file {path} not found")
+    av = _import_av()
+    # Timestamps are multiples of 1/fps written as floats: compare with half a frame of slack.
+    slack = 0.5 / fps
+    start, end = segment.from_timestamp - slack, segment.to_timestamp - slack
+    frames: list[npt.NDArray[np.uint8]] = []
+    with av.open(str(path)) as container:
+        if not container.streams.video:
+            raise ValueError(f"{key}: {path} has no video stream")
+        stream = container.streams.video[0]
+        time_base = stream.time_base
+        if time_base is None:  # pragma: no cover - mp4 streams always have one
+            raise ValueError(f"{key}: {path} has no time base")
+        if start > 0:
+            # Lands on the keyframe at or before ``start``; frames before it are skipped below.
+            container.seek(int(start / time_base), stream=stream, backward=True)
+        for frame in container.decode(stream):
+            if frame.pts is None:
+                raise ValueError(f"{key}: {path} has a frame without a presentation timestamp")
+            t = float(frame.pts * time_base)
+            if t < start:
+                continue
+            if t >= end:
+                break
+            frames.append(frame.to_ndarray(format="rgb24"))
+    if len(frames) != length:
+        raise ValueError(
+            f"{key}: {len(frames)} frames in [{segment.from_timestamp:.6g}, {segment.to_timestamp:.6g}) s "
+            f"of {path} at {fps:g} fps, but the episode has {length}"
+        )
+    out = np.stack(frames).astype(np.uint8, copy=False)
+    if len(shape) == 3 and out.shape[1:] != tuple(shape):
+        raise ValueError(f"{key}: decoded frames are {out.shape[1:]}, info.json says {tuple(shape)}")
+    return out
 
 
 def _optional_int(value: object) -> int | None:
@@ -623,9 +862,27 @@ class LeRobotDataset:
         rows: list[dict[str, object]] = []
         for f in files:
             rows.extend(pq.read_table(f).to_pylist())
+        video_keys = [k for k, f in self.info.features.items() if f.dtype == "video"]
         records = []
         for r in sorted(rows, key=lambda r: int(r["episode_index"])):  # type: ignore[call-overload]
             tasks = r.get("tasks") or []
+            videos = {}
+            for key in video_keys:
+                cols = [
+                    f"videos/{key}/{c}"
+                    for c in ("chunk_index", "file_index", "from_timestamp", "to_timestamp")
+                ]
+                missing = [c for c in cols if r.get(c) is None]
+                if missing:
+                    raise ValueError(
+                        f"{self.root}: episode {r['episode_index']} has no {', '.join(missing)} in meta/episodes"
+                    )
+                videos[key] = VideoSegment(
+                    chunk_index=int(r[cols[0]]),  # type: ignore[call-overload]
+                    file_index=int(r[cols[1]]),  # type: ignore[call-overload]
+                    from_timestamp=float(r[cols[2]]),  # type: ignore[arg-type]
+                    to_timestamp=float(r[cols[3]]),  # type: ignore[arg-type]
+                )
             records.append(
                 EpisodeRecord(
                     episode_index=int(r["episode_index"]),  # type: ignore[call-overload]
@@ -641,6 +898,7 @@ class LeRobotDataset:
                         perturbation=None if r.get("perturbation") is None else str(r["perturbation"]),
                         perturbed_at_step=_optional_int(r.get("perturbed_at_step")),
                     ),
+                    videos=MappingProxyType(videos),
                 )
             )
         if [r.episode_index for r in records] != list(range(len(records))):
@@ -674,8 +932,17 @@ class LeRobotDataset:
             self._cache = (path, pq.read_table(path))
         return self._cache[1]
 
+    def _video_frames(self, rec: EpisodeRecord, key: str, feature: FeatureInfo) -> npt.NDArray[np.uint8]:
+        if not self.info.video_path:
+            raise ValueError(f"{self.root}: {key} is a video feature but info.json has no video_path")
+        seg = rec.videos[key]
+        path = self.root / self.info.video_path.format(
+            video_key=key, chunk_index=seg.chunk_index, file_index=seg.file_index
+        )
+        return _decode_video(path, seg, self.info.fps, rec.length, feature.shape, key)
+
     def episode(self, index: int) -> Episode:
-        """Episode ``index`` as typed arrays (images decoded to (T, H, W, 3) uint8)."""
+        """Episode ``index`` as typed arrays (images and videos decoded to (T, H, W, 3) uint8 RGB)."""
         rec = self.record(index)
         table = self._data_table(rec)
         rows = table.filter(pc.equal(table["episode_index"], rec.episode_index))
@@ -695,10 +962,9 @@ class LeRobotDataset:
             if not key.startswith(IMAGE_PREFIX):
                 continue
             if f.dtype == "video":
-                raise NotImplementedError(
-                    f"{key} is stored as mp4 video; decoding it needs PyAV, which Rewind does not depend on"
-                )
-            images[key[len(IMAGE_PREFIX) :]] = _decode_images(rows[key])
+                images[key[len(IMAGE_PREFIX) :]] = self._video_frames(rec, key, f)
+            else:
+                images[key[len(IMAGE_PREFIX) :]] = _decode_images(rows[key])
         return Episode(
             index=rec.episode_index,
             task=rec.tasks[0] if rec.tasks else self.tasks[int(rows["task_index"][0].as_py())],

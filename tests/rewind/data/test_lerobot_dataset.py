@@ -330,10 +330,11 @@ def test_reads_a_dataset_laid_out_by_the_published_format(tmp_path):
     assert e0.success is None
 
 
-def test_video_features_fail_clearly(tmp_path):
+def test_video_features_without_their_episode_columns_fail_clearly(tmp_path):
+    # A video feature whose meta/episodes rows lack videos/<key>/... (decoding is in test_lerobot_video.py).
     _foreign_dataset(tmp_path, image_dtype="video")
-    with pytest.raises(NotImplementedError, match="PyAV"):
-        read_dataset(tmp_path).episode(0)
+    with pytest.raises(ValueError, match=r"videos/observation\.images\.top/chunk_index"):
+        read_dataset(tmp_path)
 
 
 def test_not_a_dataset(tmp_path):
