@@ -1,0 +1,698 @@
+"""``rewind eval``: reproduce the paper's tables in simulation (markdown + JSON + PNG under results/).
+
+    rewind eval detection --task pick_place --policy rewind/artifacts/pick_place/act --episodes 50
+    rewind eval success   --task pick_place --policy rewind/artifacts/pick_place/act --episodes 50
+    rewind eval ablations --task pick_place --policy rewind/artifacts/pick_place/act --episodes 30
+    rewind eval timing
+    rewind eval report
+
+Each table command merges its entry ("<task>/<policy>") into ``<out>/<table>.json``, writes a
+per-policy markdown next to it and its figures under ``<out>/figures``; ``report`` assembles
+``<out>/README.md`` from the JSON files (and ``<out>/discussion.md`` when present). Rollouts
+are cached under ``--work`` (see `rewind.eval.records`), so re-runs and sibling tables reuse them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+
+SUBCOMMANDS = ("detection", "success", "ablations", "timing", "report")
+
+# The paper's Table IV (CUDA), mean and std in microseconds.
+PAPER_TIMING_US = {
+    "tide": (37, 10),
+    "cosine_similarity": (96, 7),
+    "slot_bookkeeping": (56, 8),
+    "total": (220, 72),
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="table", required=True, metavar="TABLE")
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--out", type=Path, default=Path("results"), help="results directory")
+    common.add_argument("--threads", type=int, default=1)
+    pol = argparse.ArgumentParser(add_help=False)
+    pol.add_argument("--task", required=True)
+    pol.add_argument("--policy", required=True, type=Path, help="policy checkpoint directory")
+    pol.add_argument("--work", type=Path, default=Path("runs/eval"), help="rollout cache")
+    pol.add_argument("--episodes", type=int, default=50, help="test episodes (per condition)")
+
+    d = sub.add_parser("detection", parents=[common, pol], help="TPR/TNR/balanced accuracy per method")
+    d.add_argument("--calibration-episodes", type=int, default=10)
+    d.add_argument("--alpha", type=float, default=0.001)
+    d.add_argument("--trim", type=int, default=30, help="Delta: calibration trim and test skip (frames)")
+    d.add_argument("--ema", type=float, default=0.98, help="smoothing of tide_smoothed")
+    d.add_argument("--fit-source", choices=("demos", "rollouts"), default="demos")
+    d.add_argument("--dataset", type=Path, default=None, help="demos: default the policy's training set")
+    d.add_argument("--fit-episodes", type=int, default=20, help="rollouts: successes to fit on")
+    d.add_argument("--baseline-epochs", type=int, default=100)
+    d.add_argument("--clusters", type=int, default=64)
+    d.add_argument("--methods", default=None, help="comma-separated subset (default: all)")
+
+    s = sub.add_parser("success", parents=[common, pol], help="plain policy vs Rewind-IL success rates")
+    _safeguard_args(s)
+    s.add_argument("--conditions", default="none,perturb")
+
+    a = sub.add_parser("ablations", parents=[common, pol], help="Rewind-IL design choices")
+    _safeguard_args(a)
+    a.add_argument("--dataset", type=Path, default=None, help="for the mean-template DB")
+    a.add_argument("--condition", choices=("none", "perturb"), default="perturb")
+    a.add_argument("--only", default=None, help="comma-separated ablation names")
+
+    t = sub.add_parser("timing", parents=[common], help="per-stage safeguard timing + gRPC tick")
+    t.add_argument("--policy", type=Path, action="append", default=None, help="policies whose sizes to time")
+    t.add_argument("--steps", type=int, default=2000)
+    t.add_argument("--repeats", type=int, default=10)
+    t.add_argument("--services-bench", type=Path, default=Path("results/services_bench.json"))
+
+    sub.add_parser("report", parents=[common], help="assemble results/README.md")
+
+
+def _safeguard_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--perturbation", default=None, help="default: the task's first perturbation")
+    p.add_argument("--calibration", type=Path, default=None, help="default: calibration/smoothed/pooled.json")
+    p.add_argument("--db", type=Path, default=None, help="default: <policy>/checkpoint_db")
+    p.add_argument("--peak-gap-s", type=float, default=1.0)
+    p.add_argument("--no-peak-policy", choices=("act", "respawn_start", "hold"), default="act")
+    p.add_argument("--seed-start", type=int, default=None, help="default: rewind.eval.records.TEST_SEEDS")
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    torch.set_num_threads(args.threads)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "figures").mkdir(exist_ok=True)
+    handler: Callable[[argparse.Namespace], int] = {
+        "detection": _detection,
+        "success": _success,
+        "ablations": _ablations,
+        "timing": _timing,
+        "report": _report,
+    }[args.table]
+    return handler(args)
+
+
+# --- helpers -----------------------------------------------------------------------------------
+def _merge(path: Path, key: str, value: object) -> None:
+    doc = json.loads(path.read_text()) if path.exists() else {}
+    doc[key] = value
+    path.write_text(json.dumps(dict(sorted(doc.items())), indent=2, allow_nan=False) + "\n")
+
+
+def _clean(x: float | None) -> float | None:
+    """JSON has no NaN: an undefined rate (no episodes of that label) is null."""
+    return None if x is None or (isinstance(x, float) and math.isnan(x)) else round(float(x), 4)
+
+
+def _slug(key: str) -> str:
+    return key.replace("/", "_")
+
+
+def _fmt(x: float | None, nd: int = 2) -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
+
+
+def _policy_dataset(policy_dir: Path) -> Path | None:
+    manifest = json.loads((policy_dir / "manifest.json").read_text())
+    ds = manifest.get("provenance", {}).get("dataset")
+    return Path(ds) if ds else None
+
+
+def _perturbation(task: str, name: str | None) -> str:
+    from rewind.sim.perturbations import perturbations_for
+
+    have = perturbations_for(task)
+    if name is None:
+        if not have:
+            raise SystemExit(f"task {task!r} defines no perturbation")
+        return have[0]
+    if name not in have:
+        raise SystemExit(f"perturbation {name!r} is not defined for {task!r}; have {have}")
+    return name
+
+
+# --- detection -----------------------------------------------------------------------------------
+def _detection(args: argparse.Namespace) -> int:
+    from rewind.eval.baselines import TrainSettings
+    from rewind.eval.detection import METHODS, DetectionSettings, evaluate_detection
+    from rewind.eval.records import (
+        CALIBRATION_SEEDS,
+        FIT_SEEDS,
+        TEST_SEEDS,
+        RolloutSet,
+        demonstration_features,
+        rollouts,
+        successful_rollouts,
+    )
+    from rewind.policies import load_policy
+    from rewind.policies.rollout import ExecutionMode
+    from rewind.tide import Aggregation, TideSettings
+
+    console = Console()
+    policy = load_policy(args.policy)
+    spec = policy.spec
+    key = spec.policy_id
+    methods = METHODS if args.methods is None else tuple(m.strip() for m in args.methods.split(","))
+    dig = spec.digest
+    console.print(f"[bold]{key}[/]: calibration set ({args.calibration_episodes} successes)")
+    cal = successful_rollouts(
+        policy, args.task, RolloutSet(args.work, dig, None, "calibration"), seed_start=CALIBRATION_SEEDS,
+        n_success=args.calibration_episodes, max_tries=20 * args.calibration_episodes,
+    )  # fmt: skip
+    console.print(f"test set ({args.episodes} unperturbed rollouts)")
+    test = rollouts(
+        policy,
+        args.task,
+        RolloutSet(args.work, dig, None, "test"),
+        range(TEST_SEEDS, TEST_SEEDS + args.episodes),
+    )
+    fit_note: str
+    needs_fit = any(m not in ("tide", "tide_smoothed", "tide_episode") for m in methods)
+    fit: list[np.ndarray] = []
+    if needs_fit:
+        dataset = args.dataset or _policy_dataset(args.policy)
+        if args.fit_source == "demos" and dataset is not None and dataset.exists():
+            fit = list(demonstration_features(policy, dataset))
+            fit_note = f"all {len(fit)} training demonstrations of `{dataset}` through the policy encoder"
+        else:
+            fit = [
+                r.features
+                for r in successful_rollouts(
+                    policy,
+                    args.task,
+                    RolloutSet(args.work, dig, None, "fit"),
+                    seed_start=FIT_SEEDS,
+                    n_success=args.fit_episodes,
+                    max_tries=20 * args.fit_episodes,
+                )
+            ]
+            fit_note = (
+                f"{len(fit)} successful rollouts (seeds from {FIT_SEEDS}), disjoint from calibration and test"
+            )
+    else:
+        fit_note = "(no learned baseline run)"
+    tide = TideSettings(
+        action_scale=spec.action_scale,
+        aggregation=Aggregation.ENSEMBLE,
+    )
+    assert all(r.meta.mode is ExecutionMode.ENSEMBLE for r in test)
+    settings = DetectionSettings(
+        alpha=args.alpha, trim=args.trim, ema=args.ema,
+        baseline=TrainSettings(epochs=args.baseline_epochs), n_clusters=args.clusters,
+    )  # fmt: skip
+    console.print(f"scoring {len(methods)} methods")
+    outcomes = evaluate_detection(
+        cal, test, fit, tide=tide, chunk_size=spec.chunk_size, settings=settings, methods=methods
+    )
+    entry = {
+        m: {k: _clean(v) if isinstance(v, float) else v for k, v in o.result.to_dict().items()}
+        for m, o in outcomes.items()
+    }
+    _merge(args.out / "detection.json", key, entry)
+    n_fail = sum(not r.meta.success for r in test)
+    lines = [
+        f"# Detection: {key}",
+        "",
+        f"Test: {len(test)} unperturbed rollouts (seeds {TEST_SEEDS}..{TEST_SEEDS + len(test) - 1}), "
+        f"{len(test) - n_fail} successes, {n_fail} failures (task success predicate). Calibration: "
+        f"{len(cal)} successful rollouts (seeds from {CALIBRATION_SEEDS}, first successes in seed order). "
+        f"alpha = {args.alpha}, Delta = {args.trim} frames (calibration trim at both ends; test alarms "
+        f"only from step {args.trim}). Baselines fitted on {fit_note}.",
+        "",
+        "| method | threshold | scores | alpha used | TPR | TNR | balanced acc. | mean delay (s) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for m, o in outcomes.items():
+        r, th = o.result, o.threshold
+        thr_text = f"band h={th.value:.4g}" if th.band is not None else f"{th.value:.4g}"
+        lines.append(
+            f"| `{m}` | {thr_text} ({th.thresholding.value}) | {th.n_scores} | {th.alpha_effective:.3g} | "
+            f"{_fmt(r.tpr)} | {_fmt(r.tnr)} | {_fmt(r.balanced_accuracy)} | {_fmt(r.mean_detection_delay_s)} |"
+        )
+    lines += [
+        "",
+        "`alpha used` differs from alpha where the calibration set cannot support it (k > n): the "
+        "largest calibration score is then the threshold (effective alpha 1/(n+1)).",
+        "",
+    ]
+    (args.out / f"detection_{_slug(key)}.md").write_text("\n".join(lines))
+    _plot_detection(outcomes, test, args.out / "figures" / f"tide_{_slug(key)}.png", key)
+    for m, o in outcomes.items():
+        console.print(
+            f"{m:>14}: TPR {_fmt(o.result.tpr)} TNR {_fmt(o.result.tnr)} BA {_fmt(o.result.balanced_accuracy)}"
+        )
+    return 0
+
+
+def _plot_detection(outcomes, test, path: Path, key: str) -> None:  # type: ignore[no-untyped-def]
+    """TIDE (raw and smoothed) of a caught failure and of a success, with their thresholds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [m for m in ("tide", "tide_smoothed") if m in outcomes]
+    if not names:
+        return
+    ref = outcomes["tide_smoothed" if "tide_smoothed" in outcomes else "tide"]
+    fail = [i for i, r in enumerate(test) if not r.meta.success]
+    caught = [i for i in fail if ref.alarms[i] is not None]
+    ok = [i for i, r in enumerate(test) if r.meta.success]
+    picks = [(i, "caught failure") for i in caught[:1]] or [(i, "failure (missed)") for i in fail[:1]]
+    picks += [(i, "success") for i in ok[:1]]
+    fig, axes = plt.subplots(len(names), 1, figsize=(8, 2.6 * len(names)), squeeze=False)
+    hz = test[0].meta.control_hz
+    for ax, m in zip(axes[:, 0], names, strict=True):
+        o = outcomes[m]
+        for i, label in picks:
+            s = o.scores[i]
+            ax.plot(np.arange(s.size) / hz, s, label=f"{label} (seed {test[i].meta.seed})")
+            if o.alarms[i] is not None:
+                ax.axvline(o.alarms[i] / hz, ls=":", c="k")
+        ax.axhline(o.threshold.value, c="r", ls="--", label=f"threshold {o.threshold.value:.3g}")
+        ax.set_yscale("log")
+        ax.set_ylabel(m)
+        ax.legend(fontsize=7)
+    axes[-1, 0].set_xlabel("time (s)")
+    fig.suptitle(f"{key}: TIDE traces (dotted: first alarm)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# --- success ---------------------------------------------------------------------------------------
+def _load_safeguard(args: argparse.Namespace, policy):  # type: ignore[no-untyped-def]
+    from rewind.conformal import Calibration
+    from rewind.templates import CheckpointDB
+
+    cal_path = args.calibration
+    if cal_path is None:
+        smoothed = args.policy / "calibration" / "smoothed" / "pooled.json"
+        cal_path = smoothed if smoothed.exists() else args.policy / "calibration" / "pooled.json"
+    db_path = args.db or args.policy / "checkpoint_db"
+    db = CheckpointDB.load(db_path) if db_path.exists() else None
+    return Calibration.load(cal_path), cal_path, db, db_path
+
+
+def _config(policy, peak_gap_s: float, no_peak_policy: str, *, gates: bool = False):  # type: ignore[no-untyped-def]
+    from rewind.safeguard import NoPeakPolicy, SafeguardConfig
+
+    return SafeguardConfig(
+        control_hz=policy.spec.control_hz,
+        peak_gap_s=peak_gap_s,
+        no_peak_policy=NoPeakPolicy(no_peak_policy),
+        use_similarity_gates=gates,
+    )
+
+
+def _arm_rates(task: str, policy, perturbation: str | None, seeds: Sequence[int], session):  # type: ignore[no-untyped-def]
+    """Safeguarded episodes, one per seed, on one condition (perturbation or None)."""
+    from rewind.eval.records import make_env_for
+    from rewind.eval.success import run_safeguarded
+
+    env = make_env_for(task, policy, perturbation)
+    try:
+        return [run_safeguarded(env, policy, session, seed=s, max_steps=env.spec.max_steps) for s in seeds]
+    finally:
+        env.close()
+
+
+def _baseline(args: argparse.Namespace, policy, perturbation: str | None, seeds: Sequence[int]) -> list[bool]:  # type: ignore[no-untyped-def]
+    """Plain-policy success per seed (cached rollouts: the detection test set is the same seeds)."""
+    from rewind.eval.records import RolloutSet, rollouts
+
+    return [
+        r.meta.success
+        for r in rollouts(
+            policy, args.task, RolloutSet(args.work, policy.spec.digest, perturbation, "test"), seeds
+        )
+    ]
+
+
+def _success(args: argparse.Namespace) -> int:
+    from rewind.eval.records import TEST_SEEDS
+    from rewind.eval.success import Rate, make_session
+    from rewind.policies import load_policy
+
+    console = Console()
+    policy = load_policy(args.policy)
+    key = policy.spec.policy_id
+    cal, cal_path, db, db_path = _load_safeguard(args, policy)
+    pert = _perturbation(args.task, args.perturbation)
+    start = TEST_SEEDS if args.seed_start is None else args.seed_start
+    seeds = range(start, start + args.episodes)
+    config = _config(policy, args.peak_gap_s, args.no_peak_policy)
+    session = make_session(policy, cal, db, config)
+    rows = []
+    example = None
+    for cond in [c.strip() for c in args.conditions.split(",") if c.strip()]:
+        if cond not in ("none", "perturb"):
+            raise SystemExit("--conditions: none and/or perturb")
+        p = None if cond == "none" else pert
+        console.print(f"{key} / {cond}: plain policy")
+        base = _baseline(args, policy, p, seeds)
+        console.print(f"{key} / {cond}: Rewind-IL")
+        eps = _arm_rates(args.task, policy, p, seeds, session)
+        b, r = Rate(sum(base), len(base)), Rate(sum(e.success for e in eps), len(eps))
+        _merge(args.out / "success.json", f"{key}/{cond}", {"baseline": b.to_dict(), "rewind": r.to_dict()})
+        respawned = [e for e in eps if e.respawns]
+        targets: dict[str, int] = {}
+        for e in eps:
+            for tname in e.respawn_targets:
+                targets[tname] = targets.get(tname, 0) + 1
+        rescued = sum(e.success and not bs for e, bs in zip(eps, base, strict=True))
+        lost = sum(bs and not e.success for e, bs in zip(eps, base, strict=True))
+        rows.append((cond, b, r, len(respawned), targets, rescued, lost, sum(e.held for e in eps)))
+        if example is None or (cond == "perturb" and respawned):
+            pick = next((e for e in eps if e.respawns and e.success), respawned[0] if respawned else eps[0])
+            example = (cond, pick)
+        console.print(
+            f"  baseline {b.successes}/{b.n}  rewind {r.successes}/{r.n}  respawned episodes {len(respawned)}"
+        )
+    lines = [
+        f"# Success: {key}",
+        "",
+        f"Seeds {start}..{start + args.episodes - 1}, same seeds in both arms; perturbation `{pert}`. "
+        f"Safeguard: calibration `{cal_path}` (mode {cal.mode.value}, threshold {cal.threshold:.4g}, "
+        f"EMA {cal.tide.ema}), checkpoint DB `{db_path if db is not None else 'none'}`, "
+        f"peak_gap_s {args.peak_gap_s}, no_peak_policy `{args.no_peak_policy}`; a flagged failure "
+        "respawns to the latest peaked slot's snapshot action.",
+        "",
+        "| condition | plain policy | 95% CI | Rewind-IL | 95% CI | lift (pp) | episodes with a respawn | respawn targets | rescued | lost | held |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for cond, b, r, nresp, targets, rescued, lost, held in rows:
+        lb, ub = b.interval
+        lr, ur = r.interval
+        lines.append(
+            f"| {cond} | {b.rate:.1%} ({b.successes}/{b.n}) | [{lb:.1%}, {ub:.1%}] | {r.rate:.1%} ({r.successes}/{r.n}) | "
+            f"[{lr:.1%}, {ur:.1%}] | {100 * (r.rate - b.rate):+.1f} | {nresp} | "
+            f"{', '.join(f'{k}: {v}' for k, v in sorted(targets.items())) or '-'} | {rescued} | {lost} | {held} |"
+        )
+    lines += ["", "rescued: failed without Rewind-IL, succeeded with it (same seed); lost: the reverse.", ""]
+    (args.out / f"success_{_slug(key)}.md").write_text("\n".join(lines))
+    if example is not None and db is not None:
+        _plot_similarity(
+            example[1],
+            db.slot_names,
+            policy.spec.control_hz,
+            args.out / "figures" / f"similarity_{_slug(key)}.png",
+            f"{key} ({example[0]})",
+        )
+    return 0
+
+
+def _plot_similarity(ep, slot_names, hz: float, path: Path, title: str) -> None:  # type: ignore[no-untyped-def]
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.arange(ep.steps) / hz
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+    for k, name in enumerate(slot_names):
+        a1.plot(t, ep.similarities[:, k], label=name)
+    a1.set_ylabel("cosine similarity")
+    a2.plot(t, ep.tide, label="TIDE (alarmed statistic)")
+    a2.plot(t, ep.threshold, "r--", label="threshold")
+    a2.set_yscale("log")
+    a2.set_ylabel("TIDE")
+    for ax in (a1, a2):
+        if ep.perturbation_step is not None:
+            ax.axvline(ep.perturbation_step / hz, c="gray", ls=":", label="perturbation")
+        for s in ep.respawn_steps:
+            ax.axvline(s / hz, c="k", ls="-.", lw=0.8)
+        ax.legend(fontsize=7)
+    a2.set_xlabel("time (s)")
+    fig.suptitle(f"{title}: seed {ep.seed}, {'success' if ep.success else 'failure'}, respawns at dash-dot")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# --- ablations -------------------------------------------------------------------------------------
+def _mean_db(args: argparse.Namespace, policy, db):  # type: ignore[no-untyped-def]
+    """The same slot frames as the shipped DB (its annotations.json), templates by the mean rule."""
+    from rewind.data.lerobot import read_dataset
+    from rewind.keyframes import load_annotations
+    from rewind.observation import Observation
+    from rewind.templates import build_checkpoint_db
+
+    db_dir = args.db or args.policy / "checkpoint_db"
+    dataset = args.dataset or _policy_dataset(args.policy)
+    if dataset is None or not dataset.exists() or not (db_dir / "annotations.json").exists():
+        return None
+    ann = load_annotations(db_dir / "annotations.json")
+    ds = read_dataset(dataset)
+    feats, ids = [], []
+    for ep_index, frames in sorted(ann.frames.items()):
+        e = ds.episode(ep_index)
+        obs = [
+            Observation(
+                state=e.states[t],
+                environment_state=None if e.environment_states is None else e.environment_states[t],
+                images={c.name: e.images[c.name][t] for c in policy.spec.cameras},
+                step_index=t,
+            )
+            for t in frames
+        ]
+        feats.append(policy.predict_chunks(obs)[1].astype(np.float64))
+        ids.append(ep_index)
+    return build_checkpoint_db(
+        feats, policy_digest=policy.spec.digest, slot_names=ann.slot_names, episode_ids=ids, mode="mean"
+    )
+
+
+def _ablations(args: argparse.Namespace) -> int:
+    from rewind.conformal import Calibration
+    from rewind.eval.metrics import wilson_interval
+    from rewind.eval.records import CALIBRATION_SEEDS, TEST_SEEDS, RolloutSet, successful_rollouts
+    from rewind.eval.success import Rate, make_session
+    from rewind.policies import load_policy
+    from rewind.slots import calibrate_gates
+    from rewind.templates import normalize_rows
+
+    console = Console()
+    policy = load_policy(args.policy)
+    key = policy.spec.policy_id
+    cal, cal_path, db, _ = _load_safeguard(args, policy)
+    raw_path = args.policy / "calibration" / "pooled.json"
+    raw_cal = Calibration.load(raw_path) if raw_path.exists() else None
+    pert = None if args.condition == "none" else _perturbation(args.task, args.perturbation)
+    start = TEST_SEEDS if args.seed_start is None else args.seed_start
+    seeds = range(start, start + args.episodes)
+    base = _baseline(args, policy, pert, seeds)
+    gap, npp = args.peak_gap_s, args.no_peak_policy
+    # name -> variant -> (calibration, db, config); the default variant is the success table's.
+    variants: dict[str, dict[str, tuple]] = {
+        "peak_gap_s": {f"{g:g}": (cal, db, _config(policy, g, npp)) for g in (0.5, 1.0, 2.0)},
+        "respawn_target": {
+            "latest_peaked_slot (paper)": (cal, db, _config(policy, gap, "act")),
+            "slot, else start pose": (cal, db, _config(policy, gap, "respawn_start")),
+            "start pose always (no DB)": (cal, None, _config(policy, gap, "respawn_start")),
+        },
+    }
+    if raw_cal is not None:
+        variants["tide_statistic"] = {
+            f"raw, alpha {raw_cal.alpha:g} (threshold {raw_cal.threshold:.3g})": (
+                raw_cal,
+                db,
+                _config(policy, gap, npp),
+            ),
+            f"EMA {cal.tide.ema}, alpha {cal.alpha:g} (threshold {cal.threshold:.3g})": (
+                cal,
+                db,
+                _config(policy, gap, npp),
+            ),
+        }
+        # A looser raw threshold, where one was calibrated: is the raw statistic's problem its level?
+        loose = args.policy / "calibration" / "alpha_0.05" / "pooled.json"
+        if loose.exists():
+            lc = Calibration.load(loose)
+            variants["tide_statistic"][f"raw, alpha {lc.alpha:g} (threshold {lc.threshold:.3g})"] = (
+                lc, db, _config(policy, gap, npp),
+            )  # fmt: skip
+    only = None if args.only is None else {x.strip() for x in args.only.split(",")}
+    gated = db
+    if db is not None and db.gates is None and (only is None or "similarity_gate" in only):
+        # No shipped gates: calibrate them on the detection calibration set (10 successes), at
+        # alpha 0.1, the smallest that 10 rollouts support (gate = the lowest slot maximum).
+        calset = successful_rollouts(
+            policy, args.task, RolloutSet(args.work, policy.spec.digest, None, "calibration"),
+            seed_start=CALIBRATION_SEEDS, n_success=10, max_tries=200,
+        )  # fmt: skip
+        maxes = np.stack([(normalize_rows(r.features) @ db.templates.T).max(axis=0) for r in calset])
+        gated = db.with_gates(calibrate_gates(maxes, alpha=0.1))
+    if gated is not None and gated.gates is not None:
+        gates_text = ", ".join(f"{n} {g:.3f}" for n, g in zip(gated.slot_names, gated.gates, strict=True))
+        variants["similarity_gate"] = {
+            "off": (cal, db, _config(policy, gap, npp)),
+            f"on ({gates_text})": (cal, gated, _config(policy, gap, npp, gates=True)),
+        }
+    # Start-pose respawns (the variant that recovers knocks) with each statistic: detection is
+    # the remaining bottleneck, so does a looser threshold help or hurt?
+    start_stats = {f"EMA {cal.tide.ema}, alpha {cal.alpha:g} (threshold {cal.threshold:.3g})": cal}
+    loose_path = args.policy / "calibration" / "alpha_0.05" / "pooled.json"
+    if loose_path.exists():
+        lc = Calibration.load(loose_path)
+        start_stats[f"raw, alpha {lc.alpha:g} (threshold {lc.threshold:.3g})"] = lc
+    if raw_cal is not None:
+        start_stats[f"raw, alpha {raw_cal.alpha:g} (threshold {raw_cal.threshold:.3g})"] = raw_cal
+    variants["start_pose_statistic"] = {
+        name: (c, None, _config(policy, gap, "respawn_start")) for name, c in start_stats.items()
+    }
+    if only is None or "template" in only:
+        mean_db = _mean_db(args, policy, db) if db is not None else None
+        if mean_db is not None:
+            variants["template"] = {
+                "kde (paper)": (cal, db, _config(policy, gap, npp)),
+                "mean": (cal, mean_db, _config(policy, gap, npp)),
+            }
+    not_run = []
+    wanted = (lambda n: True) if only is None else only.__contains__
+    if "similarity_gate" not in variants and wanted("similarity_gate"):
+        not_run.append("similarity_gate: no checkpoint DB")
+    if "template" not in variants and wanted("template"):
+        not_run.append("template: no dataset / annotations to rebuild the DB with the mean rule")
+    not_run.append(
+        "keyframes (heuristic vs manual): no manual annotations exist; in sim the heuristic reads the "
+        "recorded phase transitions, i.e. it is the ground-truth labelling a manual annotator would give"
+    )
+    b = Rate(sum(base), len(base))
+    result: dict[str, object] = {"baseline": b.to_dict(), "condition": args.condition}
+    lines = [
+        f"# Ablations: {key} ({args.condition}{'' if pert is None else ', ' + pert})",
+        "",
+        f"Seeds {start}..{start + args.episodes - 1}; plain policy {b.rate:.1%} ({b.successes}/{b.n}). "
+        f"Default: calibration `{cal_path}`, peak_gap_s {gap}, no_peak_policy `{npp}`.",
+        "",
+        "| ablation | variant | Rewind-IL success | 95% CI | episodes with a respawn | respawns / episode |",
+        "|---|---|---|---|---|---|",
+    ]
+    cache: dict[tuple[int, int, str], tuple[Rate, int, float]] = {}
+    for name, vs in variants.items():
+        if only is not None and name not in only:
+            continue
+        out_v: dict[str, object] = {}
+        for vname, (c, d, conf) in vs.items():
+            ck = (id(c), id(d), repr(conf))
+            if ck not in cache:
+                console.print(f"{name} = {vname}")
+                eps = _arm_rates(args.task, policy, pert, seeds, make_session(policy, c, d, conf))
+                cache[ck] = (
+                    Rate(sum(e.success for e in eps), len(eps)),
+                    sum(1 for e in eps if e.respawns),
+                    float(np.mean([e.respawns for e in eps])),
+                )
+            r, nresp, per = cache[ck]
+            lo, hi = r.interval
+            out_v[vname] = {
+                **r.to_dict(),
+                "episodes_with_respawn": nresp,
+                "respawns_per_episode": round(per, 3),
+            }
+        result[name] = out_v
+    result["not_run"] = not_run
+    # Merge per ablation, so a later ``--only`` run adds to (not replaces) the earlier ones.
+    path = args.out / "ablations.json"
+    entry = f"{key}/{args.condition}"
+    prev = json.loads(path.read_text()).get(entry, {}) if path.exists() else {}
+    if prev.get("baseline") == result["baseline"] and prev.get("condition") == result["condition"]:
+        merged = {**prev, **result}
+        # Notes are "<ablation>: why"; one whose ablation has results by now is stale.
+        notes = dict.fromkeys([*prev.get("not_run", []), *not_run])
+        not_run = [n for n in notes if n.split(":", 1)[0] not in merged]
+        result = {**merged, "not_run": not_run}
+    _merge(path, entry, result)
+    for name, cell in result.items():
+        if not isinstance(cell, dict) or name == "baseline":
+            continue
+        rows: dict[str, dict[str, float]] = cell
+        for vname, v in rows.items():
+            k = round(v["success_rate"] * v["n"])
+            lo, hi = wilson_interval(k, int(v["n"]))
+            lines.append(
+                f"| {name} | {vname} | {k / v['n']:.1%} ({k}/{v['n']}) | [{lo:.1%}, {hi:.1%}] | "
+                f"{v['episodes_with_respawn']} | {v['respawns_per_episode']:.2f} |"
+            )
+    lines += ["", "Not run:", *[f"- {x}" for x in not_run], ""]
+    (args.out / f"ablations_{_slug(entry)}.md").write_text("\n".join(lines))
+    return 0
+
+
+# --- timing ----------------------------------------------------------------------------------------
+def _timing(args: argparse.Namespace) -> int:
+    from rewind.eval.timing import TimingCase, time_stages
+    from rewind.policies.spec import read_spec
+    from rewind.templates import CheckpointDB
+
+    cases: dict[str, TimingCase] = {"paper_size (K=100, D=14, d=512, S=4)": TimingCase(100, 14, 512, 4)}
+    for p in args.policy or []:
+        spec = read_spec(p)
+        s = CheckpointDB.load(p / "checkpoint_db").n_slots if (p / "checkpoint_db").exists() else 2
+        cases[
+            f"{spec.policy_id} (K={spec.chunk_size}, D={spec.action_size}, d={spec.feature_dim}, S={s})"
+        ] = TimingCase(spec.chunk_size, spec.action_size, spec.feature_dim, s)
+    doc: dict[str, object] = {
+        "unit": "microseconds (mean +- std over repeats of the per-step median)",
+        "cases": {},
+    }
+    for name, case in cases.items():
+        st = time_stages(case, steps=args.steps, repeats=args.repeats)
+        doc["cases"][name] = {k: v.to_dict() for k, v in st.items()}  # type: ignore[index]
+    grpc = None
+    if args.services_bench.exists():
+        sb = json.loads(args.services_bench.read_text())
+        grpc = {
+            "tick_p50_ms": sb.get("tick_p50_ms"),
+            "tick_p99_ms": sb.get("tick_p99_ms"),
+            "safeguard_step_rpc_p50_ms": sb.get("step_p50_ms"),
+            "safeguard_step_rpc_p99_ms": sb.get("step_p99_ms"),
+            "source": f"{args.services_bench} (benchmarks/services_bench.py)",
+            "notes": sb.get("notes"),
+        }
+    doc["grpc_tick_ms"] = grpc
+    doc["machine"] = "CPU (no GPU here); paper: CUDA"
+    (args.out / "timing.json").write_text(json.dumps(doc, indent=2) + "\n")
+    lines = [
+        "# Timing",
+        "",
+        "| case | TIDE (µs) | cos-sim (µs) | slot bookkeeping (µs) | total (µs) | whole session step (µs) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, st in doc["cases"].items():  # type: ignore[attr-defined]
+        cell = [
+            f"{st[k]['mean_us']:.2f} ± {st[k]['std_us']:.2f}"
+            for k in ("tide", "cosine_similarity", "slot_bookkeeping", "total", "session_step")
+        ]
+        lines.append(f"| {name} | " + " | ".join(cell) + " |")
+    p = PAPER_TIMING_US
+    lines.append(
+        f"| paper (CUDA) | {p['tide'][0]} ± {p['tide'][1]} | {p['cosine_similarity'][0]} ± {p['cosine_similarity'][1]} | {p['slot_bookkeeping'][0]} ± {p['slot_bookkeeping'][1]} | {p['total'][0]} ± {p['total'][1]} | - |"
+    )
+    if grpc is not None:
+        lines += [
+            "",
+            f"Full gRPC tick (client -> policy + safeguard services, separate processes): p50 {grpc['tick_p50_ms']} ms, p99 {grpc['tick_p99_ms']} ms; safeguard Step RPC p50 {grpc['safeguard_step_rpc_p50_ms']} ms ({grpc['source']}).",
+        ]
+    (args.out / "timing.md").write_text("\n".join(lines) + "\n")
+    Console().print("\n".join(lines))
+    return 0
+
+
+# --- report ----------------------------------------------------------------------------------------
+def _report(args: argparse.Namespace) -> int:
+    from rewind.eval.tables import write_readme
+
+    write_readme(args.out)
+    Console().print(f"wrote {args.out / 'README.md'}")
+    return 0

@@ -1,0 +1,158 @@
+"""The success table: the plain policy versus the same policy under `SafeguardSession`.
+
+In-process (no gRPC: the servers only move these same calls over the wire). Per episode and
+seed, both arms start from the same initial scene (and, under perturbation, the same seeded
+disturbance draw). The plain arm is ACT with temporal ensembling (`rewind.policies.rollout`);
+the Rewind-IL arm queries the policy whenever the session needs a chunk and executes the
+session's decision (ACT: the ensembled action; RESPAWN: a trajectory row; HOLD: the held pose).
+An episode succeeds when the task's success predicate holds before the step limit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from rewind.conformal import Calibration
+from rewind.eval.metrics import wilson_interval
+from rewind.policies.base import ChunkPolicy
+from rewind.policies.rollout import RolloutEnv, run_episode
+from rewind.safeguard import DecisionKind, SafeguardConfig, SafeguardSession
+from rewind.templates import CheckpointDB
+
+F32 = npt.NDArray[np.float32]
+F64 = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class SafeguardEpisode:
+    """One safeguarded episode.
+
+    tide: (T,) the alarmed statistic per step (NaN where undefined or not computed).
+    threshold: (T,) the threshold in force. similarities: (T, S) cosine similarity per slot.
+    kinds: (T,) int8 DecisionKind per step. respawn_steps: steps where a respawn started, with
+    the target slot name of each.
+    """
+
+    seed: int
+    success: bool
+    steps: int
+    perturbation_step: int | None
+    tide: F64
+    threshold: F64
+    similarities: F32
+    kinds: npt.NDArray[np.int8]
+    respawn_steps: tuple[int, ...]
+    respawn_targets: tuple[str, ...]
+
+    @property
+    def respawns(self) -> int:
+        return len(self.respawn_steps)
+
+    @property
+    def held(self) -> bool:
+        return bool((self.kinds == DecisionKind.HOLD).any())
+
+
+def run_safeguarded(
+    env: RolloutEnv,
+    policy: ChunkPolicy,
+    session: SafeguardSession,
+    *,
+    seed: int,
+    max_steps: int,
+) -> SafeguardEpisode:
+    spec = policy.spec
+    pos_idx = np.asarray(spec.position_indices)
+    s = session.n_slots
+    tide = np.full(max_steps, np.nan)
+    thr = np.full(max_steps, np.nan)
+    sims = np.full((max_steps, s), np.nan, np.float32)
+    kinds = np.zeros(max_steps, np.int8)
+    starts: list[int] = []
+    targets: list[str] = []
+    policy.reset()
+    session.reset_episode()
+    obs = env.reset(seed)
+    success = False
+    perturbation_step: int | None = None
+    t = 0
+    while t < max_steps:
+        position = obs.state[pos_idx].astype(np.float32)
+        chunk = feature = None
+        if session.needs_chunk:
+            chunk, feature = policy.predict_chunk(obs)
+        d = session.step(chunk, feature, position)
+        tide[t], thr[t], kinds[t] = d.tide, d.threshold, int(d.kind)
+        if d.similarities.size:
+            sims[t] = d.similarities
+        if d.respawn is not None:
+            starts.append(t)
+            targets.append(d.respawn.slot_name)
+        obs, _, terminated, truncated, info = env.step(d.action.astype(np.float32))
+        success = bool(getattr(info, "success", False))
+        if perturbation_step is None:
+            perturbation_step = getattr(info, "perturbed_at_step", None)
+        t += 1
+        if terminated or truncated:
+            break
+    return SafeguardEpisode(
+        seed=seed,
+        success=success,
+        steps=t,
+        perturbation_step=perturbation_step,
+        tide=tide[:t],
+        threshold=thr[:t],
+        similarities=sims[:t],
+        kinds=kinds[:t],
+        respawn_steps=tuple(starts),
+        respawn_targets=tuple(targets),
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class Rate:
+    """A success rate over n episodes with its 95% Wilson interval."""
+
+    successes: int
+    n: int
+
+    def __post_init__(self) -> None:
+        if self.n < 1 or not 0 <= self.successes <= self.n:
+            raise ValueError("need n >= 1 and 0 <= successes <= n")
+
+    @property
+    def rate(self) -> float:
+        return self.successes / self.n
+
+    @property
+    def interval(self) -> tuple[float, float]:
+        return wilson_interval(self.successes, self.n)
+
+    def to_dict(self) -> dict[str, float | int]:
+        return {"success_rate": self.rate, "n": self.n}
+
+
+def baseline_episodes(
+    env: RolloutEnv, policy: ChunkPolicy, task: str, seeds: Sequence[int], *, max_steps: int
+) -> list[bool]:
+    """Plain policy (temporal ensembling) success per seed."""
+    return [
+        run_episode(env, policy, seed=s, episode_index=i, task=task, max_steps=max_steps).meta.success
+        for i, s in enumerate(seeds)
+    ]
+
+
+def make_session(
+    policy: ChunkPolicy, calibration: Calibration, db: CheckpointDB | None, config: SafeguardConfig
+) -> SafeguardSession:
+    """A session for this policy; refuses a calibration or DB pinned to another policy."""
+    digest = policy.spec.digest
+    if calibration.policy_digest != digest:
+        raise ValueError("calibration was computed for another policy")
+    if db is not None and db.policy_digest != digest:
+        raise ValueError("checkpoint DB was built for another policy")
+    return SafeguardSession(config, calibration, db)

@@ -1,0 +1,89 @@
+"""Reduced-size runs of every ``rewind eval`` command on the shipped pick_place/act policy.
+
+Tiny episode counts: they check the pipeline end to end (rollouts, thresholds, safeguarded
+episodes, JSON keys, markdown, figures), not the numbers.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from rewind.cli import main
+
+POLICY = Path("rewind/artifacts/pick_place/act")
+KEYS = {"tpr", "tnr", "balanced_accuracy", "n_success", "n_failure", "mean_detection_delay_s"}
+
+pytestmark = pytest.mark.skipif(not (POLICY / "manifest.json").exists(), reason="shipped policy missing")
+
+
+@pytest.fixture(scope="module")
+def dirs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("eval")
+    return root / "work", root / "results"
+
+
+def _run(*argv: str) -> None:
+    assert main(["eval", *argv]) == 0
+
+
+def test_detection_writes_every_method(dirs: tuple[Path, Path]) -> None:
+    work, out = dirs
+    _run(
+        "detection", "--task", "pick_place", "--policy", str(POLICY), "--episodes", "3",
+        "--calibration-episodes", "2", "--trim", "5", "--baseline-epochs", "1", "--clusters", "4",
+        "--fit-source", "rollouts", "--fit-episodes", "1", "--work", str(work), "--out", str(out),
+    )  # fmt: skip
+    doc = json.loads((out / "detection.json").read_text())
+    row = doc["pick_place/act"]
+    assert set(row) == {
+        "tide",
+        "tide_smoothed",
+        "tide_episode",
+        "fail_detect",
+        "rnd",
+        "clustering",
+        "mahalanobis",
+    }
+    for r in row.values():
+        assert set(r) == KEYS
+        assert r["n_success"] + r["n_failure"] == 3
+    assert (out / "figures" / "tide_pick_place_act.png").stat().st_size > 0
+    assert "| `tide` |" in (out / "detection_pick_place_act.md").read_text()
+
+
+def test_success_and_ablations(dirs: tuple[Path, Path]) -> None:
+    work, out = dirs
+    _run(
+        "success", "--task", "pick_place", "--policy", str(POLICY), "--episodes", "2",
+        "--work", str(work), "--out", str(out),
+    )  # fmt: skip
+    doc = json.loads((out / "success.json").read_text())
+    assert set(doc) == {"pick_place/act/none", "pick_place/act/perturb"}
+    for cell in doc.values():
+        assert set(cell) == {"baseline", "rewind"}
+        assert cell["baseline"]["n"] == cell["rewind"]["n"] == 2
+        assert 0.0 <= cell["rewind"]["success_rate"] <= 1.0
+    _run(
+        "ablations", "--task", "pick_place", "--policy", str(POLICY), "--episodes", "1",
+        "--only", "peak_gap_s,respawn_target", "--work", str(work), "--out", str(out),
+    )  # fmt: skip
+    abl = json.loads((out / "ablations.json").read_text())["pick_place/act/perturb"]
+    assert set(abl["peak_gap_s"]) == {"0.5", "1", "2"}
+    assert len(abl["respawn_target"]) == 3
+    assert abl["not_run"]
+
+
+def test_timing_and_report(dirs: tuple[Path, Path]) -> None:
+    _, out = dirs
+    _run("timing", "--policy", str(POLICY), "--steps", "50", "--repeats", "2", "--out", str(out))
+    doc = json.loads((out / "timing.json").read_text())
+    for case in doc["cases"].values():
+        assert {"tide", "cosine_similarity", "slot_bookkeeping", "total"} <= set(case)
+    _run("report", "--out", str(out))
+    text = (out / "README.md").read_text()
+    assert "## Detection" in text
+    assert "## Task success" in text
+    assert "## Timing" in text

@@ -1,0 +1,88 @@
+"""Unit tests of the evaluation pieces that need no policy: thresholds, rates, timing, README."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rewind.eval.detection import Thresholding, fit_threshold
+from rewind.eval.success import Rate
+from rewind.eval.tables import write_readme
+from rewind.eval.timing import TimingCase, time_stages
+from rewind.tide import TideSettings
+
+TIDE = TideSettings(np.ones(3, np.float32))
+
+
+def test_pooled_threshold_is_the_conformal_quantile_when_supported() -> None:
+    rng = np.random.default_rng(0)
+    series = [rng.random(1200) for _ in range(2)]
+    thr = fit_threshold(series, Thresholding.POOLED, alpha=0.01, trim=10, tide=TIDE, chunk_size=4)
+    scores = np.concatenate([s[10:-10] for s in series])
+    k = math.ceil((scores.size + 1) * 0.99)
+    assert thr.value == pytest.approx(np.sort(scores)[k - 1])
+    assert thr.alpha_effective == 0.01
+    assert thr.n_scores == scores.size
+
+
+def test_unsupported_alpha_falls_back_to_the_largest_score_and_says_so() -> None:
+    series = [np.array([0.1, 0.2, 0.9, 0.3]), np.array([0.4, 0.5, 0.2, 0.1])]
+    thr = fit_threshold(series, Thresholding.EPISODE_MAX, alpha=0.001, trim=0, tide=TIDE, chunk_size=4)
+    assert thr.value == 0.9
+    assert thr.alpha_effective == pytest.approx(1 / 3)
+
+
+def test_time_varying_band_is_finite_and_per_step() -> None:
+    rng = np.random.default_rng(1)
+    series = [np.linspace(0, 1, 50) + 0.1 * rng.random(50) for _ in range(6)]
+    thr = fit_threshold(series, Thresholding.TIME_VARYING, alpha=0.001, trim=2, tide=TIDE, chunk_size=4)
+    assert thr.band is not None
+    assert thr.band.shape == (50,)
+    assert np.isfinite(thr.band).all()
+    # The band covers every calibration curve past the trim (h is their max exceedance here).
+    for s in series[3:]:
+        assert (s[2:-2] <= thr.band[2:-2] + 1e-12).all()
+
+
+def test_rate_interval_contains_the_rate() -> None:
+    r = Rate(7, 10)
+    lo, hi = r.interval
+    assert lo < r.rate < hi
+    assert r.to_dict() == {"success_rate": 0.7, "n": 10}
+    with pytest.raises(ValueError, match="n >= 1"):
+        Rate(3, 2)
+
+
+def test_timing_reports_every_stage() -> None:
+    st = time_stages(TimingCase(10, 7, 16, 2), steps=50, repeats=2)
+    assert set(st) == {"tide", "cosine_similarity", "slot_bookkeeping", "session_step", "total"}
+    assert all(v.mean_us > 0 for v in st.values())
+    parts = st["tide"].mean_us + st["cosine_similarity"].mean_us + st["slot_bookkeeping"].mean_us
+    assert st["total"].mean_us == pytest.approx(parts)
+
+
+def test_readme_checks_targets_from_the_json(tmp_path: Path) -> None:
+    row = {
+        "tpr": 1.0,
+        "tnr": 0.9,
+        "balanced_accuracy": 0.95,
+        "n_success": 10,
+        "n_failure": 5,
+        "mean_detection_delay_s": 0.5,
+    }
+    low = {**row, "balanced_accuracy": 0.6}
+    (tmp_path / "detection.json").write_text(json.dumps({"pick_place/act": {"tide": row, "rnd": low}}))
+    succ = {"baseline": {"success_rate": 0.5, "n": 10}, "rewind": {"success_rate": 0.6, "n": 10}}
+    (tmp_path / "success.json").write_text(json.dumps({"pick_place/act/none": succ}))
+    text = write_readme(tmp_path).read_text()
+    assert (
+        "`tide` average balanced accuracy 0.950 (target >= 0.95: met); above every baseline on average: yes"
+        in text
+    )
+    assert "success lift, none: +10.0 pp" in text
+    assert "missed" in text
+    assert (tmp_path / "figures" / "success_bars.png").exists()
