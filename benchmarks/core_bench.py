@@ -23,68 +23,24 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+import numpy.typing as npt  # noqa: E402
 
-from rewind.conformal import Calibration, CalibrationMode  # noqa: E402
-from rewind.safeguard import SafeguardConfig, SafeguardSession  # noqa: E402
-from rewind.slots import SlotTracker  # noqa: E402
-from rewind.templates import CheckpointDB, normalize_rows  # noqa: E402
-from rewind.tide import TideSettings, TideStatistic, tide_step  # noqa: E402
+from rewind.eval.timing import TimingCase, stage_samples  # noqa: E402
 
 CASES = [(k, 14, d, s) for k in (50, 100) for d in (128, 512) for s in (4, 16)]
-POOL = 64  # distinct precomputed inputs, cycled (generation is not what we time)
 
 
-def _median_us(ns: list[int]) -> float:
-    return round(float(np.median(ns)) / 1000.0, 3)
+def _median_us(ns: npt.ArrayLike) -> float:
+    return round(float(np.median(np.asarray(ns))) / 1000.0, 3)
 
 
 def run_case(
     k: int, d_act: int, d_feat: int, n_slots: int, steps: int, seed: int = 0
 ) -> dict[str, float | int]:
-    rng = np.random.default_rng(seed)
-    ref = np.cumsum(rng.normal(scale=0.01, size=(steps + k + POOL, d_act)), axis=0).astype(np.float32)
-    chunks = np.stack([ref[i : i + k] + 0.001 * rng.standard_normal((k, d_act)) for i in range(POOL)]).astype(
-        np.float32
-    )
-    feats = rng.normal(size=(POOL, d_feat)).astype(np.float32)
-    positions = ref[:POOL].copy()
-    tide = TideSettings(np.full(d_act, 0.5, np.float32))
-    cal = Calibration(CalibrationMode.POOLED, 0.001, 10_000, 1e6, 30, tide, k, "bench")
-    db = CheckpointDB(
-        tuple(f"slot_{i}" for i in range(n_slots)),
-        normalize_rows(rng.normal(size=(n_slots, d_feat))),
-        "bench",
-    )
-
-    # Stage timings on the library pieces the session composes.
-    agg = tide.make_aggregator(k)
-    stat = TideStatistic(tide, k)
-    tracker = SlotTracker(db.templates, 30, d_act)
-    action = np.empty(d_act, np.float32)
-    t_tide, t_cos, t_slots = [], [], []
-    clock = time.perf_counter_ns
-    for t in range(steps):
-        c, f = chunks[t % POOL], feats[t % POOL]
-        t0 = clock()
-        tide_step(agg, stat, c, action)
-        t1 = clock()
-        sims = tracker.similarities(f)
-        t2 = clock()
-        tracker.record(sims, action, t)
-        t3 = clock()
-        t_tide.append(t1 - t0)
-        t_cos.append(t2 - t1)
-        t_slots.append(t3 - t2)
-
-    session = SafeguardSession(SafeguardConfig(), cal, db)
-    t_step = []
-    for t in range(steps):
-        i = t % POOL
-        t0 = clock()
-        session.step(chunks[i], feats[i], positions[i])
-        t_step.append(clock() - t0)
+    r = stage_samples(TimingCase(k, d_act, d_feat, n_slots), steps, seed)
+    session = r.session
     half = steps // 2
-
+    clock = time.perf_counter_ns
     t_to, t_from = [], []
     for _ in range(min(steps, 10_000)):
         t0 = clock()
@@ -99,13 +55,13 @@ def run_case(
         "feature_dim": d_feat,
         "slots": n_slots,
         "steps": steps,
-        "tide_us": _median_us(t_tide),
-        "cosine_us": _median_us(t_cos),
-        "slots_us": _median_us(t_slots),
-        "step_us": _median_us(t_step),
-        "step_p99_us": round(float(np.percentile(t_step, 99)) / 1000.0, 3),
-        "step_us_first_half": _median_us(t_step[:half]),
-        "step_us_second_half": _median_us(t_step[half:]),
+        "tide_us": _median_us(r.tide_ns),
+        "cosine_us": _median_us(r.cosine_ns),
+        "slots_us": _median_us(r.slots_ns),
+        "step_us": _median_us(r.step_ns),
+        "step_p99_us": round(float(np.percentile(r.step_ns, 99)) / 1000.0, 3),
+        "step_us_first_half": _median_us(r.step_ns[:half]),
+        "step_us_second_half": _median_us(r.step_ns[half:]),
         "to_bytes_us": _median_us(t_to),
         "load_bytes_us": _median_us(t_from),
         "state_bytes": len(blob),

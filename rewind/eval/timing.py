@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from rewind.conformal import Calibration, CalibrationMode
 from rewind.safeguard import SafeguardConfig, SafeguardSession
@@ -47,7 +48,23 @@ class TimingCase:
             raise ValueError("all sizes must be >= 1")
 
 
-def _one_repeat(case: TimingCase, steps: int, seed: int) -> dict[str, float]:
+@dataclass(frozen=True, slots=True)
+class StageSamples:
+    """Raw per-step times in ns, (steps,) int64 each, and the session after its timed steps."""
+
+    tide_ns: npt.NDArray[np.int64]
+    cosine_ns: npt.NDArray[np.int64]
+    slots_ns: npt.NDArray[np.int64]
+    step_ns: npt.NDArray[np.int64]
+    session: SafeguardSession
+
+
+def stage_samples(case: TimingCase, steps: int, seed: int = 0) -> StageSamples:
+    """Time each stage, then the whole session step, over ``steps`` steps of realistic inputs.
+
+    Inputs: a slowly drifting plan with small chunk noise (no alarm fires: the threshold is above
+    any score, so the common ACT path is what is timed; a respawn is a rare branch).
+    """
     k, d, f, s = case.chunk, case.action_dim, case.feature_dim, case.slots
     rng = np.random.default_rng(seed)
     ref = np.cumsum(rng.normal(scale=0.01, size=(k + POOL, d)), axis=0).astype(np.float32)
@@ -62,7 +79,7 @@ def _one_repeat(case: TimingCase, steps: int, seed: int) -> dict[str, float]:
     tracker = SlotTracker(templates, 30, d)
     action = np.empty(d, np.float32)
     clock = time.perf_counter_ns
-    t_tide, t_cos, t_slot = np.empty(steps), np.empty(steps), np.empty(steps)
+    t_tide, t_cos, t_slot = (np.empty(steps, np.int64) for _ in range(3))
     for t in range(steps):
         c, ft = chunks[t % POOL], feats[t % POOL]
         t0 = clock()
@@ -73,21 +90,25 @@ def _one_repeat(case: TimingCase, steps: int, seed: int) -> dict[str, float]:
         tracker.record(sims, action, t)
         t3 = clock()
         t_tide[t], t_cos[t], t_slot[t] = t1 - t0, t2 - t1, t3 - t2
-    # Threshold above any score: time the ACT path every step (a respawn is a rare branch).
     cal = Calibration(CalibrationMode.POOLED, 0.001, 10_000, 1e9, 30, tide, k, "timing")
     db = CheckpointDB(tuple(f"slot_{i}" for i in range(s)), templates, "timing")
     session = SafeguardSession(SafeguardConfig(gripper_dims=()), cal, db)
-    t_step = np.empty(steps)
+    t_step = np.empty(steps, np.int64)
     for t in range(steps):
         i = t % POOL
         t0 = clock()
         session.step(chunks[i], feats[i], ref[i])
         t_step[t] = clock() - t0
+    return StageSamples(t_tide, t_cos, t_slot, t_step, session)
+
+
+def _one_repeat(case: TimingCase, steps: int, seed: int) -> dict[str, float]:
+    r = stage_samples(case, steps, seed)
     med = {
-        "tide": np.median(t_tide),
-        "cosine_similarity": np.median(t_cos),
-        "slot_bookkeeping": np.median(t_slot),
-        "session_step": np.median(t_step),
+        "tide": np.median(r.tide_ns),
+        "cosine_similarity": np.median(r.cosine_ns),
+        "slot_bookkeeping": np.median(r.slots_ns),
+        "session_step": np.median(r.step_ns),
     }
     return {key: float(v) / 1000.0 for key, v in med.items()}
 
