@@ -6,9 +6,11 @@ import logging
 
 from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
 from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
+from services.common.metrics import MetricsHttpServer
 from services.common.server import GrpcServer
 from services.safeguard.artifacts import ArtifactResolver
 from services.safeguard.inference_client import InferenceClient
+from services.safeguard.metrics import SafeguardMetrics
 from services.safeguard.redis_store import RedisSessionStore
 from services.safeguard.servicer import SafeguardServicer
 from services.safeguard.sessions import SessionManager
@@ -37,9 +39,13 @@ class SafeguardServer:
     def __init__(self, settings: SafeguardSettings, manager: SessionManager) -> None:
         self.settings = settings
         self.manager = manager
+        self.metrics = SafeguardMetrics()
+        self.metrics_http: MetricsHttpServer | None = None
         self.grpc = GrpcServer(settings)
         self.grpc.add_service(
-            sg_grpc.add_SafeguardServiceServicer_to_server, SafeguardServicer(manager), SERVICE_NAME
+            sg_grpc.add_SafeguardServiceServicer_to_server,
+            SafeguardServicer(manager, self.metrics),
+            SERVICE_NAME,
         )
 
     @property
@@ -48,6 +54,12 @@ class SafeguardServer:
 
     async def start(self) -> int:
         port = await self.grpc.start()
+        if self.settings.metrics_port is not None:
+            self.metrics_http = MetricsHttpServer(
+                self.metrics.render, host=self.settings.host, port=self.settings.metrics_port
+            )
+            self.metrics_http.start()
+            log.info("metrics listening", extra={"port": self.metrics_http.port})
         try:
             await self.manager.store.ping()
         except StoreUnavailable as exc:
@@ -59,6 +71,8 @@ class SafeguardServer:
     async def stop(self, grace_s: float | None = None) -> None:
         await self.grpc.stop(grace_s)
         await self.manager.aclose()
+        if self.metrics_http is not None:
+            self.metrics_http.stop()
 
 
 def create_server(

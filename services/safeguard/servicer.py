@@ -16,6 +16,7 @@ from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
 from services.common.convert import ConversionError
 from services.common.tensors import TensorError, decode_tensor
 from services.safeguard import convert
+from services.safeguard.metrics import SafeguardMetrics
 from services.safeguard.sessions import ErrorKind, SessionError, SessionManager
 
 log = logging.getLogger(__name__)
@@ -56,8 +57,9 @@ def _unary(
 
 
 class SafeguardServicer(sg_grpc.SafeguardServiceServicer):
-    def __init__(self, manager: SessionManager) -> None:
+    def __init__(self, manager: SessionManager, metrics: SafeguardMetrics | None = None) -> None:
         self._m = manager
+        self._metrics = metrics
 
     @_unary
     async def OpenSession(
@@ -74,6 +76,8 @@ class SafeguardServicer(sg_grpc.SafeguardServiceServicer):
         if not request.HasField("observation"):
             raise ConversionError("observation is required")
         result = await self._m.step(request.session_id, request.observation, request.deadline_ms)
+        if self._metrics is not None:
+            self._metrics.observe(result)
         resp = sg_pb2.StepResponse()
         convert.encode_decision(result, resp.decision, request.observation.step_index)
         return resp
@@ -112,6 +116,8 @@ class SafeguardServicer(sg_grpc.SafeguardServiceServicer):
             feature,  # type: ignore[arg-type]
             proprio,  # type: ignore[arg-type]
         )
+        if self._metrics is not None:
+            self._metrics.observe(result)
         resp = sg_pb2.EvaluateResponse()
         convert.encode_decision(result, resp.decision, request.step_index)
         return resp

@@ -38,6 +38,8 @@ class SafeguardSettings(GrpcServiceSettings):
     admin_token: SecretStr | None = None
     artifacts_dir: Path | None = None
     cache_dir: Path | None = None
+    # Prometheus text on http://<host>:<metrics_port>/metrics (None: off; 0: any free port).
+    metrics_port: int | None = Field(default=None, ge=0, le=65535)
     # Step deadline when the request says 0, and the most a request may ask for.
     default_deadline_ms: int = Field(default=33, gt=0)
     max_deadline_ms: int = Field(default=2_000, gt=0)

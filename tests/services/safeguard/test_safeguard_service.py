@@ -301,3 +301,31 @@ async def test_step_holds_at_the_current_position_when_inference_is_down(stack):
     assert info.summary.holds == 1
     assert info.summary.steps == 2
     assert d.kind == DecisionKind.HOLD
+
+
+async def test_metrics_endpoint_counts_steps_decisions_and_respawns(setup):
+    import asyncio
+    import urllib.request
+
+    server = create_server(SafeguardSettings(port=0, artifacts_dir=setup.root, metrics_port=0))
+    await server.start()
+    try:
+        async with aio_channel(server.address) as channel:
+            stub = sg_grpc.SafeguardServiceStub(channel)
+            opened = await stub.OpenSession(open_req())
+            steps = episode(setup, 70, jump_at=45)
+            ref = reference(setup, steps)
+            for t, (c, f, p) in enumerate(steps):
+                await stub.Evaluate(eval_req(opened.session_id, t, c, f, p))
+        assert server.metrics_http is not None
+        url = f"http://127.0.0.1:{server.metrics_http.port}/metrics"
+        text = await asyncio.to_thread(lambda: urllib.request.urlopen(url, timeout=5).read().decode())
+    finally:
+        await server.stop(0)
+    assert "rewind_safeguard_step_seconds_count 70" in text
+    assert 'rewind_safeguard_step_seconds_bucket{le="+Inf"} 70' in text
+    n_respawn_rows = sum(1 for r in ref if int(r.kind) == 2)
+    assert f'rewind_safeguard_decisions_total{{kind="respawn"}} {n_respawn_rows}' in text
+    assert "rewind_safeguard_respawns_total 1" in text
+    assert f"rewind_safeguard_alarms_total {sum(r.failing for r in ref)}" in text
+    assert "rewind_safeguard_inference_seconds_count" not in text  # Evaluate runs no inference
