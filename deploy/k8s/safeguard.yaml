@@ -15,6 +15,11 @@ spec:
       labels:
         app.kubernetes.io/name: safeguard
         app.kubernetes.io/part-of: rewind
+      annotations:
+        # Each replica exports its own counters and latency histograms.
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9102"
+        prometheus.io/path: /metrics
     spec:
       securityContext:
         runAsNonRoot: true
@@ -30,6 +35,8 @@ spec:
           ports:
             - name: grpc
               containerPort: 50052
+            - name: metrics
+              containerPort: 9102
           envFrom:
             - configMapRef:
                 name: rewind-config
@@ -38,6 +45,8 @@ spec:
               value: 0.0.0.0
             - name: REWIND_SAFEGUARD_PORT
               value: "50052"
+            - name: REWIND_SAFEGUARD_METRICS_PORT
+              value: "9102"
             - name: REWIND_SAFEGUARD_AUTH_TOKEN
               valueFrom:
                 secretKeyRef:
