@@ -18,6 +18,21 @@ ImageArray = npt.NDArray[np.uint8]
 
 
 @dataclass(frozen=True, slots=True)
+class CameraSpec:
+    """A camera: its frames are (height, width, 3) uint8 RGB (the sim's, a robot's, a policy's)."""
+
+    name: str
+    height: int
+    width: int
+
+    def __post_init__(self) -> None:
+        if not self.name or not self.name.isidentifier():
+            raise ValueError(f"camera name must be a non-empty identifier, got {self.name!r}")
+        if self.height <= 0 or self.width <= 0:
+            raise ValueError(f"camera {self.name!r} size must be positive, got {self.height}x{self.width}")
+
+
+@dataclass(frozen=True, slots=True)
 class Observation:
     """One control-step observation.
 

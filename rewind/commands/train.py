@@ -72,7 +72,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rewind.policies.base import CameraSpec, PolicyKind
+    from rewind.policies.base import PolicyKind
     from rewind.policies.configuration_act import ACTConfig, Backbone
     from rewind.policies.datasets import load_training_data
     from rewind.policies.training import TrainConfig, train_policy
@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
     use_env = args.environment_state if args.environment_state is not None else not data.cameras
     if use_env and data.environment_state_dim == 0:
         raise SystemExit(f"{args.dataset} has no observation.environment_state")
-    cams = tuple(CameraSpec(c.name, c.height, c.width) for c in data.cameras)
+    cams = data.cameras
     cfg = ACTConfig(
         kind=PolicyKind(POLICIES[args.policy]),
         state_dim=len(data.metadata.state_names),

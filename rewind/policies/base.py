@@ -16,7 +16,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from rewind.observation import Observation
+from rewind.observation import CameraSpec, Observation
+
+__all__ = ["CameraSpec", "ChunkPolicy", "PolicyKind", "PolicySpec"]
 
 _DIGEST_RE = re.compile(r"^[0-9a-f]{64}$")
 
@@ -26,21 +28,6 @@ class PolicyKind(enum.StrEnum):
 
     ACT_CVAE = "act_cvae"
     ACT_FLOW = "act_flow"
-
-
-@dataclass(frozen=True, slots=True)
-class CameraSpec:
-    """A camera the policy reads: images arrive as (height, width, 3) uint8 RGB."""
-
-    name: str
-    height: int
-    width: int
-
-    def __post_init__(self) -> None:
-        if not self.name or not self.name.isidentifier():
-            raise ValueError(f"camera name must be a non-empty identifier, got {self.name!r}")
-        if self.height <= 0 or self.width <= 0:
-            raise ValueError(f"camera {self.name!r} size must be positive, got {self.height}x{self.width}")
 
 
 @dataclass(frozen=True, slots=True)

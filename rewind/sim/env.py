@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 import numpy.typing as npt
 
-from rewind.observation import Observation
+from rewind.observation import CameraSpec, Observation
 from rewind.sim.ik import ArmIK, top_down_rotation
 from rewind.sim.perturbations import PERTURBATIONS, Perturbation, PerturbationState, perturbations_for
 from rewind.sim.piper import GRIPPER_MAX_OPENING, JOINT_LOWER, JOINT_UPPER
@@ -24,19 +24,6 @@ SUBSTEPS = 15
 TASKS: tuple[str, ...] = tuple(TASK_TYPES)
 
 FloatArray = npt.NDArray[np.float32]
-
-
-@dataclass(frozen=True, slots=True)
-class CameraSpec:
-    """One camera: frames are (height, width, 3) uint8."""
-
-    name: str
-    height: int
-    width: int
-
-    def __post_init__(self) -> None:
-        if self.height <= 0 or self.width <= 0:
-            raise ValueError(f"camera {self.name!r} needs a positive size, got {self.height}x{self.width}")
 
 
 @dataclass(frozen=True, slots=True)
