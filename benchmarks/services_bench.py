@@ -11,6 +11,7 @@ CPU and the numbers are pessimistic for a deployment where the robot is another 
   artifacts (K 50, D 14, d 128), which is exactly the safeguard's own overhead.
 - sessions_30hz: the largest number of concurrent sessions one safeguard serves over Evaluate at
   30 Hz each with no reply later than 33 ms, probed in steps of 10 for 3 s each.
+  sessions_30hz_stream: the same with each robot on one StreamEvaluate stream (no per-call setup).
 - inference_batching_speedup_32: throughput with 32 concurrent clients / one request at a time.
 """
 
@@ -27,6 +28,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -34,7 +36,7 @@ from rewind.api.v1 import inference_service_pb2 as inf_pb2
 from rewind.api.v1 import inference_service_pb2_grpc as inf_grpc
 from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
 from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
-from rewind.commands.localstack import stage_artifacts
+from rewind.commands.localstack import ServiceProcess, free_port, stage_artifacts, wait_grpc_serving
 from rewind.conformal import Calibration, CalibrationMode
 from rewind.observation import Observation
 from rewind.templates import CheckpointDB, normalize_rows
@@ -53,29 +55,19 @@ def _percentiles(ms: list[float]) -> tuple[float, float]:
     return float(np.percentile(a, 50)), float(np.percentile(a, 99))
 
 
-def _spawn(module: str, env: dict[str, str]) -> tuple[subprocess.Popen[str], str]:
-    proc = subprocess.Popen(
-        [sys.executable, "-m", module], cwd=REPO, env={**os.environ, **env}, stderr=subprocess.PIPE, text=True
-    )
-    assert proc.stderr is not None
-    for line in proc.stderr:
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if rec.get("msg") == "grpc server listening":
-            addr = rec["address"]
-            if module == "services.inference":  # serving only after the policies loaded
-                for line2 in proc.stderr:
-                    if "policies loaded" in line2:
-                        break
-            return proc, addr
-    raise RuntimeError(f"{module} exited with {proc.wait()}")
-
-
-def _stop(proc: subprocess.Popen[str]) -> None:
-    proc.terminate()
-    proc.wait(timeout=20)
+def _spawn(name: str, module: str, env: dict[str, str], log_dir: Path) -> tuple[ServiceProcess, str]:
+    """Start ``python -m module`` with its log in a file (a pipe nobody reads would fill and block
+    the server mid-run) and wait until its health service reports SERVING."""
+    prefix = module.split(".")[-1].upper()
+    port = free_port()
+    proc = ServiceProcess(name, module, {**env, f"REWIND_{prefix}_PORT": str(port)}, log_dir)
+    address = f"127.0.0.1:{port}"
+    try:
+        wait_grpc_serving(proc, address, timeout_s=120)
+    except Exception:
+        proc.stop()
+        raise
+    return proc, address
 
 
 def _artifacts(root: Path, digest: str) -> None:
@@ -170,7 +162,11 @@ def bench_tick(address: str, observations: list[Observation], db: str, cal: str)
     return _percentiles(ms)
 
 
-async def _sessions_at(address: str, n: int, seconds: float = 3.0) -> tuple[bool, float]:
+async def _sessions_at(
+    address: str, n: int, seconds: float = 3.0, stream: bool = False
+) -> tuple[bool, float]:
+    """n robots at 30 Hz for ``seconds``: (no reply later than 33 ms, p99 ms). ``stream``: each robot
+    keeps one StreamEvaluate call open instead of a unary Evaluate per step."""
     period = 1 / 30
     async with aio_channel(address) as ch:
         stub = sg_grpc.SafeguardServiceStub(ch)
@@ -191,20 +187,33 @@ async def _sessions_at(address: str, n: int, seconds: float = 3.0) -> tuple[bool
         warmup = 15  # the first half second is not counted (connection and cache warm-up)
         latencies: list[float] = []
         # Built before the clock starts so that building them never stalls the event loop mid-run.
-        all_reqs = [_eval_requests(sid, steps + warmup) for sid in sids]
+        all_reqs: list[list[Any]] = [_eval_requests(sid, steps + warmup) for sid in sids]
+        if stream:
+            all_reqs = [
+                [sg_pb2.StreamEvaluateRequest.FromString(r.SerializeToString()) for r in rs]
+                for rs in all_reqs
+            ]
         t_start = time.perf_counter() + 0.1
 
-        async def robot(i: int, reqs: list[sg_pb2.EvaluateRequest]) -> None:
+        async def robot(i: int, reqs: list[Any]) -> None:
             start = t_start + i * period / n  # spread the robots over the period
+            # No request iterator: the robot writes each step when its clock ticks.
+            call = stub.StreamEvaluate() if stream else None  # type: ignore[call-arg]
             for t, r in enumerate(reqs):
                 due = start + t * period
                 delay = due - time.perf_counter()
                 if delay > 0:
                     await asyncio.sleep(delay)  # the 30 Hz clock of the simulated robot
                 t0 = time.perf_counter()
-                await stub.Evaluate(r)
+                if call is None:
+                    await stub.Evaluate(r)
+                else:
+                    await call.write(r)  # the same fields: StreamEvaluateRequest mirrors EvaluateRequest
+                    await call.read()
                 if t >= warmup:
                     latencies.append((time.perf_counter() - t0) * 1000)
+            if call is not None:
+                await call.done_writing()
 
         await asyncio.gather(*(robot(i, r) for i, r in enumerate(all_reqs)))
         for s in sids:
@@ -213,11 +222,12 @@ async def _sessions_at(address: str, n: int, seconds: float = 3.0) -> tuple[bool
     return worst <= 33.0, float(np.percentile(latencies, 99))
 
 
-def bench_sessions(address: str) -> tuple[int, float]:
+def bench_sessions(address: str, stream: bool = False) -> tuple[int, float]:
     best, best_p99 = 0, float("nan")
     for n in range(10, 1001, 10):
-        ok, p99 = asyncio.run(_sessions_at(address, n))
-        log.info("%d sessions at 30 Hz: %s (p99 %.2f ms)", n, "ok" if ok else "missed", p99)
+        ok, p99 = asyncio.run(_sessions_at(address, n, stream=stream))
+        log.info("%d sessions at 30 Hz over %s: %s (p99 %.2f ms)", n, "StreamEvaluate" if stream else "Evaluate",
+                 "ok" if ok else "missed", p99)  # fmt: skip
         if not ok:
             break
         best, best_p99 = n, p99
@@ -253,32 +263,42 @@ def main() -> int:
         log.error("redis-server is required (make setup installs it)")
         return 1
     tmp = Path(tempfile.mkdtemp(prefix="rewind-bench-"))
-    procs: list[subprocess.Popen[str]] = []
+    procs: list[ServiceProcess] = []
+    logs = tmp / "logs"
+    logs.mkdir()
     try:
         load_start = os.getloadavg()[0]
         # An Evaluate-only safeguard pins the policy digest from the calibration; any digest will do.
         _artifacts(tmp / "artifacts", hashlib.sha256(b"services-bench").hexdigest())
         shipped = REPO / "rewind" / "artifacts" / "pick_place" / "act"
         stage_artifacts(shipped, tmp / "artifacts", "shipped", "calibration/smoothed/pooled.json")
-        base = {"REWIND_SAFEGUARD_PORT": "0", "REWIND_SAFEGUARD_ARTIFACTS_DIR": str(tmp / "artifacts"),
+        base = {"REWIND_SAFEGUARD_ARTIFACTS_DIR": str(tmp / "artifacts"),
                 "REWIND_SAFEGUARD_LOG_LEVEL": "INFO"}  # fmt: skip
-        sg, sg_addr = _spawn("services.safeguard", base)  # Evaluate only: the safeguard's own cost
+        sg, sg_addr = _spawn(
+            "safeguard", "services.safeguard", base, logs
+        )  # Evaluate only: the safeguard's own cost
         procs.append(sg)
         step_p50, step_p99 = bench_step(sg_addr)
         sessions, sessions_p99 = bench_sessions(sg_addr)
-        _stop(sg)
+        stream_sessions, stream_p99 = bench_sessions(sg_addr, stream=True)
+        sg.stop()
         procs.remove(sg)
-        inf, inf_addr = _spawn("services.inference", {"REWIND_INFERENCE_PORT": "0",
+        inf, inf_addr = _spawn("inference", "services.inference", {
                                "REWIND_INFERENCE_POLICIES": str(shipped), "REWIND_INFERENCE_TORCH_THREADS": "1",
-                               "REWIND_INFERENCE_LOG_LEVEL": "INFO"})  # fmt: skip
+                               "REWIND_INFERENCE_LOG_LEVEL": "INFO"}, logs)  # fmt: skip
         procs.append(inf)
-        sgi, sgi_addr = _spawn("services.safeguard", {**base, "REWIND_SAFEGUARD_INFERENCE_TARGET": inf_addr})
+        sgi, sgi_addr = _spawn(
+            "safeguard-inference",
+            "services.safeguard",
+            {**base, "REWIND_SAFEGUARD_INFERENCE_TARGET": inf_addr},
+            logs,
+        )
         procs.append(sgi)
         observations = _sim_observations(650)
         tick_p50, tick_p99 = bench_tick(sgi_addr, observations, "shipped", "shipped")
         one = asyncio.run(_inference_throughput(inf_addr, 1, observations[60]))
         many = asyncio.run(_inference_throughput(inf_addr, 32, observations[60]))
-        port = str(_free_port())
+        port = str(free_port())
         (tmp / "redis").mkdir()
         redis_proc = subprocess.Popen(
             [
@@ -297,8 +317,9 @@ def main() -> int:
         try:
             _wait_redis(int(port))
             sgr, sgr_addr = _spawn(
-                "services.safeguard", {**base, "REWIND_SAFEGUARD_STATE_URL": f"redis://127.0.0.1:{port}/0"}
-            )
+                "safeguard-redis", "services.safeguard",
+                {**base, "REWIND_SAFEGUARD_STATE_URL": f"redis://127.0.0.1:{port}/0"}, logs,
+            )  # fmt: skip
             procs.append(sgr)
             _, step_redis_p99 = bench_step(sgr_addr)
         finally:
@@ -314,6 +335,8 @@ def main() -> int:
             "tick_p99_ms": round(tick_p99, 3),
             "sessions_30hz": sessions,
             "sessions_30hz_p99_ms": round(sessions_p99, 3) if sessions else None,
+            "sessions_30hz_stream": stream_sessions,
+            "sessions_30hz_stream_p99_ms": round(stream_p99, 3) if stream_sessions else None,
             "inference_batching_speedup_32": round(many / one, 2),
             "notes": (
                 "2-core machine; servers are separate processes, the load generator (one asyncio "
@@ -331,16 +354,8 @@ def main() -> int:
         return 0
     finally:
         for p in procs:
-            _stop(p)
+            p.stop()
         shutil.rmtree(tmp, ignore_errors=True)
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _wait_redis(port: int) -> None:

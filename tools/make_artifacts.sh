@@ -13,18 +13,19 @@ ACT_STEPS=${ACT_STEPS:-12000}
 FM_STEPS=${FM_STEPS:-10000}
 VISION_STEPS=${VISION_STEPS:-8000}
 EPISODES=${EPISODES:-50}
+THREADS=${THREADS:-1}  # torch threads for rollouts (1 leaves a core free on a 2-core box)
 
 ship() {  # ship <task> <name> <models dir> <dataset>
   local task=$1 name=$2 src=$3 data=$4 dst=rewind/artifacts/$1/$2
   rm -rf "$dst"
   $PY -m rewind.policies.export "$src" "$dst" --dtype float16
-  $R rollout --task "$task" --policy "$dst" --episodes "$EPISODES" --out "runs/$task/$name/eval" \
+  $R rollout --task "$task" --policy "$dst" --episodes "$EPISODES" --threads "$THREADS" --out "runs/$task/$name/eval" \
     --results results/policies.json
-  $R rollout --task "$task" --policy "$dst" --episodes "$EPISODES" --seed-start 300000 --out "runs/$task/$name/calib"
+  $R rollout --task "$task" --policy "$dst" --episodes "$EPISODES" --threads "$THREADS" --seed-start 300000 --out "runs/$task/$name/calib"
   $R calibrate --rollouts "runs/$task/$name/calib" --policy "$dst" --alpha 0.001 --out "$dst/calibration"
   $R calibrate --rollouts "runs/$task/$name/calib" --policy "$dst" --alpha 0.05 --out "$dst/calibration/alpha_0.05"
   # The smoothed statistic the demo alarms on (EMA 0.98), from its own held-out rollouts.
-  $R rollout --task "$task" --policy "$dst" --episodes 40 --seed-start 200000 --out "runs/$task/$name/calib_smoothed"
+  $R rollout --task "$task" --policy "$dst" --episodes 40 --threads "$THREADS" --seed-start 200000 --out "runs/$task/$name/calib_smoothed"
   $R calibrate --rollouts "runs/$task/$name/calib_smoothed" --policy "$dst" --alpha 0.001 --ema 0.98 \
     --modes pooled,episode_max --out "$dst/calibration/smoothed"
   $R build-db --dataset "$data" --policy "$dst" --keyframes heuristic --out "$dst/checkpoint_db"

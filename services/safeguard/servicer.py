@@ -13,6 +13,7 @@ import numpy as np
 
 from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
 from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
+from rewind.api.v1 import types_pb2
 from services.common.convert import ConversionError
 from services.common.tensors import TensorError, decode_tensor
 from services.safeguard import convert
@@ -99,10 +100,10 @@ class SafeguardServicer(sg_grpc.SafeguardServiceServicer):
                 await context.abort(code, message)
             yield sg_pb2.StreamStepsResponse(decision=step.decision)
 
-    @_unary
-    async def Evaluate(
-        self, request: sg_pb2.EvaluateRequest, context: grpc.aio.ServicerContext
-    ) -> sg_pb2.EvaluateResponse:
+    async def _evaluate(
+        self, request: sg_pb2.EvaluateRequest | sg_pb2.StreamEvaluateRequest, out: types_pb2.Decision
+    ) -> None:
+        """Decode, evaluate, and encode the decision into ``out`` (the response's own field)."""
         for name in ("chunk", "feature", "proprio"):
             if not request.HasField(name):
                 raise ConversionError(f"{name} is required")
@@ -118,9 +119,29 @@ class SafeguardServicer(sg_grpc.SafeguardServiceServicer):
         )
         if self._metrics is not None:
             self._metrics.observe(result)
+        convert.encode_decision(result, out, request.step_index)
+
+    @_unary
+    async def Evaluate(
+        self, request: sg_pb2.EvaluateRequest, context: grpc.aio.ServicerContext
+    ) -> sg_pb2.EvaluateResponse:
         resp = sg_pb2.EvaluateResponse()
-        convert.encode_decision(result, resp.decision, request.step_index)
+        await self._evaluate(request, resp.decision)
         return resp
+
+    async def StreamEvaluate(
+        self,
+        request_iterator: AsyncIterator[sg_pb2.StreamEvaluateRequest],
+        context: grpc.aio.ServicerContext,
+    ) -> AsyncIterator[sg_pb2.StreamEvaluateResponse]:
+        async for request in request_iterator:
+            resp = sg_pb2.StreamEvaluateResponse()
+            try:
+                await self._evaluate(request, resp.decision)
+            except Exception as exc:
+                code, message = _status(exc)
+                await context.abort(code, message)
+            yield resp
 
     @_unary
     async def GetSession(

@@ -330,6 +330,62 @@ class EvaluateResponse(_message.Message):
 Global___EvaluateResponse: _TypeAlias = EvaluateResponse  # noqa: Y015
 
 @_typing.final
+class StreamEvaluateRequest(_message.Message):
+    """The fields of EvaluateRequest, one message per control step."""
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    SESSION_ID_FIELD_NUMBER: _builtins.int
+    STEP_INDEX_FIELD_NUMBER: _builtins.int
+    CHUNK_FIELD_NUMBER: _builtins.int
+    FEATURE_FIELD_NUMBER: _builtins.int
+    PROPRIO_FIELD_NUMBER: _builtins.int
+    session_id: _builtins.str
+    step_index: _builtins.int
+    @_builtins.property
+    def chunk(self) -> _types_pb2.Tensor: ...
+    @_builtins.property
+    def feature(self) -> _types_pb2.Tensor: ...
+    @_builtins.property
+    def proprio(self) -> _types_pb2.Tensor: ...
+    def __init__(
+        self,
+        *,
+        session_id: _builtins.str = ...,
+        step_index: _builtins.int = ...,
+        chunk: _types_pb2.Tensor | None = ...,
+        feature: _types_pb2.Tensor | None = ...,
+        proprio: _types_pb2.Tensor | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _typing.Literal["chunk", b"chunk", "feature", b"feature", "proprio", b"proprio"]  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["chunk", b"chunk", "feature", b"feature", "proprio", b"proprio", "session_id", b"session_id", "step_index", b"step_index"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___StreamEvaluateRequest: _TypeAlias = StreamEvaluateRequest  # noqa: Y015
+
+@_typing.final
+class StreamEvaluateResponse(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    DECISION_FIELD_NUMBER: _builtins.int
+    @_builtins.property
+    def decision(self) -> _types_pb2.Decision: ...
+    def __init__(
+        self,
+        *,
+        decision: _types_pb2.Decision | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _typing.Literal["decision", b"decision"]  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["decision", b"decision"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___StreamEvaluateResponse: _TypeAlias = StreamEvaluateResponse  # noqa: Y015
+
+@_typing.final
 class GetSessionRequest(_message.Message):
     DESCRIPTOR: _descriptor.Descriptor
 

@@ -55,6 +55,11 @@ class SafeguardServiceStub:
                 request_serializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.EvaluateRequest.SerializeToString,
                 response_deserializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.EvaluateResponse.FromString,
                 _registered_method=True)
+        self.StreamEvaluate = channel.stream_stream(
+                '/rewind.api.v1.SafeguardService/StreamEvaluate',
+                request_serializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.StreamEvaluateRequest.SerializeToString,
+                response_deserializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.StreamEvaluateResponse.FromString,
+                _registered_method=True)
         self.GetSession = channel.unary_unary(
                 '/rewind.api.v1.SafeguardService/GetSession',
                 request_serializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.GetSessionRequest.SerializeToString,
@@ -98,6 +103,14 @@ class SafeguardServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def StreamEvaluate(self, request_iterator, context):
+        """Same semantics as Evaluate over one bidirectional stream (one response per request, in order):
+        the cheap path for a fleet of bring-your-own-policy robots, with no per-call setup.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
     def GetSession(self, request, context):
         """Missing associated documentation comment in .proto file."""
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
@@ -132,6 +145,11 @@ def add_SafeguardServiceServicer_to_server(servicer, server):
                     servicer.Evaluate,
                     request_deserializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.EvaluateRequest.FromString,
                     response_serializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.EvaluateResponse.SerializeToString,
+            ),
+            'StreamEvaluate': grpc.stream_stream_rpc_method_handler(
+                    servicer.StreamEvaluate,
+                    request_deserializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.StreamEvaluateRequest.FromString,
+                    response_serializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.StreamEvaluateResponse.SerializeToString,
             ),
             'GetSession': grpc.unary_unary_rpc_method_handler(
                     servicer.GetSession,
@@ -253,6 +271,33 @@ class SafeguardService:
             '/rewind.api.v1.SafeguardService/Evaluate',
             rewind_dot_api_dot_v1_dot_safeguard__service__pb2.EvaluateRequest.SerializeToString,
             rewind_dot_api_dot_v1_dot_safeguard__service__pb2.EvaluateResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def StreamEvaluate(request_iterator,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.stream_stream(
+            request_iterator,
+            target,
+            '/rewind.api.v1.SafeguardService/StreamEvaluate',
+            rewind_dot_api_dot_v1_dot_safeguard__service__pb2.StreamEvaluateRequest.SerializeToString,
+            rewind_dot_api_dot_v1_dot_safeguard__service__pb2.StreamEvaluateResponse.FromString,
             options,
             channel_credentials,
             insecure,

@@ -40,6 +40,10 @@ class SafeguardServiceStub:
     """Same semantics as Step over one bidirectional stream (one response per request, in order)."""
     Evaluate: _grpc.UnaryUnaryMultiCallable[_safeguard_service_pb2.EvaluateRequest, _safeguard_service_pb2.EvaluateResponse]
     """Bring-your-own-policy: the client ran the policy and sends chunk + feature + proprio."""
+    StreamEvaluate: _grpc.StreamStreamMultiCallable[_safeguard_service_pb2.StreamEvaluateRequest, _safeguard_service_pb2.StreamEvaluateResponse]
+    """Same semantics as Evaluate over one bidirectional stream (one response per request, in order):
+    the cheap path for a fleet of bring-your-own-policy robots, with no per-call setup.
+    """
     GetSession: _grpc.UnaryUnaryMultiCallable[_safeguard_service_pb2.GetSessionRequest, _safeguard_service_pb2.GetSessionResponse]
     CloseSession: _grpc.UnaryUnaryMultiCallable[_safeguard_service_pb2.CloseSessionRequest, _safeguard_service_pb2.CloseSessionResponse]
 
@@ -55,6 +59,10 @@ class SafeguardServiceAsyncStub(SafeguardServiceStub):
     """Same semantics as Step over one bidirectional stream (one response per request, in order)."""
     Evaluate: _aio.UnaryUnaryMultiCallable[_safeguard_service_pb2.EvaluateRequest, _safeguard_service_pb2.EvaluateResponse]  # type: ignore[assignment]
     """Bring-your-own-policy: the client ran the policy and sends chunk + feature + proprio."""
+    StreamEvaluate: _aio.StreamStreamMultiCallable[_safeguard_service_pb2.StreamEvaluateRequest, _safeguard_service_pb2.StreamEvaluateResponse]  # type: ignore[assignment]
+    """Same semantics as Evaluate over one bidirectional stream (one response per request, in order):
+    the cheap path for a fleet of bring-your-own-policy robots, with no per-call setup.
+    """
     GetSession: _aio.UnaryUnaryMultiCallable[_safeguard_service_pb2.GetSessionRequest, _safeguard_service_pb2.GetSessionResponse]  # type: ignore[assignment]
     CloseSession: _aio.UnaryUnaryMultiCallable[_safeguard_service_pb2.CloseSessionRequest, _safeguard_service_pb2.CloseSessionResponse]  # type: ignore[assignment]
 
@@ -91,6 +99,16 @@ class SafeguardServiceServicer(metaclass=_abc_1.ABCMeta):
         context: _ServicerContext,
     ) -> _typing.Union[_safeguard_service_pb2.EvaluateResponse, _abc.Awaitable[_safeguard_service_pb2.EvaluateResponse]]:
         """Bring-your-own-policy: the client ran the policy and sends chunk + feature + proprio."""
+
+    @_abc_1.abstractmethod
+    def StreamEvaluate(
+        self,
+        request_iterator: _MaybeAsyncIterator[_safeguard_service_pb2.StreamEvaluateRequest],
+        context: _ServicerContext,
+    ) -> _typing.Union[_abc.Iterator[_safeguard_service_pb2.StreamEvaluateResponse], _abc.AsyncIterator[_safeguard_service_pb2.StreamEvaluateResponse]]:
+        """Same semantics as Evaluate over one bidirectional stream (one response per request, in order):
+        the cheap path for a fleet of bring-your-own-policy robots, with no per-call setup.
+        """
 
     @_abc_1.abstractmethod
     def GetSession(

@@ -8,6 +8,7 @@ import math
 import os
 import subprocess
 import sys
+import threading
 
 import grpc
 import grpc.aio
@@ -98,6 +99,8 @@ def start_process(setup, redis_server) -> tuple[subprocess.Popen[str], str]:
         except json.JSONDecodeError:
             continue
         if record.get("msg") == "grpc server listening":
+            # Keep draining: a full pipe would block the server on its next log line.
+            threading.Thread(target=proc.stderr.read, daemon=True).start()
             return proc, record["address"]
     raise RuntimeError(f"safeguard exited with {proc.wait()}")
 

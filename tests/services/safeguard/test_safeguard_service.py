@@ -1,5 +1,5 @@
-"""The safeguard service over real gRPC (port 0): lifecycle over Evaluate, Step and StreamSteps,
-bad inputs with precise status codes and no change of state. Memory store; Redis is in
+"""The safeguard service over real gRPC (port 0): lifecycle over Evaluate, StreamEvaluate, Step and
+StreamSteps, bad inputs with precise status codes and no change of state. Memory store; Redis is in
 test_safeguard_redis.py."""
 
 from __future__ import annotations
@@ -117,6 +117,53 @@ async def test_evaluate_lifecycle_matches_the_core(safeguard, setup):
     with pytest.raises(grpc.aio.AioRpcError) as err:
         await safeguard.GetSession(sg_pb2.GetSessionRequest(session_id=opened.session_id), metadata=MD)
     assert err.value.code() == grpc.StatusCode.NOT_FOUND
+
+
+def stream_req(sid: str, t: int, chunk, feature, proprio) -> sg_pb2.StreamEvaluateRequest:
+    return sg_pb2.StreamEvaluateRequest(
+        session_id=sid,
+        step_index=t,
+        chunk=encode_tensor(chunk),
+        feature=encode_tensor(feature),
+        proprio=encode_tensor(proprio),
+    )
+
+
+async def test_stream_evaluate_matches_the_core_and_aborts_on_bad_input(safeguard, setup):
+    sid = (await safeguard.OpenSession(open_req(), metadata=MD)).session_id
+    steps = episode(setup, 70, jump_at=45)
+    ref = reference(setup, steps)
+
+    async def requests(upto: int):
+        for t, (c, f, p) in enumerate(steps[:upto]):
+            yield stream_req(sid, t, c, f, p)
+
+    streamed = [r.decision async for r in safeguard.StreamEvaluate(requests(60), metadata=MD)]
+    assert len(streamed) == 60
+    for t, d in enumerate(streamed):
+        same(d, ref[t])
+        assert d.step_index == t
+    assert types_pb2.DECISION_KIND_RESPAWN in [d.kind for d in streamed]
+
+    # A bad message ends the stream with its precise code; the session has not moved.
+    c, f, p = steps[60]
+
+    async def bad():
+        yield stream_req(sid, 60, c[:-1], f, p)
+
+    with pytest.raises(grpc.aio.AioRpcError) as err:
+        _ = [r async for r in safeguard.StreamEvaluate(bad(), metadata=MD)]
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "chunk" in (err.value.details() or "")
+    with pytest.raises(grpc.aio.AioRpcError) as err:
+        _ = [r async for r in safeguard.StreamEvaluate(requests(1))]  # no token
+    assert err.value.code() == grpc.StatusCode.UNAUTHENTICATED
+    info = (await safeguard.GetSession(sg_pb2.GetSessionRequest(session_id=sid), metadata=MD)).session
+    assert info.summary.steps == 60
+    # ... and unary Evaluate continues the same session exactly where the stream left it.
+    for t in range(60, 70):
+        c, f, p = steps[t]
+        same((await safeguard.Evaluate(eval_req(sid, t, c, f, p), metadata=MD)).decision, ref[t])
 
 
 async def test_decision_echoes_the_clients_step_index_across_gaps(safeguard, setup):
