@@ -228,6 +228,17 @@ def _coerce(key: str, raw: str | float | int | bool, current: object) -> object:
     raise TypeError(f"cannot override {key}")  # pragma: no cover - every field is listed above
 
 
+def respawn_step_limits(config: SafeguardConfig, action_dim: int) -> F64:
+    """(D,) the largest per-step change of a respawn trajectory: each joint at
+    ``max_joint_speed_rad_s``, each gripper at ``max_gripper_speed_m_s``, per control period."""
+    gripper = piper_gripper_dims(action_dim) if config.gripper_dims is None else config.gripper_dims
+    if any(i >= action_dim for i in gripper):
+        raise ValueError(f"gripper_dims {gripper} out of range for action_dim {action_dim}")
+    step = np.full(action_dim, config.max_joint_speed_rad_s / config.control_hz)
+    step[list(gripper)] = config.max_gripper_speed_m_s / config.control_hz
+    return step
+
+
 def plan_trajectory(start: F32, target: F32, max_step: F64) -> F32:
     """A straight joint-space line from ``start`` to ``target``, (N, D) float32, ending at target.
 
@@ -279,9 +290,7 @@ class SafeguardSession:
                 f"was computed for {tide.aggregation.value} (n_execute={tide.n_execute}); TIDE would not match"
             )
         d = calibration.action_dim
-        gripper = piper_gripper_dims(d) if config.gripper_dims is None else config.gripper_dims
-        if any(i >= d for i in gripper):
-            raise ValueError(f"gripper_dims {gripper} out of range for action_dim {d}")
+        max_step = respawn_step_limits(config, d)  # raises on gripper_dims out of range
         if config.use_similarity_gates and (db is None or db.gates is None):
             raise ValueError("use_similarity_gates needs a checkpoint DB with gates")
         self.config = config
@@ -297,9 +306,7 @@ class SafeguardSession:
             self._tracker = SlotTracker(db.templates, config.peak_gap_steps, d, gates)
         self.n_slots = 0 if db is None else db.n_slots
         self.feature_dim = 0 if db is None else db.feature_dim
-        step = np.full(d, config.max_joint_speed_rad_s / config.control_hz)
-        step[list(gripper)] = config.max_gripper_speed_m_s / config.control_hz
-        self._max_step: F64 = step
+        self._max_step: F64 = max_step
         self._nan_sims: F32 = np.full(self.n_slots, np.nan, dtype=np.float32)
         self._nan_sims.setflags(write=False)
         self._action: F32 = np.empty(d, dtype=np.float32)

@@ -66,6 +66,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a.add_argument("--dataset", type=Path, default=None, help="for the mean-template DB")
     a.add_argument("--condition", choices=("none", "perturb"), default="perturb")
     a.add_argument("--only", default=None, help="comma-separated ablation names")
+    a.add_argument(
+        "--annotations", type=Path, default=None, help="keyframes: manual annotations of the policy's dataset"
+    )
 
     t = sub.add_parser("timing", parents=[common], help="per-stage safeguard timing + gRPC tick")
     t.add_argument("--policy", type=Path, action="append", default=None, help="policies whose sizes to time")
@@ -440,36 +443,33 @@ def _plot_similarity(ep, slot_names, hz: float, path: Path, title: str) -> None:
 
 
 # --- ablations -------------------------------------------------------------------------------------
-def _mean_db(args: argparse.Namespace, policy, db):  # type: ignore[no-untyped-def]
-    """The same slot frames as the shipped DB (its annotations.json), templates by the mean rule."""
+def _annotated_db(args: argparse.Namespace, policy, ann, mode: str):  # type: ignore[no-untyped-def]
+    """A checkpoint DB from the policy's demonstrations at the annotated frames (None: no dataset)."""
     from rewind.data.lerobot import read_dataset
-    from rewind.keyframes import load_annotations
-    from rewind.observation import Observation
+    from rewind.policies.features import frame_features
     from rewind.templates import build_checkpoint_db
 
-    db_dir = args.db or args.policy / "checkpoint_db"
     dataset = args.dataset or _policy_dataset(args.policy)
-    if dataset is None or not dataset.exists() or not (db_dir / "annotations.json").exists():
+    if dataset is None or not dataset.exists():
         return None
-    ann = load_annotations(db_dir / "annotations.json")
     ds = read_dataset(dataset)
     feats, ids = [], []
     for ep_index, frames in sorted(ann.frames.items()):
-        e = ds.episode(ep_index)
-        obs = [
-            Observation(
-                state=e.states[t],
-                environment_state=None if e.environment_states is None else e.environment_states[t],
-                images={c.name: e.images[c.name][t] for c in policy.spec.cameras},
-                step_index=t,
-            )
-            for t in frames
-        ]
-        feats.append(policy.predict_chunks(obs)[1].astype(np.float64))
+        feats.append(frame_features(policy, ds.episode(ep_index), frames))
         ids.append(ep_index)
     return build_checkpoint_db(
-        feats, policy_digest=policy.spec.digest, slot_names=ann.slot_names, episode_ids=ids, mode="mean"
+        feats, policy_digest=policy.spec.digest, slot_names=ann.slot_names, episode_ids=ids, mode=mode
     )
+
+
+def _mean_db(args: argparse.Namespace, policy, db):  # type: ignore[no-untyped-def]
+    """The same slot frames as the shipped DB (its annotations.json), templates by the mean rule."""
+    from rewind.keyframes import load_annotations
+
+    db_dir = args.db or args.policy / "checkpoint_db"
+    if not (db_dir / "annotations.json").exists():
+        return None
+    return _annotated_db(args, policy, load_annotations(db_dir / "annotations.json"), "mean")
 
 
 def _ablations(args: argparse.Namespace) -> int:
@@ -557,16 +557,28 @@ def _ablations(args: argparse.Namespace) -> int:
                 "kde (paper)": (cal, db, _config(policy, gap, npp)),
                 "mean": (cal, mean_db, _config(policy, gap, npp)),
             }
+    if db is not None and args.annotations is not None and (only is None or "keyframes" in only):
+        from rewind.keyframes import load_annotations
+
+        manual = load_annotations(args.annotations)
+        manual_db = _annotated_db(args, policy, manual, "kde")
+        if manual_db is not None:
+            variants["keyframes"] = {
+                f"heuristic ({', '.join(db.slot_names)})": (cal, db, _config(policy, gap, npp)),
+                f"{manual.source} ({', '.join(manual.slot_names)})": (
+                    cal,
+                    manual_db,
+                    _config(policy, gap, npp),
+                ),
+            }
     not_run = []
     wanted = (lambda n: True) if only is None else only.__contains__
     if "similarity_gate" not in variants and wanted("similarity_gate"):
         not_run.append("similarity_gate: no checkpoint DB")
     if "template" not in variants and wanted("template"):
         not_run.append("template: no dataset / annotations to rebuild the DB with the mean rule")
-    not_run.append(
-        "keyframes (heuristic vs manual): no manual annotations exist; in sim the heuristic reads the "
-        "recorded phase transitions, i.e. it is the ground-truth labelling a manual annotator would give"
-    )
+    if "keyframes" not in variants and wanted("keyframes"):
+        not_run.append("keyframes: needs --annotations (a manual annotation file) and the policy's dataset")
     b = Rate(sum(base), len(base))
     result: dict[str, object] = {"baseline": b.to_dict(), "condition": args.condition}
     lines = [
@@ -601,6 +613,38 @@ def _ablations(args: argparse.Namespace) -> int:
                 "respawns_per_episode": round(per, 3),
             }
         result[name] = out_v
+    if pert is not None and (only is None or "trigger" in only):
+        # Recovery alone: start-pose respawns triggered by an oracle that knows when the
+        # perturbation fired, next to the same respawns triggered by the detector.
+        from rewind.eval.records import make_env_for
+        from rewind.eval.success import run_oracle_respawn
+
+        conf = _config(policy, gap, "respawn_start")
+        trig: dict[str, object] = {}
+        detector = cache.get((id(cal), id(None), repr(conf)))
+        if detector is not None:
+            trig[f"detector (EMA {cal.tide.ema}, threshold {cal.threshold:.3g})"] = {
+                **detector[0].to_dict(), "episodes_with_respawn": detector[1],
+                "respawns_per_episode": round(detector[2], 3),
+            }  # fmt: skip
+        delay = 5
+        console.print(f"trigger = oracle ({delay} steps after the perturbation)")
+        env = make_env_for(args.task, policy, pert)
+        try:
+            runs = [
+                run_oracle_respawn(
+                    env, policy, conf, seed=sd, max_steps=env.spec.max_steps, delay_steps=delay
+                )
+                for sd in seeds
+            ]
+        finally:
+            env.close()
+        r = Rate(sum(ok for ok, _ in runs), len(runs))
+        n_resp = sum(1 for _, resp in runs if resp)
+        trig[f"oracle ({delay} steps after the perturbation)"] = {
+            **r.to_dict(), "episodes_with_respawn": n_resp, "respawns_per_episode": round(n_resp / len(runs), 3),
+        }  # fmt: skip
+        result["trigger"] = trig
     result["not_run"] = not_run
     # Merge per ablation, so a later ``--only`` run adds to (not replaces) the earlier ones.
     path = args.out / "ablations.json"

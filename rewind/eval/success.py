@@ -17,10 +17,17 @@ import numpy as np
 import numpy.typing as npt
 
 from rewind.conformal import Calibration
+from rewind.ensembler import TemporalEnsembler
 from rewind.eval.metrics import wilson_interval
 from rewind.policies.base import ChunkPolicy
 from rewind.policies.rollout import RolloutEnv, run_episode
-from rewind.safeguard import DecisionKind, SafeguardConfig, SafeguardSession
+from rewind.safeguard import (
+    DecisionKind,
+    SafeguardConfig,
+    SafeguardSession,
+    plan_trajectory,
+    respawn_step_limits,
+)
 from rewind.templates import CheckpointDB
 
 F32 = npt.NDArray[np.float32]
@@ -111,6 +118,56 @@ def run_safeguarded(
         respawn_steps=tuple(starts),
         respawn_targets=tuple(targets),
     )
+
+
+def run_oracle_respawn(
+    env: RolloutEnv,
+    policy: ChunkPolicy,
+    config: SafeguardConfig,
+    *,
+    seed: int,
+    max_steps: int,
+    delay_steps: int,
+) -> tuple[bool, bool]:
+    """The recovery half of Rewind-IL alone: an oracle that knows when the perturbation fired.
+
+    The plain policy runs with temporal ensembling; ``delay_steps`` after the sim reports the
+    perturbation, the arm returns to the episode's start pose along the session's speed-limited
+    trajectory (``plan_trajectory``), the stale plan is dropped and the policy resumes, as a
+    start-pose respawn of `SafeguardSession` does. Returns (success, respawned). An upper bound
+    on what a detector can buy with start-pose respawns: it separates "the detector did not
+    fire" from "the respawn did not help".
+    """
+    spec = policy.spec
+    pos_idx = np.asarray(spec.position_indices)
+    max_step = respawn_step_limits(config, spec.action_size)
+    agg = TemporalEnsembler(spec.chunk_size, spec.action_size)
+    policy.reset()
+    obs = env.reset(seed)
+    start = obs.state[pos_idx].astype(np.float32)
+    trajectory: list[F32] = []
+    fired_at: int | None = None
+    respawned = success = False
+    for t in range(max_steps):
+        position = obs.state[pos_idx].astype(np.float32)
+        if fired_at is not None and not respawned and t >= fired_at + delay_steps:
+            trajectory = list(plan_trajectory(position, start, max_step))
+            respawned = True
+        if trajectory:
+            action = trajectory.pop(0)
+            if not trajectory:  # arrived: the plan that led to the failure is stale
+                agg.reset()
+                policy.reset()
+        else:
+            chunk, _ = policy.predict_chunk(obs)
+            action = agg.update(chunk)
+        obs, _, terminated, truncated, info = env.step(action.astype(np.float32))
+        success = bool(getattr(info, "success", False))
+        if fired_at is None:
+            fired_at = getattr(info, "perturbed_at_step", None)
+        if terminated or truncated:
+            break
+    return success, respawned
 
 
 @dataclass(frozen=True, slots=True)

@@ -7,6 +7,8 @@ episodes, JSON keys, markdown, figures), not the numbers.
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -73,7 +75,30 @@ def test_success_and_ablations(dirs: tuple[Path, Path]) -> None:
     abl = json.loads((out / "ablations.json").read_text())["pick_place/act/perturb"]
     assert set(abl["peak_gap_s"]) == {"0.5", "1", "2"}
     assert len(abl["respawn_target"]) == 3
-    assert abl["not_run"]
+    assert "template" not in abl  # --only ran just these two
+
+
+def test_keyframes_and_trigger_ablations(dirs: tuple[Path, Path], tmp_path: Path) -> None:
+    work, out = dirs
+    data, ann = tmp_path / "demos", tmp_path / "manual.json"
+    assert main(["demos", "--task", "pick_place", "--episodes", "2", "--out", str(data), "--no-cameras"]) == 0
+    subprocess.run(
+        [sys.executable, "tools/annotate_manual_keyframes.py", "--dataset", str(data), "--out", str(ann)],
+        check=True,
+    )
+    _run(
+        "ablations", "--task", "pick_place", "--policy", str(POLICY), "--episodes", "1",
+        "--only", "keyframes,trigger", "--dataset", str(data), "--annotations", str(ann),
+        "--work", str(work), "--out", str(out),
+    )  # fmt: skip
+    abl = json.loads((out / "ablations.json").read_text())["pick_place/act/perturb"]
+    assert set(abl["keyframes"]) == {"heuristic (grasped, placed)", "manual (approach, placed)"}
+    (oracle,) = (v for k, v in abl["trigger"].items() if k.startswith("oracle"))
+    assert oracle["n"] == 1
+    # seed 100000 lifts the cube, so the knock fires and the oracle respawns
+    assert oracle["episodes_with_respawn"] == 1
+    md = (out / "ablations_pick_place_act_perturb.md").read_text()
+    assert "| keyframes | manual (approach, placed) |" in md
 
 
 def test_timing_and_report(dirs: tuple[Path, Path]) -> None:
