@@ -119,9 +119,10 @@ def run(args: argparse.Namespace) -> int:
     policy_id = args.policy_id or "/".join(args.out.resolve().parts[-2:])
     evaluator = None
     if args.eval_every:
-        if data.task is None:
-            raise SystemExit("--eval-every needs --task (the dataset does not name a sim task)")
-        evaluator = _sim_evaluator(data.task, args.eval_episodes)
+        task = data.task or _sim_task_of(data.episodes[0].task)
+        if task is None:
+            raise SystemExit("--eval-every needs --task (the dataset's task is not one of the sim's)")
+        evaluator = _sim_evaluator(task, args.eval_episodes)
     result = train_policy(
         data.episodes,
         cfg,
@@ -140,6 +141,13 @@ def run(args: argparse.Namespace) -> int:
         f"{result.params} params, digest {result.digest[:12]}"
     )
     return 0
+
+
+def _sim_task_of(description: str) -> str | None:
+    """The sim task whose instruction a dataset recorded (LeRobot stores the instruction text)."""
+    from rewind.sim.env import TASK_TYPES
+
+    return next((name for name, cls in TASK_TYPES.items() if cls.description == description), None)
 
 
 def _sim_evaluator(task: str, episodes: int) -> Evaluator:

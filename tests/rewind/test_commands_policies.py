@@ -181,6 +181,19 @@ def test_train_command_on_a_recorded_dataset(tmp_path: Path) -> None:
     assert json.loads((out / "manifest.json").read_text())["provenance"]["train_steps"] == 18
 
 
+def test_train_evaluates_in_closed_loop_every_n_steps(tmp_path: Path) -> None:
+    data = tmp_path / "demos"
+    assert main(["demos", "--task", "pick_place", "--episodes", "2", "--out", str(data), "--no-cameras"]) == 0
+    out = tmp_path / "model"
+    tiny = ["--d-model", "16", "--dim-feedforward", "32", "--n-encoder-layers", "1", "--chunk-size", "8"]
+    argv = ["train", "--dataset", str(data), "--policy", "act", "--out", str(out), "--steps", "6", *tiny]
+    assert main([*argv, "--eval-every", "3", "--eval-episodes", "1", "--val-fraction", "0"]) == 0
+    log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+    evals = [e for e in log if "eval_success_rate" in e]
+    assert [e["step"] for e in evals] == [3, 6]
+    assert all(e["eval_success_rate"] in (0.0, 1.0) for e in evals)  # one episode: a success or not
+
+
 def test_build_db_from_demonstrations(tmp_path: Path, tiny_sim_policy: Path) -> None:
     from rewind.templates import CheckpointDB
 
