@@ -13,7 +13,7 @@ export PYOPENGL_PLATFORM ?= egl
 APT_PACKAGES := libosmesa6 libegl1 libgl1 libglx-mesa0 libegl-mesa0 redis-server docker-compose
 TORCH_PIN := torch==2.13.0
 
-.PHONY: help setup lint typecheck proto proto-check test test-fast demo bench artifacts clean
+.PHONY: help setup lint typecheck proto proto-check test test-fast demo bench artifacts evidence clean
 
 help:
 	@echo "make demo   - set up and run the end-to-end demo"
@@ -21,6 +21,7 @@ help:
 	@echo "make bench  - run the benchmarks, writing results/*.json"
 	@echo "make proto  - regenerate rewind/api/v1 from proto/"
 	@echo "make artifacts - train and calibrate every task's models (long)"
+	@echo "make evidence  - the paper's tables for every shipped model -> results/ (long)"
 
 setup: $(STAMP)
 
@@ -79,6 +80,9 @@ bench: setup
 artifacts: setup
 	@if [ -f tools/make_artifacts.sh ]; then PYTHON=$(PY) tools/make_artifacts.sh; \
 	else echo "make artifacts: the training pipeline has not landed yet (issue: policies)"; exit 1; fi
+
+evidence: setup
+	PYTHON=$(PY) tools/run_evidence.sh
 
 clean:
 	rm -rf $(VENV) .mypy_cache .ruff_cache .pytest_cache build *.egg-info

@@ -7,6 +7,7 @@ total size and finiteness are checked, and a precise ``TensorError`` says what w
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -64,6 +65,23 @@ def encode_tensor(array: npt.ArrayLike, out: types_pb2.Tensor | None = None) -> 
     return msg
 
 
+_LITTLE: dict[object, np.dtype[np.generic]] = {}
+
+
+def _little(dtype: npt.DTypeLike) -> np.dtype[np.generic]:
+    """``np.dtype(dtype)`` in little-endian order, memoized (it runs on every decode)."""
+    try:
+        return _LITTLE[dtype]
+    except (KeyError, TypeError):  # TypeError: an unhashable dtype-like, e.g. a list
+        little = np.dtype(dtype).newbyteorder("<")
+        try:
+            if len(_LITTLE) < 64:
+                _LITTLE[dtype] = little
+        except TypeError:
+            pass
+        return little
+
+
 def decode_tensor(
     msg: types_pb2.Tensor,
     *,
@@ -80,28 +98,40 @@ def decode_tensor(
     shape: the required shape; ``None`` entries accept any size along that axis.
     max_bytes: upper bound on the payload, checked before anything is allocated.
     allow_nonfinite: floating tensors must be finite unless this is set.
+
+    Every safety control step decodes three of these, so the checks avoid per-call allocations
+    and generator expressions where a plain comparison does.
     """
     got = numpy_dtype(msg.dtype)
-    if dtype is not None and got != np.dtype(dtype).newbyteorder("<"):
-        want = np.dtype(dtype)
-        raise TensorError(f"{name}: expected dtype {want.name}, got {got.name}")
-    dims = tuple(int(d) for d in msg.shape)
-    if any(d < 0 for d in dims):
+    if dtype is not None and got != _little(dtype):
+        raise TensorError(f"{name}: expected dtype {np.dtype(dtype).name}, got {got.name}")
+    dims = tuple(msg.shape)
+    if dims and min(dims) < 0:
         raise TensorError(f"{name}: negative dimension in shape {dims}")
-    if shape is not None and (
-        len(dims) != len(shape) or any(w is not None and w != d for w, d in zip(shape, dims, strict=True))
-    ):
-        want_s = "(" + ", ".join("*" if w is None else str(w) for w in shape) + ")"
-        raise TensorError(f"{name}: expected shape {want_s}, got {dims}")
-    count = 1
-    for d in dims:
-        count *= d
-    nbytes = count * got.itemsize
+    if shape is not None:
+        ok = len(dims) == len(shape)
+        if ok:
+            for w, d in zip(shape, dims, strict=True):
+                if w is not None and w != d:
+                    ok = False
+                    break
+        if not ok:
+            want_s = "(" + ", ".join("*" if w is None else str(w) for w in shape) + ")"
+            raise TensorError(f"{name}: expected shape {want_s}, got {dims}")
+    nbytes = math.prod(dims) * got.itemsize
     if nbytes > max_bytes:
         raise TensorError(f"{name}: {nbytes} bytes exceeds the limit of {max_bytes}")
     if len(msg.data) != nbytes:
         raise TensorError(f"{name}: shape {dims} of {got.name} needs {nbytes} bytes, got {len(msg.data)}")
     arr = np.frombuffer(msg.data, dtype=got).reshape(dims)
-    if not allow_nonfinite and got.kind == "f" and not np.isfinite(arr).all():
+    # A finite sum proves every element finite (NaN and Inf propagate). Summed in float64, a
+    # float16/float32 tensor within max_bytes cannot overflow; only a non-finite sum (a float64
+    # overflow at worst) pays for the element-wise check.
+    if (
+        not allow_nonfinite
+        and got.kind == "f"
+        and not math.isfinite(float(np.add.reduce(arr, axis=None, dtype=np.float64)))
+        and not np.isfinite(arr).all()
+    ):
         raise TensorError(f"{name}: contains NaN or Inf")
     return arr

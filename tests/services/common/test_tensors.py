@@ -84,6 +84,18 @@ def test_rejects_non_finite(bad):
     assert decode_tensor(encode_tensor(arr), allow_nonfinite=True).shape == (4,)
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
+def test_large_finite_values_whose_sum_overflows_are_accepted():
+    # The finiteness check's fast path sums the tensor; an overflowing sum of finite values
+    # must fall back to the element-wise check, not reject the tensor.
+    for arr in (np.full(8, 60000.0, np.float16), np.full(4, 3e38, np.float32), np.full(2, 1e308)):
+        np.testing.assert_array_equal(decode_tensor(encode_tensor(arr)), arr)
+    bad = np.full(8, 60000.0, np.float16)
+    bad[3] = np.inf
+    with pytest.raises(TensorError, match="NaN or Inf"):
+        decode_tensor(encode_tensor(bad))
+
+
 def test_rejects_oversize_before_allocating():
     # The shape claims 4 GB; the check must fire on the claim, not after reading the bytes.
     msg = types_pb2.Tensor(dtype=types_pb2.DATA_TYPE_FLOAT32, shape=[1 << 30], data=b"")

@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# `make evidence`: the paper's tables for every shipped model (results/*.json, *.md, figures/),
+# then results/README.md. Rollouts are cached under runs/eval/, so a re-run only redoes what changed.
+# Long: roughly 5-20 min per model on one CPU thread (act_fm and act_vision are the slow ones).
+# Override with MODELS="drawer/act handover/act" EPISODES=50 DETECTION_EPISODES=60.
+set -euo pipefail
+PY=${PYTHON:-.venv/bin/python}
+R="$PY -m rewind.cli"
+ART=rewind/artifacts
+MODELS=${MODELS:-$(cd $ART && ls -d */act */act_fm */act_vision 2>/dev/null | sort)}
+EPISODES=${EPISODES:-50}
+DETECTION_EPISODES=${DETECTION_EPISODES:-60}
+
+for m in $MODELS; do
+  task=${m%%/*}
+  echo "== $m"
+  $R eval detection --task "$task" --policy "$ART/$m" --episodes "$DETECTION_EPISODES"
+  $R eval success --task "$task" --policy "$ART/$m" --episodes "$EPISODES"
+done
+
+# Ablations of the default pick_place/act (the perturbed condition is where respawns matter).
+if [ -d "$ART/pick_place/act" ]; then
+  $R eval ablations --task pick_place --policy "$ART/pick_place/act" --episodes "$EPISODES" --condition perturb \
+    --annotations "$ART/pick_place/keyframes/manual.json"
+  $R eval ablations --task pick_place --policy "$ART/pick_place/act" --episodes "$EPISODES" --condition none \
+    --only respawn_target,start_pose_statistic,keyframes --annotations "$ART/pick_place/keyframes/manual.json"
+fi
+$R eval timing --policy "$ART/pick_place/act"
+$R eval report
