@@ -42,5 +42,6 @@ def test_http_endpoint_serves_metrics_and_404_elsewhere():
         with pytest.raises(urllib.error.HTTPError) as err:
             urllib.request.urlopen(f"http://127.0.0.1:{srv.port}/other", timeout=5)
         assert err.value.code == 404
+        err.value.close()  # the error carries the open response
     finally:
         srv.stop()
