@@ -120,13 +120,9 @@ async def test_evaluate_lifecycle_matches_the_core(safeguard, setup):
 
 
 def stream_req(sid: str, t: int, chunk, feature, proprio) -> sg_pb2.StreamEvaluateRequest:
-    return sg_pb2.StreamEvaluateRequest(
-        session_id=sid,
-        step_index=t,
-        chunk=encode_tensor(chunk),
-        feature=encode_tensor(feature),
-        proprio=encode_tensor(proprio),
-    )
+    # The same fields and numbers as EvaluateRequest: the wire bytes are interchangeable.
+    wire = eval_req(sid, t, chunk, feature, proprio).SerializeToString()
+    return sg_pb2.StreamEvaluateRequest.FromString(wire)
 
 
 async def test_stream_evaluate_matches_the_core_and_aborts_on_bad_input(safeguard, setup):
