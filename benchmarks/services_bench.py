@@ -340,7 +340,8 @@ def main() -> int:
             "inference_batching_speedup_32": round(many / one, 2),
             "notes": (
                 "2-core machine; servers are separate processes, the load generator (one asyncio "
-                "process) shares the machine. step/sessions: Evaluate-only safeguard, synthetic K 50, "
+                "process) shares the machine. step/sessions: Evaluate-only safeguard (sessions_30hz_stream: "
+                "one StreamEvaluate stream per robot), synthetic K 50, "
                 "D 14, d 128. tick: Step with inference of the shipped pick_place/act (one torch "
                 "thread) on scripted-expert observations."
             ),
