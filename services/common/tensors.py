@@ -125,12 +125,12 @@ def decode_tensor(
         raise TensorError(f"{name}: shape {dims} of {got.name} needs {nbytes} bytes, got {len(msg.data)}")
     arr = np.frombuffer(msg.data, dtype=got).reshape(dims)
     # A finite sum proves every element finite (NaN and Inf propagate). Summed in float64, a
-    # float16/float32 tensor within max_bytes cannot overflow; only a non-finite sum (a float64
-    # overflow at worst) pays for the element-wise check.
+    # float16/float32 tensor within max_bytes cannot overflow, so a non-finite sum means a
+    # non-finite element; float64 tensors (whose sum could overflow) take the element-wise check.
     if (
         not allow_nonfinite
         and got.kind == "f"
-        and not math.isfinite(float(np.add.reduce(arr, axis=None, dtype=np.float64)))
+        and (got.itemsize == 8 or not math.isfinite(float(np.add.reduce(arr, axis=None, dtype=np.float64))))
         and not np.isfinite(arr).all()
     ):
         raise TensorError(f"{name}: contains NaN or Inf")

@@ -84,7 +84,7 @@ def test_rejects_non_finite(bad):
     assert decode_tensor(encode_tensor(arr), allow_nonfinite=True).shape == (4,)
 
 
-@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # no overflow warning in the server log
 def test_large_finite_values_whose_sum_overflows_are_accepted():
     # The finiteness check's fast path sums the tensor; an overflowing sum of finite values
     # must fall back to the element-wise check, not reject the tensor.
