@@ -654,7 +654,7 @@ def _ablations(args: argparse.Namespace) -> int:
         merged = {**prev, **result}
         # Notes are "<ablation>: why"; one whose ablation has results by now is stale.
         notes = dict.fromkeys([*prev.get("not_run", []), *not_run])
-        not_run = [n for n in notes if n.split(":", 1)[0] not in merged]
+        not_run = [n for n in notes if n.split(":", 1)[0].split(" (", 1)[0] not in merged]
         result = {**merged, "not_run": not_run}
     _merge(path, entry, result)
     for name, cell in result.items():

@@ -25,7 +25,7 @@ measured, none is typed in. Per-policy details (thresholds, seeds, counts) are i
 
 **Statistics.** `tide` is the paper's statistic (raw TIDE, per-step conformal threshold);
 `tide_smoothed` is the same statistic after a causal EMA (0.98), calibrated on the smoothed
-series (what the safeguard ships with for pick_place/act); `tide_episode` is raw TIDE with an
+series (what every shipped model's safeguard alarms on); `tide_episode` is raw TIDE with an
 episode-level calibration (one max score per calibration episode).
 """
 
