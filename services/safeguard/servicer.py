@@ -57,6 +57,24 @@ def _unary(
     return wrapper
 
 
+async def _streamed(
+    requests: AsyncIterator[Any],
+    context: grpc.aio.ServicerContext,
+    response_type: Callable[[], Any],
+    handle: Callable[[Any, types_pb2.Decision], Awaitable[None]],
+) -> AsyncIterator[Any]:
+    """One response per request, in order; the first bad request aborts the stream with its code
+    (the session is unchanged by it, as for the unary call)."""
+    async for request in requests:
+        resp = response_type()
+        try:
+            await handle(request, resp.decision)
+        except Exception as exc:
+            code, message = _status(exc)
+            await context.abort(code, message)
+        yield resp
+
+
 class SafeguardServicer(sg_grpc.SafeguardServiceServicer):
     def __init__(self, manager: SessionManager, metrics: SafeguardMetrics | None = None) -> None:
         self._m = manager
@@ -73,32 +91,30 @@ class SafeguardServicer(sg_grpc.SafeguardServiceServicer):
         resp.session_epoch = epoch
         return resp
 
-    async def _step(self, request: sg_pb2.StepRequest | sg_pb2.StreamStepsRequest) -> sg_pb2.StepResponse:
+    async def _step(
+        self, request: sg_pb2.StepRequest | sg_pb2.StreamStepsRequest, out: types_pb2.Decision
+    ) -> None:
+        """Step with inference and encode the decision into ``out`` (the response's own field)."""
         if not request.HasField("observation"):
             raise ConversionError("observation is required")
         result = await self._m.step(request.session_id, request.observation, request.deadline_ms)
         if self._metrics is not None:
             self._metrics.observe(result)
-        resp = sg_pb2.StepResponse()
-        convert.encode_decision(result, resp.decision, request.observation.step_index)
-        return resp
+        convert.encode_decision(result, out, request.observation.step_index)
 
     @_unary
     async def Step(
         self, request: sg_pb2.StepRequest, context: grpc.aio.ServicerContext
     ) -> sg_pb2.StepResponse:
-        return await self._step(request)
+        resp = sg_pb2.StepResponse()
+        await self._step(request, resp.decision)
+        return resp
 
     async def StreamSteps(
         self, request_iterator: AsyncIterator[sg_pb2.StreamStepsRequest], context: grpc.aio.ServicerContext
     ) -> AsyncIterator[sg_pb2.StreamStepsResponse]:
-        async for request in request_iterator:
-            try:
-                step = await self._step(request)
-            except Exception as exc:
-                code, message = _status(exc)
-                await context.abort(code, message)
-            yield sg_pb2.StreamStepsResponse(decision=step.decision)
+        async for resp in _streamed(request_iterator, context, sg_pb2.StreamStepsResponse, self._step):
+            yield resp
 
     async def _evaluate(
         self, request: sg_pb2.EvaluateRequest | sg_pb2.StreamEvaluateRequest, out: types_pb2.Decision
@@ -134,13 +150,7 @@ class SafeguardServicer(sg_grpc.SafeguardServiceServicer):
         request_iterator: AsyncIterator[sg_pb2.StreamEvaluateRequest],
         context: grpc.aio.ServicerContext,
     ) -> AsyncIterator[sg_pb2.StreamEvaluateResponse]:
-        async for request in request_iterator:
-            resp = sg_pb2.StreamEvaluateResponse()
-            try:
-                await self._evaluate(request, resp.decision)
-            except Exception as exc:
-                code, message = _status(exc)
-                await context.abort(code, message)
+        async for resp in _streamed(request_iterator, context, sg_pb2.StreamEvaluateResponse, self._evaluate):
             yield resp
 
     @_unary
