@@ -11,8 +11,9 @@ from __future__ import annotations
 import asyncio
 import os
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import TypeVar
 
 import httpx
 
@@ -28,6 +29,8 @@ from services.common.artifacts import (
     parse_checkpoint_db,
 )
 from services.safeguard.model import ArtifactPin
+
+_A = TypeVar("_A", CheckpointDB, Calibration)
 
 
 class ArtifactError(Exception):
@@ -182,20 +185,27 @@ class ArtifactResolver:
                 (tmp / name).unlink(missing_ok=True)
             tmp.rmdir()
 
-    async def checkpoint_db(self, pin: ArtifactPin) -> CheckpointDB:
-        db = self._dbs.get(pin.version)
-        if db is not None:
-            return db
+    async def _parsed(
+        self,
+        kind: ArtifactKind,
+        pin: ArtifactPin,
+        cache: dict[str, _A],
+        parse: Callable[[Mapping[str, bytes]], _A],
+    ) -> _A:
+        """The parsed artifact of a pinned version, fetched and parsed once per process."""
+        found = cache.get(pin.version)
+        if found is not None:
+            return found
         async with self._lock:
-            files = await self._files(ArtifactKind.CHECKPOINT_DB, pin)
-            db = parse_checkpoint_db(files)
-            self._dbs[pin.version] = db
-            return db
+            parsed = parse(await self._files(kind, pin))
+            cache[pin.version] = parsed
+            return parsed
+
+    async def checkpoint_db(self, pin: ArtifactPin) -> CheckpointDB:
+        return await self._parsed(ArtifactKind.CHECKPOINT_DB, pin, self._dbs, parse_checkpoint_db)
 
     async def calibration(self, pin: ArtifactPin) -> Calibration:
-        cal = self._cals.get(pin.version)
-        if cal is not None:
-            return cal
+        return await self._parsed(ArtifactKind.CALIBRATION, pin, self._cals, parse_calibration)
         async with self._lock:
             files = await self._files(ArtifactKind.CALIBRATION, pin)
             cal = parse_calibration(files)
