@@ -68,3 +68,36 @@ def synthetic_episodes(n: int = 4, length: int = 24, *, vision: bool = False, se
             )
         )
     return out
+
+
+def sim_policy_parts(spec, kind: PolicyKind, **config: object):  # type: ignore[no-untyped-def]
+    """(model, normalization, metadata) of a tiny seeded policy for a sim env spec: a policy that
+    runs in the real sim (its actions stay near the middle of the action range), not a good one.
+    ``config`` adds ACTConfig fields (e.g. ``flow_steps``)."""
+    import torch
+
+    from rewind.policies.modeling_act import ACTModel
+    from rewind.policies.normalization import Normalization, Stats
+
+    cfg = ACTConfig(
+        kind=kind,
+        state_dim=spec.state_dim,
+        action_dim=spec.action_dim,
+        environment_state_dim=spec.env_state_dim,
+        chunk_size=8,
+        d_model=16,
+        n_heads=2,
+        dim_feedforward=32,
+        n_encoder_layers=1,
+        **config,  # type: ignore[arg-type]
+    )
+    torch.manual_seed(0)
+    mid = ((spec.action_low + spec.action_high) / 2).astype(np.float32)
+    s, e = spec.state_dim, spec.env_state_dim
+    norm = Normalization(
+        state=Stats(np.zeros(s, np.float32), np.ones(s, np.float32)),
+        action=Stats(mid, np.full(spec.action_dim, 0.01, np.float32)),
+        environment_state=Stats(np.zeros(e, np.float32), np.ones(e, np.float32)),
+    )
+    meta = PolicyMetadata(spec.state_names, spec.action_names, spec.position_indices, float(spec.control_hz))
+    return ACTModel(cfg), norm, meta

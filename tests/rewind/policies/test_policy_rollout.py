@@ -6,44 +6,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
+from policy_helpers import sim_policy_parts
 
 from rewind.policies.act_policy import ACTPolicy
 from rewind.policies.base import PolicyKind
-from rewind.policies.checkpoint import PolicyMetadata
-from rewind.policies.configuration_act import ACTConfig
-from rewind.policies.modeling_act import ACTModel
-from rewind.policies.normalization import Normalization, Stats
 from rewind.policies.rollout import ExecutionMode, read_rollout, read_rollouts, run_episode, write_rollout
 
 sim_env = pytest.importorskip("rewind.sim.env")
 
 
 def _policy_for(spec) -> ACTPolicy:
-    cfg = ACTConfig(
-        kind=PolicyKind.ACT_CVAE,
-        state_dim=spec.state_dim,
-        action_dim=spec.action_dim,
-        environment_state_dim=spec.env_state_dim,
-        chunk_size=8,
-        d_model=16,
-        n_heads=2,
-        dim_feedforward=32,
-        n_encoder_layers=1,
-        n_vae_encoder_layers=1,
-    )
-    torch.manual_seed(0)
-    d = spec.action_dim
-    mid = (spec.action_low + spec.action_high) / 2
-    norm = Normalization(
-        state=Stats(np.zeros(spec.state_dim, np.float32), np.ones(spec.state_dim, np.float32)),
-        action=Stats(mid.astype(np.float32), np.full(d, 0.01, np.float32)),
-        environment_state=Stats(
-            np.zeros(spec.env_state_dim, np.float32), np.ones(spec.env_state_dim, np.float32)
-        ),
-    )
-    meta = PolicyMetadata(spec.state_names, spec.action_names, spec.position_indices, float(spec.control_hz))
-    return ACTPolicy(ACTModel(cfg), norm, meta, policy_id="tiny/sim", digest="b" * 64)
+    model, norm, meta = sim_policy_parts(spec, PolicyKind.ACT_CVAE, n_vae_encoder_layers=1)
+    return ACTPolicy(model, norm, meta, policy_id="tiny/sim", digest="b" * 64)
 
 
 @pytest.mark.parametrize(("mode", "n_execute"), [(ExecutionMode.ENSEMBLE, 1), (ExecutionMode.CHUNKED, 4)])

@@ -7,15 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
+from policy_helpers import sim_policy_parts
 
 from rewind.cli import main
 from rewind.conformal import Calibration
 from rewind.policies.base import PolicyKind
-from rewind.policies.checkpoint import PolicyMetadata, save_checkpoint
-from rewind.policies.configuration_act import ACTConfig
-from rewind.policies.modeling_act import ACTModel
-from rewind.policies.normalization import Normalization, Stats
+from rewind.policies.checkpoint import save_checkpoint
 from rewind.policies.rollout import read_rollouts
 from rewind.policies.spec import read_spec
 
@@ -26,29 +23,8 @@ sim_env = pytest.importorskip("rewind.sim.env")
 def tiny_sim_policy(tmp_path: Path) -> Path:
     with sim_env.make_env("pick_place") as env:
         spec = env.spec
-    cfg = ACTConfig(
-        kind=PolicyKind.ACT_FLOW,
-        state_dim=spec.state_dim,
-        action_dim=spec.action_dim,
-        environment_state_dim=spec.env_state_dim,
-        chunk_size=8,
-        d_model=16,
-        n_heads=2,
-        dim_feedforward=32,
-        n_encoder_layers=1,
-        flow_steps=2,
-    )
-    torch.manual_seed(0)
-    mid = ((spec.action_low + spec.action_high) / 2).astype(np.float32)
-    norm = Normalization(
-        state=Stats(np.zeros(spec.state_dim, np.float32), np.ones(spec.state_dim, np.float32)),
-        action=Stats(mid, np.full(spec.action_dim, 0.01, np.float32)),
-        environment_state=Stats(
-            np.zeros(spec.env_state_dim, np.float32), np.ones(spec.env_state_dim, np.float32)
-        ),
-    )
-    meta = PolicyMetadata(spec.state_names, spec.action_names, spec.position_indices, float(spec.control_hz))
-    save_checkpoint(tmp_path / "policy", ACTModel(cfg), norm, meta, policy_id="tiny/fm")
+    model, norm, meta = sim_policy_parts(spec, PolicyKind.ACT_FLOW, flow_steps=2)
+    save_checkpoint(tmp_path / "policy", model, norm, meta, policy_id="tiny/fm")
     return tmp_path / "policy"
 
 
