@@ -143,9 +143,12 @@ def test_missed_deadline_holds_the_measured_position_and_never_runs_the_late_act
     assert_holds_measured(busy)
     release.set()
     deadline = time.monotonic() + WAIT_S
+    # Tick at the loop's own rate, as run() does: an unpaced spin floods the virtual bus with
+    # hold frames and starves the simulated arm's feedback thread on a loaded machine.
     while (r := loop.tick()).outcome is not Outcome.ACT:
         assert r.hold_reason is HoldReason.DECIDER_BUSY
         assert time.monotonic() < deadline
+        time.sleep(1.0 / CONFIG.rate_hz)
     np.testing.assert_allclose(r.commands[0].joints_rad, good_action[:6], atol=1e-6)
     # The stale action never reached the wire.
     frames = rig.sim.received(p.JOINT_TARGET_IDS)
@@ -275,6 +278,7 @@ def test_respawn_is_aborted_by_any_hold_and_never_resumed(rig, make_loop, interr
     while (r := loop.tick()).outcome is not Outcome.ACT:
         assert r.outcome is Outcome.HOLD
         assert time.monotonic() < deadline
+        time.sleep(1.0 / CONFIG.rate_hz)
     np.testing.assert_allclose(r.commands[0].joints_rad, home[:6], atol=1e-6)
 
 
