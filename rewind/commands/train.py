@@ -57,6 +57,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--flow-steps", type=int, default=10)
     parser.add_argument("--flow-noise-seed", type=int, default=0)
     parser.add_argument("--dropout", type=float, default=0.1)
+    parser.add_argument(
+        "--image-shift",
+        type=int,
+        default=0,
+        help="random-shift augmentation of camera images by up to N pixels (DrQ); 0: off",
+    )
     parser.add_argument("--val-fraction", type=float, default=0.1)
     parser.add_argument("--checkpoint-every", type=int, default=1000)
     parser.add_argument("--log-every", type=int, default=100)
@@ -115,6 +121,7 @@ def run(args: argparse.Namespace) -> int:
         eval_every=args.eval_every,
         num_threads=args.threads,
         export_dtype=args.export_dtype,
+        image_shift=args.image_shift,
     )
     policy_id = args.policy_id or "/".join(args.out.resolve().parts[-2:])
     evaluator = None

@@ -15,6 +15,7 @@ with ``TrainConfig(batch_size=8, lr=1e-5, lr_backbone=1e-5, steps=100_000)``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -64,6 +65,7 @@ class TrainConfig:
     eval_every: int = 0
     num_threads: int = 2
     export_dtype: str = "float32"  # "float16" halves the shipped file
+    image_shift: int = 0  # random-shift augmentation of camera images, in pixels (0: off)
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "val_batches", "log_every", "checkpoint_every", "num_threads"):
@@ -75,6 +77,8 @@ class TrainConfig:
             raise ValueError("lr, lr_backbone and grad_clip_norm must be > 0, weight_decay >= 0")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError("val_fraction must be in [0, 1)")
+        if self.image_shift < 0:
+            raise ValueError("image_shift must be >= 0")
         if self.export_dtype not in ("float32", "float16"):
             raise ValueError("export_dtype must be 'float32' or 'float16'")
 
@@ -145,6 +149,25 @@ class ChunkDataset:
             action_is_pad=torch.from_numpy(pad).to(device),
         )
         return inputs, targets
+
+
+def random_shift(images: torch.Tensor, pad: int, gen: torch.Generator) -> torch.Tensor:
+    """DrQ's random shift: each image moves by up to ``pad`` pixels, the border replicated.
+
+    ``images`` is (B, C, 3, H, W) uint8; the result has the same shape and dtype. Equivalent to
+    replicate-padding by ``pad`` and cropping back at a random offset, done as one gather.
+    """
+    if pad == 0:
+        return images
+    b, c, ch, h, w = images.shape
+    x = images.reshape(b * c, ch, h, w)
+    n = x.shape[0]
+    off = torch.randint(-pad, pad + 1, (n, 2), generator=gen, device=x.device)
+    rows = (torch.arange(h, device=x.device)[None] + off[:, :1]).clamp_(0, h - 1)  # (N, H)
+    cols = (torch.arange(w, device=x.device)[None] + off[:, 1:]).clamp_(0, w - 1)  # (N, W)
+    idx = torch.arange(n, device=x.device)[:, None, None]
+    shifted = x.permute(0, 2, 3, 1)[idx, rows[:, :, None], cols[:, None, :]]  # (N, H, W, 3)
+    return shifted.permute(0, 3, 1, 2).reshape(b, c, ch, h, w)
 
 
 def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
@@ -241,6 +264,7 @@ def _fingerprint(cfg: ACTConfig, tc: TrainConfig, n_episodes: int) -> str:
 def _same_run(a: str, b: str) -> bool:
     da, db = json.loads(a), json.loads(b)
     for d in (da, db):
+        d["train"] = {**asdict(TrainConfig()), **d["train"]}  # runs from before a field existed
         for key in _RESUMABLE_CHANGES:
             d["train"].pop(key, None)
     return bool(da == db)
@@ -335,6 +359,8 @@ def train_policy(
         while step < tc.steps:
             rows = rng.integers(0, len(train_data), tc.batch_size)
             inputs, targets = train_data.batch(rows, dev)
+            if tc.image_shift and inputs.images is not None:
+                inputs = dataclasses.replace(inputs, images=random_shift(inputs.images, tc.image_shift, gen))
             loss = model.loss(inputs, targets, gen)
             opt.zero_grad(set_to_none=True)
             loss.total.backward()

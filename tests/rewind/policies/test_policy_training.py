@@ -15,7 +15,15 @@ from rewind.observation import Observation
 from rewind.policies import load_policy, read_spec
 from rewind.policies.base import PolicyKind
 from rewind.policies.normalization import Normalization
-from rewind.policies.training import ChunkDataset, TrainConfig, split_episodes, train_policy
+from rewind.policies.training import (
+    ChunkDataset,
+    TrainConfig,
+    _fingerprint,
+    _same_run,
+    random_shift,
+    split_episodes,
+    train_policy,
+)
 
 
 def test_chunk_dataset_windows_and_padding(episodes: list[Episode]) -> None:
@@ -122,3 +130,56 @@ def test_resume_matches_uninterrupted_run(tmp_path: Path, episodes: list[Episode
     )
     assert resumed.steps == 20
     assert resumed.digest == full.digest
+
+
+def test_random_shift_moves_each_image_rigidly_with_a_replicated_border() -> None:
+    images = torch.randint(0, 256, (3, 2, 3, 6, 8), dtype=torch.uint8)
+    assert random_shift(images, 0, torch.Generator().manual_seed(0)) is images
+    shifted = random_shift(images, 2, torch.Generator().manual_seed(0))
+    assert shifted.shape == images.shape
+    assert shifted.dtype == torch.uint8
+    torch.testing.assert_close(shifted, random_shift(images, 2, torch.Generator().manual_seed(0)))
+    offsets = set()
+    for b in range(3):
+        for c in range(2):
+            matches = [
+                (dy, dx)
+                for dy in range(-2, 3)
+                for dx in range(-2, 3)
+                if torch.equal(
+                    images[b, c][:, (torch.arange(6) + dy).clamp(0, 5)][
+                        :, :, (torch.arange(8) + dx).clamp(0, 7)
+                    ],
+                    shifted[b, c],
+                )
+            ]
+            assert matches, f"image {b},{c} is not a shifted copy"
+            offsets.add(matches[0])
+    assert len(offsets) > 1  # independent offsets per image
+
+
+def test_image_shift_changes_training_and_an_old_run_without_the_field_still_resumes(tmp_path: Path) -> None:
+    eps = synthetic_episodes(4, vision=True)
+    cfg = tiny_config(PolicyKind.ACT_CVAE, vision=True)
+    kw = {"steps": 6, "batch_size": 4, "lr": 1e-3, "log_every": 3, "checkpoint_every": 3, "val_fraction": 0.0}
+    plain = train_policy(
+        eps, cfg, tiny_metadata(), TrainConfig(**kw), tmp_path / "a", policy_id="t", show_progress=False
+    )
+    aug = train_policy(
+        eps,
+        cfg,
+        tiny_metadata(),
+        TrainConfig(**kw, image_shift=2),
+        tmp_path / "b",
+        policy_id="t",
+        show_progress=False,
+    )
+    assert plain.digest != aug.digest
+    with pytest.raises(ValueError, match="image_shift"):
+        TrainConfig(image_shift=-1)
+    # A training state written before image_shift existed records no such key: same run.
+    new = _fingerprint(cfg, TrainConfig(**kw), 4)
+    old = json.loads(new)
+    del old["train"]["image_shift"]
+    assert _same_run(json.dumps(old), new)
+    assert not _same_run(json.dumps(old), _fingerprint(cfg, TrainConfig(**kw, image_shift=2), 4))
