@@ -33,7 +33,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--perturbation", default=None, help="a perturbation of the task (default: none)")
     parser.add_argument("--max-steps", type=int, default=None, help="default: the task's episode limit")
-    parser.add_argument("--out", type=Path, default=None, help="directory for per-episode records")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="directory for per-episode records (an earlier run's records there are replaced)",
+    )
     parser.add_argument(
         "--results",
         type=Path,
@@ -48,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from rewind.policies import load_policy
-    from rewind.policies.rollout import ExecutionMode, run_episode, write_rollout
+    from rewind.policies.rollout import ExecutionMode, clear_rollouts, run_episode, write_rollout
     from rewind.sim.env import make_env
 
     if args.episodes < 1:
@@ -67,6 +72,8 @@ def run(args: argparse.Namespace) -> int:
             raise SystemExit(
                 f"policy {spec.policy_id} was not trained on task {args.task!r} (state/action names differ)"
             )
+        if args.out is not None and (n_old := clear_rollouts(args.out)):
+            log.info("%s: replaced %d records of an earlier run", args.out, n_old)
         mode = ExecutionMode(args.mode)
         n_execute = args.n_execute or (spec.chunk_size if mode is ExecutionMode.CHUNKED else 1)
         max_steps = args.max_steps or env.spec.max_steps

@@ -146,6 +146,23 @@ def write_rollout(directory: str | Path, record: RolloutRecord) -> None:
     meta.write_text(json.dumps(record.meta.to_json(), indent=2) + "\n")
 
 
+def clear_rollouts(directory: str | Path) -> int:
+    """Remove the rollout records (and summary) in ``directory``; returns how many records went.
+
+    A directory holds one run: records left from a longer earlier run would otherwise mix in.
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        return 0
+    removed = 0
+    for npz in [p for p in directory.iterdir() if _NAME.match(p.name)]:
+        npz.unlink()
+        npz.with_suffix(".json").unlink(missing_ok=True)
+        removed += 1
+    (directory / "summary.json").unlink(missing_ok=True)
+    return removed
+
+
 def read_rollout(npz_path: str | Path) -> RolloutRecord:
     """Read one record (raises ValueError on a malformed one; never unpickles)."""
     npz_path = Path(npz_path)

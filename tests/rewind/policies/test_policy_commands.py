@@ -85,6 +85,19 @@ def test_rollout_then_calibrate(tmp_path: Path, tiny_sim_policy: Path) -> None:
     assert not np.isfinite(per_episode.threshold)  # 2 scores cannot support alpha 0.1
 
 
+def test_rollout_replaces_the_records_of_a_longer_earlier_run(tmp_path: Path, tiny_sim_policy: Path) -> None:
+    runs = tmp_path / "runs"
+    args = ["rollout", "--task", "pick_place", "--policy", str(tiny_sim_policy), "--max-steps", "3"]
+    assert main([*args, "--episodes", "2", "--out", str(runs)]) == 0
+    assert main([*args, "--episodes", "1", "--seed-start", "7", "--out", str(runs)]) == 0
+    assert [r.meta.seed for r in read_rollouts(runs)] == [7]
+    assert sorted(p.name for p in runs.iterdir()) == [
+        "episode_000000.json",
+        "episode_000000.npz",
+        "summary.json",
+    ]
+
+
 def test_calibrate_refuses_records_of_another_policy(tmp_path: Path, tiny_sim_policy: Path) -> None:
     runs = tmp_path / "runs"
     main(
