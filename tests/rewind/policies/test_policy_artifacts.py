@@ -25,7 +25,13 @@ def test_shipped_artifacts_are_consistent(policy_id: str) -> None:
     shipped = shipped_policy(policy_id)
     spec = read_spec(shipped.checkpoint)
     assert spec.policy_id == policy_id
-    for path in (shipped.calibration_pooled, shipped.calibration_episode_max):
+    # Every calibration shipped beside it (alpha 0.001, alpha 0.05, smoothed) pins this policy.
+    root = shipped.calibration_pooled.parent
+    paths = sorted(p for name in ("pooled.json", "episode_max.json") for p in root.glob(f"**/{name}"))
+    assert shipped.calibration_pooled in paths
+    assert shipped.calibration_episode_max in paths
+    assert root / "smoothed" / "pooled.json" in paths
+    for path in paths:
         cal = Calibration.load(path)
         assert cal.policy_digest == spec.digest
         assert cal.chunk_size == spec.chunk_size
