@@ -3,16 +3,20 @@
 # its measured success (results/policies.json), calibration and checkpoint DB, shipped as
 # package data under rewind/artifacts/<task>/<name>/ (fp16 weights).
 # Re-running resumes each training run in models/ (a finished one is just re-exported).
-# Long: ~10-15 min of training per state-only model and ~15-30 min for act_vision on 2 CPU threads.
-# Override with TASKS="pick_place" ACT_STEPS=12000 FM_STEPS=10000 VISION_STEPS=8000 EPISODES=50.
+# Long: ~10-30 min of training per state-only model and ~45 min for act_vision on one CPU thread each.
+# Override with TASKS="pick_place" ACT_STEPS=12000 FM_STEPS=10000 VISION_STEPS=24000 EPISODES=50;
+# drawer's demonstrations are 2.6x longer than pick_place's, so it trains for DRAWER_STEPS=30000
+# (about as many epochs). `tools/make_artifacts.sh ship <task> <name> <run dir> <dataset>` re-ships
+# one trained model (export, rollouts, calibrations, checkpoint DB).
 set -euo pipefail
 PY=${PYTHON:-.venv/bin/python}
 R="$PY -m rewind.cli"
 TASKS=${TASKS:-"pick_place drawer handover"}
 ACT_STEPS=${ACT_STEPS:-12000}
 FM_STEPS=${FM_STEPS:-10000}
-VISION_STEPS=${VISION_STEPS:-8000}
+VISION_STEPS=${VISION_STEPS:-24000}
 EPISODES=${EPISODES:-50}
+DRAWER_STEPS=${DRAWER_STEPS:-30000}
 THREADS=${THREADS:-1}  # torch threads for rollouts (1 leaves a core free on a 2-core box)
 
 ship() {  # ship <task> <name> <models dir> <dataset>
@@ -31,17 +35,25 @@ ship() {  # ship <task> <name> <models dir> <dataset>
   $R build-db --dataset "$data" --policy "$dst" --keyframes heuristic --out "$dst/checkpoint_db"
 }
 
+if [ "${1:-}" = ship ]; then
+  shift
+  ship "$@"
+  exit 0
+fi
+
 for task in $TASKS; do
+  act_steps=$ACT_STEPS fm_steps=$FM_STEPS
+  [ "$task" = drawer ] && act_steps=$DRAWER_STEPS fm_steps=$DRAWER_STEPS
   [ -d "data/$task" ] || $R demos --task "$task" --episodes 50 --out "data/$task" --no-cameras
-  $R train --dataset "data/$task" --policy act --out "models/$task/act" --steps "$ACT_STEPS" --threads 1 --resume
+  $R train --dataset "data/$task" --policy act --out "models/$task/act" --steps "$act_steps" --threads 1 --resume
   ship "$task" act "models/$task/act" "data/$task"
-  $R train --dataset "data/$task" --policy act_fm --out "models/$task/act_fm" --steps "$FM_STEPS" --threads 1 --resume
+  $R train --dataset "data/$task" --policy act_fm --out "models/$task/act_fm" --steps "$fm_steps" --threads 1 --resume
   ship "$task" act_fm "models/$task/act_fm" "data/$task"
 done
 
 if [[ " $TASKS " == *" pick_place "* ]]; then
   [ -d data/pick_place_vision ] || $R demos --task pick_place --episodes 50 --out data/pick_place_vision --cameras
   $R train --dataset data/pick_place_vision --policy act --cameras scene --out models/pick_place/act_vision \
-    --steps "$VISION_STEPS" --resume
+    --steps "$VISION_STEPS" --threads 1 --resume
   ship pick_place act_vision models/pick_place/act_vision data/pick_place_vision
 fi
