@@ -206,8 +206,3 @@ class ArtifactResolver:
 
     async def calibration(self, pin: ArtifactPin) -> Calibration:
         return await self._parsed(ArtifactKind.CALIBRATION, pin, self._cals, parse_calibration)
-        async with self._lock:
-            files = await self._files(ArtifactKind.CALIBRATION, pin)
-            cal = parse_calibration(files)
-            self._cals[pin.version] = cal
-            return cal

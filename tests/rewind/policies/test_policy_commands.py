@@ -28,24 +28,17 @@ def tiny_sim_policy(tmp_path: Path) -> Path:
     return tmp_path / "policy"
 
 
+def _rollout(policy: Path, out: Path, *, episodes: int, max_steps: int, seed_start: int | None = None) -> int:
+    argv = ["rollout", "--task", "pick_place", "--policy", str(policy), "--out", str(out)]
+    argv += ["--episodes", str(episodes), "--max-steps", str(max_steps)]
+    if seed_start is not None:
+        argv += ["--seed-start", str(seed_start)]
+    return main(argv)
+
+
 def test_rollout_then_calibrate(tmp_path: Path, tiny_sim_policy: Path) -> None:
     runs = tmp_path / "runs"
-    rc = main(
-        [
-            "rollout",
-            "--task",
-            "pick_place",
-            "--policy",
-            str(tiny_sim_policy),
-            "--episodes",
-            "2",
-            "--max-steps",
-            "40",
-            "--out",
-            str(runs),
-        ]
-    )
-    assert rc == 0
+    assert _rollout(tiny_sim_policy, runs, episodes=2, max_steps=40) == 0
     summary = json.loads((runs / "summary.json").read_text())
     assert summary["episodes"] == 2
     assert summary["policy_digest"] == read_spec(tiny_sim_policy).digest
@@ -87,9 +80,8 @@ def test_rollout_then_calibrate(tmp_path: Path, tiny_sim_policy: Path) -> None:
 
 def test_rollout_replaces_the_records_of_a_longer_earlier_run(tmp_path: Path, tiny_sim_policy: Path) -> None:
     runs = tmp_path / "runs"
-    args = ["rollout", "--task", "pick_place", "--policy", str(tiny_sim_policy), "--max-steps", "3"]
-    assert main([*args, "--episodes", "2", "--out", str(runs)]) == 0
-    assert main([*args, "--episodes", "1", "--seed-start", "7", "--out", str(runs)]) == 0
+    assert _rollout(tiny_sim_policy, runs, episodes=2, max_steps=3) == 0
+    assert _rollout(tiny_sim_policy, runs, episodes=1, max_steps=3, seed_start=7) == 0
     assert [r.meta.seed for r in read_rollouts(runs)] == [7]
     assert sorted(p.name for p in runs.iterdir()) == [
         "episode_000000.json",
@@ -100,21 +92,7 @@ def test_rollout_replaces_the_records_of_a_longer_earlier_run(tmp_path: Path, ti
 
 def test_calibrate_refuses_records_of_another_policy(tmp_path: Path, tiny_sim_policy: Path) -> None:
     runs = tmp_path / "runs"
-    main(
-        [
-            "rollout",
-            "--task",
-            "pick_place",
-            "--policy",
-            str(tiny_sim_policy),
-            "--episodes",
-            "1",
-            "--max-steps",
-            "5",
-            "--out",
-            str(runs),
-        ]
-    )
+    assert _rollout(tiny_sim_policy, runs, episodes=1, max_steps=5) == 0
     meta_path = runs / "episode_000000.json"
     meta = json.loads(meta_path.read_text())
     meta["policy_digest"] = "c" * 64
