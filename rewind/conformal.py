@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from rewind.detectors import DetectorSet
 from rewind.tide import Aggregation, TideSettings
 
 F64 = npt.NDArray[np.float64]
@@ -135,6 +136,7 @@ class Calibration:
     chunk_size: K of the chunks the statistic was computed on.
     policy_digest: content digest of the policy the scores came from.
     source_episodes: indices of the calibration episodes.
+    detectors: the detector suite it alarms on (None: TIDE alone at ``threshold``, as before).
     band_mean, band_scale: (L,) float64 mu_t and sigma_t (time_varying only, else None);
         steps beyond L use the last entry.
     """
@@ -150,6 +152,7 @@ class Calibration:
     source_episodes: tuple[int, ...] = ()
     band_mean: F64 | None = None
     band_scale: F64 | None = None
+    detectors: DetectorSet | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "mode", CalibrationMode(self.mode))
@@ -203,7 +206,7 @@ class Calibration:
     # --- JSON -------------------------------------------------------------------------------
     def to_json(self) -> str:
         t = self.tide
-        doc = {
+        doc: dict[str, object] = {
             "format": CALIBRATION_FORMAT,
             "mode": self.mode.value,
             "alpha": self.alpha,
@@ -226,6 +229,8 @@ class Calibration:
             else [_encode_float(float(x)) for x in self.band_mean],
             "band_scale": None if self.band_scale is None else [float(x) for x in self.band_scale],
         }
+        if self.detectors is not None:
+            doc["detectors"] = self.detectors.to_dict()
         return json.dumps(doc, indent=1, allow_nan=False)
 
     @classmethod
@@ -240,8 +245,11 @@ class Calibration:
             "format", "mode", "alpha", "n_scores", "threshold", "trim", "chunk_size",
             "policy_digest", "source_episodes", "statistic", "band_mean", "band_scale",
         }  # fmt: skip
-        if set(doc) != expected:
-            raise ValueError(f"calibration keys differ from the format: {sorted(set(doc) ^ expected)}")
+        # "detectors" (the detector suite) is optional: files written before it still load.
+        if set(doc) - {"detectors"} != expected:
+            raise ValueError(
+                f"calibration keys differ from the format: {sorted((set(doc) - {'detectors'}) ^ expected)}"
+            )
         st = doc["statistic"]
         if not isinstance(st, dict):
             raise ValueError("statistic must be an object")
@@ -267,6 +275,7 @@ class Calibration:
                 source_episodes=tuple(int(e) for e in doc["source_episodes"]),
                 band_mean=None if bm is None else np.asarray([_decode_float(x) for x in bm]),
                 band_scale=None if bs is None else np.asarray([_decode_float(x) for x in bs]),
+                detectors=DetectorSet.from_dict(doc["detectors"]) if "detectors" in doc else None,
             )
         except (KeyError, TypeError) as exc:
             raise ValueError(f"malformed calibration: {exc!r}") from exc

@@ -179,6 +179,65 @@ def heuristic_annotations(
     return SlotAnnotations(tuple(slot_names), frames, "heuristic"), tuple(missing)
 
 
+def recovery_slots(
+    episode: Episode,
+    gripper_dims: Sequence[int] = (6,),
+    lead_frames: int = 15,
+    settle_frames: int = 5,
+) -> tuple[tuple[str, ...], tuple[int, ...]]:
+    """Slots that make valid respawn targets as well as progress markers, from gripper events.
+
+    For every close event of every gripper: ``pre_grasp`` (``lead_frames`` before the gripper
+    starts to close: the arm at the object with the gripper still open, a state any placement of
+    the object is compatible with) and ``grasped`` (just after it closed); for every open event:
+    ``released`` (just after it opened). Names carry the event's ordinal per gripper and, with
+    several grippers, the gripper's index: ``pre_grasp_1``, ``g1_released_2``. Returns the names
+    and frames in time order (ties: the order above).
+    """
+    if lead_frames < 0 or settle_frames < 0:
+        raise ValueError("lead_frames and settle_frames must be >= 0")
+    found: list[tuple[int, int, str]] = []
+    for g, dim in enumerate(gripper_dims):
+        if not 0 <= dim < episode.actions.shape[1]:
+            raise ValueError(f"gripper_dim {dim} out of range for actions {episode.actions.shape}")
+        prefix = f"g{g}_" if len(gripper_dims) > 1 else ""
+        closes = opens = 0
+        for frame, kind in gripper_events(episode.actions[:, dim], settle_frames):
+            if kind == "close":
+                closes += 1
+                crossing = frame - settle_frames
+                found.append((max(0, crossing - lead_frames), 0, f"{prefix}pre_grasp_{closes}"))
+                found.append((frame, 1, f"{prefix}grasped_{closes}"))
+            else:
+                opens += 1
+                found.append((frame, 2, f"{prefix}released_{opens}"))
+    found.sort()
+    return tuple(n for _, _, n in found), tuple(f for f, _, _ in found)
+
+
+def recovery_annotations(
+    episodes: Sequence[Episode],
+    gripper_dims: Sequence[int] = (6,),
+    lead_frames: int = 15,
+    settle_frames: int = 5,
+) -> tuple[SlotAnnotations, tuple[int, ...]]:
+    """`recovery_slots` for every episode; episodes whose slot names differ from the most common
+    sequence are left out (returned as the second value)."""
+    per: dict[int, tuple[tuple[str, ...], tuple[int, ...]]] = {
+        e.index: recovery_slots(e, gripper_dims, lead_frames, settle_frames) for e in episodes
+    }
+    counts: dict[tuple[str, ...], int] = {}
+    for names, _ in per.values():
+        if names:
+            counts[names] = counts.get(names, 0) + 1
+    if not counts:
+        raise ValueError("no gripper events in any episode: recovery keyframes need a gripper signal")
+    common = max(counts, key=lambda k: (counts[k], len(k)))
+    frames = {i: f for i, (n, f) in per.items() if n == common}
+    missing = tuple(i for i, (n, _) in per.items() if n != common)
+    return SlotAnnotations(common, frames, "heuristic"), missing
+
+
 # --- (c) VLM ----------------------------------------------------------------------------------
 PROMPT = (
     "You are shown {n} frames of a robot manipulation demonstration{task}, each labelled with its "

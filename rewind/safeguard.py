@@ -1,11 +1,15 @@
-"""The online safeguard loop (paper Algorithm 1) as one serializable session per episode.
+"""The online safeguard loop (paper Algorithm 1, and the product default) as one serializable
+session per episode.
 
 Per control step: TIDE between the fresh chunk and the plan (before the update), the chunk is
-folded into the plan, the slot tracker records the step's feature and executed action, and if
-TIDE exceeds the calibrated threshold while a slot has peaked, the session respawns: it plans a
-speed-limited joint trajectory from the current joint state to that slot's snapshot action,
-clears the plan (slot data is kept), streams the trajectory one row per step, then applies a
-short cooldown (and, optionally, verifies the scene reached the checkpoint).
+folded into the plan, the slot tracker records the step's feature and executed action, and the
+detectors of the calibration (`rewind.detectors`: TIDE, the progress clock, the sudden-change
+score) are checked against their thresholds. On an alarm the session respawns: it picks a
+target (``respawn_target``: the paper's latest peaked slot, or the recovery ladder of valid,
+gripper-open checkpoints, then the start pose), plans a speed-limited joint trajectory to its
+snapshot action, clears the plan, streams the trajectory one row per step, and resumes the
+policy. ``SafeguardConfig.paper()`` is exactly Algorithm 1; ``SafeguardConfig()`` is the product
+default. docs/recovery.md walks through one alarm, step by step.
 
 The whole mutable state serializes to a compact byte string (fixed header, raw little-endian
 arrays, CRC-32) from which every future decision is bit-identical; no pickle.
@@ -25,6 +29,7 @@ import numpy as np
 import numpy.typing as npt
 
 from rewind.conformal import Calibration
+from rewind.detectors import Detector, DetectorState
 from rewind.ensembler import ActionQueue, TemporalEnsembler, _check_chunk
 from rewind.slots import SlotTracker
 from rewind.templates import CheckpointDB
@@ -41,6 +46,14 @@ class DecisionKind(IntEnum):
     ACT = 1  # execute the policy's (ensembled) action
     RESPAWN = 2  # execute a row of a respawn trajectory
     HOLD = 3  # stay at the held position
+
+
+class RespawnTarget(StrEnum):
+    """Where a flagged failure respawns to."""
+
+    LATEST_PEAKED = "latest_peaked"  # the paper: the peaked slot with the latest peak
+    LADDER = "ladder"  # latest valid checkpoint; an alarm soon after a respawn goes one rung lower
+    START = "start"  # always the episode's start pose
 
 
 class NoPeakPolicy(StrEnum):
@@ -88,6 +101,10 @@ class Decision:
     step_index: 0-based control step within the episode.
     respawn: the plan, only on the step a respawn starts.
     reason: human-readable explanation ("" when nothing to say).
+    detector: which detectors fired this step, "+"-joined in the order change, progress, tide
+        ("" when none did).
+    progress_s: seconds since the last slot progress (NaN without a DB or during a trajectory).
+    change: the sudden-change score 1 - cos(f_t, f_{t-1}) (NaN when undefined).
     """
 
     kind: DecisionKind
@@ -99,6 +116,9 @@ class Decision:
     step_index: int
     respawn: RespawnPlan | None = None
     reason: str = ""
+    detector: str = ""
+    progress_s: float = math.nan
+    change: float = math.nan
 
     def __post_init__(self) -> None:
         if self.kind is DecisionKind.UNSPECIFIED:
@@ -120,13 +140,34 @@ class SafeguardConfig:
     peak_gap_s: Delta_peak in seconds (the paper: 30 steps at 30 Hz).
     max_joint_speed_rad_s, max_gripper_speed_m_s: respawn trajectory speed limits.
     gripper_dims: action indices that are grippers; None = Piper layout (index 6 of each 7-dim arm).
-    cooldown_s: after a respawn trajectory, flagged failures do not respawn again for this long.
+    cooldown_s: after a respawn trajectory, flagged failures do not respawn again for this long
+        (0, the default, is Algorithm 1: every flagged failure acts).
     execution: "ensemble" (query every step) or "queue" (execute n_execute steps per chunk);
         must match the calibration's statistic.
-    no_peak_policy: act | respawn_start | hold.
+    no_peak_policy: act | respawn_start | hold (latest_peaked only; the ladder always has the
+        start pose).
     verify_after_respawn: after the trajectory, require the similarity to the target template
         to pass its gate (or verify_min_similarity without gates), else HOLD.
     use_similarity_gates: a slot counts as peaked only once its maximum passes the DB's gate.
+    respawn_target: latest_peaked (paper) | ladder | start (default: in the simulator a respawn
+        to a gripper-open checkpoint left the policy stalled where the start pose recovered it;
+        docs/recovery.md has the measurement).
+    valid_targets_only: a slot is a respawn target only when every gripper of its snapshot is
+        open by at least ``gripper_open_min_m`` (holding nothing, the state fits any scene).
+    forget_later_slots: after a respawn to a slot, slots that peaked after it (and, for the start
+        pose, all slots) are forgotten, so the tracker follows the scene the robot returned to.
+    ladder_window_s: an alarm within this long after a respawn ended means the recovery failed
+        (progress did not resume within its bound, or the scene still differs): the next target
+        is one rung lower.
+    max_respawns: per-episode respawn budget; the next alarm holds for a person (0: no limit).
+    track_during_respawn: slot tracking and the change score go on during trajectories.
+    reset_statistic_on_respawn: restart TIDE's smoothing at a respawn (off: the calibrated
+        statistic keeps its state).
+    alarm_from_step: the first step that may alarm; -1 uses the calibration's trim (the steps
+        the calibration never scored).
+    retry_jitter_rad: a respawn to the start pose fired by the progress detector (a stall) adds
+        a seeded offset of up to this much to every arm joint of the target, so a deterministic
+        policy does not replay the same stall from the same state (0: exactly the start pose).
     """
 
     control_hz: float = 30.0
@@ -134,17 +175,45 @@ class SafeguardConfig:
     max_joint_speed_rad_s: float = 0.5
     max_gripper_speed_m_s: float = 0.05
     gripper_dims: tuple[int, ...] | None = None
-    cooldown_s: float = 1.0
+    cooldown_s: float = 0.0
     execution: Aggregation = Aggregation.ENSEMBLE
     n_execute: int = 1
     no_peak_policy: NoPeakPolicy = NoPeakPolicy.ACT
     verify_after_respawn: bool = False
     verify_min_similarity: float = 0.9
     use_similarity_gates: bool = False
+    respawn_target: RespawnTarget = RespawnTarget.START
+    valid_targets_only: bool = True
+    gripper_open_min_m: float = 0.02
+    forget_later_slots: bool = True
+    ladder_window_s: float = 3.0
+    max_respawns: int = 6
+    track_during_respawn: bool = True
+    reset_statistic_on_respawn: bool = False
+    alarm_from_step: int = -1
+    retry_jitter_rad: float = 0.0
+
+    @classmethod
+    def paper(cls, control_hz: float = 30.0, **kw: object) -> SafeguardConfig:
+        """Exactly Algorithm 1: TIDE's alarm respawns to the latest peaked slot's snapshot, slot
+        data is kept, no cooldown, no budget; pair it with the paper's calibration (raw TIDE)."""
+        base: dict[str, object] = {
+            "control_hz": control_hz, "respawn_target": RespawnTarget.LATEST_PEAKED, "valid_targets_only": False,
+            "forget_later_slots": False, "max_respawns": 0, "cooldown_s": 0.0, "no_peak_policy": NoPeakPolicy.ACT,
+        }  # fmt: skip
+        base.update(kw)
+        return cls(**base)  # type: ignore[arg-type]
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "execution", Aggregation(self.execution))
         object.__setattr__(self, "no_peak_policy", NoPeakPolicy(self.no_peak_policy))
+        object.__setattr__(self, "respawn_target", RespawnTarget(self.respawn_target))
+        for name in ("gripper_open_min_m", "ladder_window_s", "retry_jitter_rad"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v}")
+        if self.max_respawns < 0 or self.alarm_from_step < -1:
+            raise ValueError("max_respawns must be >= 0 and alarm_from_step >= -1")
         for name in ("control_hz", "max_joint_speed_rad_s", "max_gripper_speed_m_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -173,6 +242,10 @@ class SafeguardConfig:
     def cooldown_steps(self) -> int:
         return round(self.cooldown_s * self.control_hz)
 
+    @property
+    def ladder_window_steps(self) -> int:
+        return round(self.ladder_window_s * self.control_hz)
+
     def with_overrides(self, overrides: Mapping[str, str | float | int | bool]) -> SafeguardConfig:
         """A copy with wire-supplied overrides applied (strings are parsed); unknown keys raise."""
         fields = {f.name: f for f in dataclasses.fields(self)}
@@ -192,8 +265,9 @@ class SafeguardConfig:
 _BOOL_WORDS = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
 _FLOAT_FIELDS = {
     "control_hz", "peak_gap_s", "max_joint_speed_rad_s", "max_gripper_speed_m_s", "cooldown_s",
-    "verify_min_similarity",
+    "verify_min_similarity", "gripper_open_min_m", "ladder_window_s", "retry_jitter_rad",
 }  # fmt: skip
+_INT_FIELDS = {"n_execute", "max_respawns", "alarm_from_step"}
 
 
 def _coerce(key: str, raw: str | float | int | bool, current: object) -> object:
@@ -214,7 +288,7 @@ def _coerce(key: str, raw: str | float | int | bool, current: object) -> object:
         if isinstance(raw, bool):
             raise TypeError(f"expects a number, got {raw!r}")
         return float(raw)
-    if key == "n_execute":
+    if key in _INT_FIELDS:
         if isinstance(raw, bool):
             raise TypeError(f"expects an integer, got {raw!r}")
         value = float(raw)
@@ -225,6 +299,8 @@ def _coerce(key: str, raw: str | float | int | bool, current: object) -> object:
         return Aggregation(str(raw))
     if key == "no_peak_policy":
         return NoPeakPolicy(str(raw))
+    if key == "respawn_target":
+        return RespawnTarget(str(raw))
     raise TypeError(f"cannot override {key}")  # pragma: no cover - every field is listed above
 
 
@@ -264,22 +340,26 @@ class _Hold(IntEnum):
     NONE = 0
     NO_PEAK = 1
     VERIFY_FAILED = 2
+    BUDGET = 3
 
 
 _MAGIC = b"RWSS"
-_VERSION = 1
+_VERSION = 2
 # magic, version, K, D, S, d, aggregation, n_execute, step_index, agg_steps, queue_has_chunk,
 # phase, has_start, hold_code, traj_len, traj_pos, cooldown_left, pending_verify, hold_slot,
-# respawn_count, smoothed, hold_similarity, hold_gate
-_HEADER = struct.Struct("<4sHIIIIBIqqBBBBIIiiiiddd")
+# respawn_count, smoothed, hold_similarity, hold_gate,
+# (v2) last_progress, prev_feature_step, has_prev_feature, rung, last_respawn_end, last_motion,
+# has_prev_grip, stage
+_HEADER = struct.Struct("<4sHIIIIBIqqBBBBIIiiiidddqqBiqqBi")
 _CRC = struct.Struct("<I")
 
 
 class SafeguardSession:
-    """One episode of Algorithm 1.
+    """One episode of the safeguard loop.
 
-    config: runtime settings; calibration: threshold + statistic; db: templates (None disables
-    slot tracking, so a flagged failure falls to ``no_peak_policy``).
+    config: runtime settings; calibration: threshold + statistic (+ the detector suite, when it
+    holds one); db: templates (None disables slot tracking and the progress clock, so a flagged
+    failure falls to ``no_peak_policy``, or to the start pose on the ladder).
     """
 
     def __init__(self, config: SafeguardConfig, calibration: Calibration, db: CheckpointDB | None) -> None:
@@ -306,6 +386,35 @@ class SafeguardSession:
             self._tracker = SlotTracker(db.templates, config.peak_gap_steps, d, gates)
         self.n_slots = 0 if db is None else db.n_slots
         self.feature_dim = 0 if db is None else db.feature_dim
+        # Detector thresholds (legacy calibrations: TIDE alone at the calibration's threshold).
+        dets = calibration.detectors
+        self._tide_alarms = dets is None or Detector.TIDE.value in dets.names
+        hz = config.control_hz
+        s_count = max(1, self.n_slots)
+        p_thr = math.inf if dets is None or self.n_slots == 0 else dets.threshold(Detector.PROGRESS)
+        c_thr = math.inf if dets is None or self.n_slots == 0 else dets.threshold(Detector.CHANGE)
+        p_scale = (
+            np.ones(s_count) if dets is None or not dets.progress_scale else np.asarray(dets.progress_scale)
+        )
+        c_scale = np.ones(s_count) if dets is None or not dets.change_scale else np.asarray(dets.change_scale)
+        if p_scale.size != s_count or c_scale.size != s_count:
+            raise ValueError(
+                f"the calibration's per-stage scales are for {p_scale.size} slots, the checkpoint DB has {s_count}"
+            )
+        # Per-stage limits (the stage: the slot of the latest progress), in steps and score units.
+        self._progress_limit = [float(p_thr * x * hz) for x in p_scale]
+        self._change_limit = [float(c_thr * x) for x in c_scale]
+        self._det = DetectorState(self.feature_dim, 1e-3 if dets is None else dets.progress_margin)
+        # The change score's gripper gate, as calibrated: blind while a gripper moves.
+        self._gate_eps = 1e-3 if dets is None else dets.gate_eps
+        self._gate_steps = 15 if dets is None else dets.gate_steps
+        self._gate_position = False if dets is None else dets.gate_position
+        self._alarm_from = calibration.trim if config.alarm_from_step < 0 else config.alarm_from_step
+        gripper = piper_gripper_dims(d) if config.gripper_dims is None else config.gripper_dims
+        self._grip_idx = np.asarray(gripper, dtype=np.intp)
+        self._prev_grip_pos: F32 = np.zeros(self._grip_idx.size, dtype=np.float32)
+        self._prev_grip_act: F32 = np.zeros(self._grip_idx.size, dtype=np.float32)
+        self._gain: F32 = np.empty(self.n_slots, dtype=np.float32)
         self._max_step: F64 = max_step
         self._nan_sims: F32 = np.full(self.n_slots, np.nan, dtype=np.float32)
         self._nan_sims.setflags(write=False)
@@ -320,6 +429,7 @@ class SafeguardSession:
         self._stat.reset()
         if self._tracker is not None:
             self._tracker.reset()
+        self._det.reset()
         self.step_index = 0
         self._phase = _Phase.NORMAL
         self._has_start = False
@@ -332,8 +442,14 @@ class SafeguardSession:
         self._hold_similarity = math.nan
         self._hold_gate = math.nan
         self.respawn_count = 0
+        self._rung = 0
+        self._last_respawn_end = -1
+        self._last_motion = -(10**9)
+        self._has_prev_grip = False
         self._start.fill(0.0)
         self._hold_pos.fill(0.0)
+        self._prev_grip_pos.fill(0.0)
+        self._prev_grip_act.fill(0.0)
 
     def reset_episode(self) -> None:
         """Start a new episode: everything, slot data included, is forgotten."""
@@ -345,6 +461,14 @@ class SafeguardSession:
         if self._phase is not _Phase.NORMAL:
             return False
         return not isinstance(self._agg, ActionQueue) or self._agg.needs_chunk
+
+    @property
+    def wants_feature(self) -> bool:
+        """Whether the next ``step`` uses a feature even without a chunk (tracking during a
+        respawn trajectory): a caller that can should query the policy then too."""
+        if self._phase is _Phase.HOLD or self.n_slots == 0:
+            return False
+        return self.needs_chunk or (self._phase is _Phase.RESPAWNING and self.config.track_during_respawn)
 
     # --- the step ---------------------------------------------------------------------------
     def step(self, chunk: npt.NDArray[np.floating] | None, feature: F32 | None, position: F32) -> Decision:
@@ -367,6 +491,8 @@ class SafeguardSession:
         if feature is not None and self._tracker is not None:
             _check_vector(feature, self.feature_dim, "feature", finite=False)
             sims = self._tracker.similarities(feature)  # raises on a zero feature
+        else:
+            feature = None
         if not self._has_start:
             self._start[...] = position
             self._has_start = True
@@ -379,11 +505,18 @@ class SafeguardSession:
             row = self._traj[self._traj_pos]
             self._traj_pos += 1
             n = self._traj.shape[0]
+            change = math.nan
+            if feature is not None and self.config.track_during_respawn:
+                assert self._tracker is not None
+                self._tracker.record(sims, row, t)
+                change = self._det.change(t, feature)
+            self._note_motion(t, position, row)
             if self._traj_pos == n:
-                self._end_trajectory()
+                self._end_trajectory(t)
             return self._finish(
-                DecisionKind.RESPAWN, row, math.nan, t, sims, None, f"respawn trajectory {self._traj_pos}/{n}"
-            )
+                DecisionKind.RESPAWN, row, math.nan, t, sims, None, f"respawn trajectory {self._traj_pos}/{n}",
+                change=change,
+            )  # fmt: skip
         if self._pending_verify >= -1:
             if self._pending_verify >= 0:
                 if feature is None or self._tracker is None:
@@ -407,47 +540,149 @@ class SafeguardSession:
             assert isinstance(agg, ActionQueue)
             tide = math.nan
             action = agg.pop(self._action)
-        if feature is not None and self._tracker is not None:
-            self._tracker.record(sims, action, t)
+        progress_steps = -1
+        change = math.nan
+        if feature is not None:
+            tracker = self._tracker
+            assert tracker is not None
+            gain = np.subtract(sims, tracker.max_similarity, out=self._gain)
+            best = int(gain.argmax())
+            progress_steps = self._det.progress(t, float(gain[best]), best)
+            tracker.record(sims, action, t)
+            change = self._det.change(t, feature)
+        steady = self._note_motion(t, position, action)
         threshold = self.calibration.threshold_at(t)
-        failing = tide > threshold
-        if not failing:
+        fired = ""
+        stage = self._det.stage
+        if t >= self._alarm_from:
+            if change > self._change_limit[stage] and steady:
+                fired = Detector.CHANGE.value
+            if progress_steps > self._progress_limit[stage]:
+                fired = f"{fired}+{Detector.PROGRESS.value}" if fired else Detector.PROGRESS.value
+            if self._tide_alarms and tide > threshold:
+                fired = f"{fired}+{Detector.TIDE.value}" if fired else Detector.TIDE.value
+        progress_s = math.nan if progress_steps < 0 else progress_steps / self.config.control_hz
+        if not fired:
             if self._cooldown_left > 0:
                 self._cooldown_left -= 1
-            return self._finish(DecisionKind.ACT, action, tide, t, sims, None, "", threshold, False)
+            return self._finish(
+                DecisionKind.ACT, action, tide, t, sims, None, "", threshold, False, "", progress_s, change
+            )
         if self._cooldown_left > 0:
             self._cooldown_left -= 1
             return self._finish(
                 DecisionKind.ACT, action, tide, t, sims, None, "failure flagged during the post-respawn cooldown",
-                threshold, True,
+                threshold, True, fired, progress_s, change,
             )  # fmt: skip
-        why = f"TIDE {tide:.6g} > threshold {threshold:.6g}"
-        k = -1 if self._tracker is None else self._tracker.latest_peaked(t)
+        why = self._why(fired, tide, threshold, progress_s, change, stage)
+        if self.config.max_respawns and self.respawn_count >= self.config.max_respawns:
+            self._enter_hold(_Hold.BUDGET, position, -1, math.nan, math.nan)
+            return self._finish(
+                DecisionKind.HOLD, self._hold_pos, tide, t, sims, None, f"{why}; {self._hold_reason()}",
+                threshold, True, fired, progress_s, change,
+            )  # fmt: skip
+        k = self._pick_target(t)
+        extra = (fired, progress_s, change)
         if k >= 0:
             assert self._tracker is not None
             assert self.db is not None
             target = self._tracker.snapshots[k].copy()
-            return self._respawn(k, self.db.slot_names[k], target, position, tide, threshold, t, sims, why)
+            return self._respawn(
+                k, self.db.slot_names[k], target, position, tide, threshold, t, sims, why, extra
+            )
+        if k == -1:
+            return self._respawn(
+                -1, "start", self._start_target(t, fired), position, tide, threshold, t, sims, why, extra
+            )
         policy = self.config.no_peak_policy
         if policy is NoPeakPolicy.RESPAWN_START:
-            return self._respawn(-1, "start", self._start.copy(), position, tide, threshold, t, sims, why)
+            return self._respawn(
+                -1, "start", self._start.copy(), position, tide, threshold, t, sims, why, extra
+            )
         if policy is NoPeakPolicy.HOLD:
             self._enter_hold(_Hold.NO_PEAK, position, -1, math.nan, math.nan)
             return self._finish(
                 DecisionKind.HOLD, self._hold_pos, tide, t, sims, None, f"{why}; {self._hold_reason()}",
-                threshold, True,
+                threshold, True, fired, progress_s, change,
             )  # fmt: skip
         return self._finish(
-            DecisionKind.ACT,
-            action,
-            tide,
-            t,
-            sims,
-            None,
-            f"{why} but no slot has peaked; acting",
-            threshold,
-            True,
-        )
+            DecisionKind.ACT, action, tide, t, sims, None, f"{why} but no slot has peaked; acting",
+            threshold, True, fired, progress_s, change,
+        )  # fmt: skip
+
+    def _why(
+        self, fired: str, tide: float, threshold: float, progress_s: float, change: float, stage: int
+    ) -> str:
+        parts = []
+        where = f" at {self.db.slot_names[stage]!r}" if self.db is not None else ""
+        for name in fired.split("+"):
+            if name == Detector.CHANGE.value:
+                parts.append(f"change {change:.4g} > {self._change_limit[stage]:.4g}{where}")
+            elif name == Detector.PROGRESS.value:
+                limit = self._progress_limit[stage] / self.config.control_hz
+                parts.append(f"no progress for {progress_s:.2f} s > {limit:.2f} s{where}")
+            else:
+                parts.append(f"TIDE {tide:.6g} > threshold {threshold:.6g}")
+        return "; ".join(parts)
+
+    def _note_motion(self, t: int, position: F32, action: F32) -> bool:
+        """Record gripper motion at step t; whether no gripper moved within the gate window."""
+        idx = self._grip_idx
+        if idx.size:
+            pos = position[idx]
+            act = action[idx]
+            if self._has_prev_grip:
+                eps = self._gate_eps
+                moved = float(np.max(np.abs(act - self._prev_grip_act))) > eps or (
+                    self._gate_position and float(np.max(np.abs(pos - self._prev_grip_pos))) > eps
+                )
+                if moved:
+                    self._last_motion = t
+            self._prev_grip_pos[...] = pos
+            self._prev_grip_act[...] = act
+            self._has_prev_grip = True
+        return t - self._last_motion > self._gate_steps
+
+    def _start_target(self, t: int, fired: str) -> F32:
+        target = self._start.copy()
+        j = self.config.retry_jitter_rad
+        if j > 0 and Detector.PROGRESS.value in fired.split("+"):
+            rng = np.random.default_rng([self.respawn_count, t])
+            offset = rng.uniform(-j, j, self.action_dim).astype(np.float32)
+            offset[self._grip_idx] = 0.0
+            target += offset
+        return target
+
+    def _valid_target(self, k: int) -> bool:
+        if not self.config.valid_targets_only or self._grip_idx.size == 0:
+            return True
+        assert self._tracker is not None
+        return bool(np.all(self._tracker.snapshots[k, self._grip_idx] >= self.config.gripper_open_min_m))
+
+    def _pick_target(self, t: int) -> int:
+        """-1: the start pose; >= 0: a slot; -2: none (no_peak_policy decides)."""
+        cfg = self.config
+        tracker = self._tracker
+        if cfg.respawn_target is RespawnTarget.START:
+            return -1
+        if cfg.respawn_target is RespawnTarget.LATEST_PEAKED:
+            if tracker is None:
+                return -2
+            k = tracker.latest_peaked(t)
+            if k >= 0 and not self._valid_target(k):
+                return -2
+            return k if k >= 0 else -2
+        # The ladder: valid peaked slots, latest peak first, then the start pose.
+        rungs: list[int] = []
+        if tracker is not None:
+            ok = tracker.peaked(t)
+            order = np.argsort(-tracker.best_step, kind="stable")
+            rungs = [int(k) for k in order if ok[k] and self._valid_target(int(k))]
+        rungs.append(-1)
+        recent = self._last_respawn_end >= 0 and t - self._last_respawn_end <= cfg.ladder_window_steps
+        rung = min(self._rung + 1, len(rungs) - 1) if recent else 0
+        self._rung = rung
+        return rungs[rung]
 
     def _finish(
         self,
@@ -460,6 +695,9 @@ class SafeguardSession:
         reason: str,
         threshold: float | None = None,
         failing: bool = False,
+        detector: str = "",
+        progress_s: float = math.nan,
+        change: float = math.nan,
     ) -> Decision:
         self.step_index = t + 1
         return Decision(
@@ -472,6 +710,9 @@ class SafeguardSession:
             step_index=t,
             respawn=plan,
             reason=reason,
+            detector=detector,
+            progress_s=progress_s,
+            change=change,
         )
 
     def _respawn(
@@ -485,30 +726,42 @@ class SafeguardSession:
         t: int,
         sims: F32,
         why: str,
+        extra: tuple[str, float, float] = ("tide", math.nan, math.nan),
     ) -> Decision:
         traj = plan_trajectory(position, target, self._max_step)
         reason = (
             f"{why}; respawn to {'slot ' + str(k) + ' ' if k >= 0 else ''}{name!r} in {traj.shape[0]} steps"
         )
         plan = RespawnPlan(k, name, target, traj, reason)
-        # The plan that led here is stale: drop it (slot data is kept on purpose, so a repeated
-        # failure respawns consistently).
+        # The plan that led here is stale: drop it. Slot data is kept (Algorithm 1), or, with
+        # forget_later_slots, cut back to what the robot has returned to.
         self._agg.reset()
-        self._stat.reset()
+        if self.config.reset_statistic_on_respawn:
+            self._stat.reset()
+        tracker = self._tracker
+        if self.config.forget_later_slots and tracker is not None:
+            if k < 0:
+                tracker.reset()
+            else:
+                tracker.forget_after(int(tracker.best_step[k]))
         self.respawn_count += 1
         self._traj = traj
         self._traj_pos = 1
         self._pending_verify = k if self.config.verify_after_respawn else -2
         self._phase = _Phase.RESPAWNING
         if traj.shape[0] == 1:
-            self._end_trajectory()
-        return self._finish(DecisionKind.RESPAWN, traj[0], tide, t, sims, plan, reason, threshold, True)
+            self._end_trajectory(t)
+        return self._finish(
+            DecisionKind.RESPAWN, traj[0], tide, t, sims, plan, reason, threshold, True, *extra
+        )
 
-    def _end_trajectory(self) -> None:
+    def _end_trajectory(self, t: int) -> None:
         self._phase = _Phase.NORMAL
         self._cooldown_left = self.config.cooldown_steps
         self._traj = np.zeros((0, self.action_dim), dtype=np.float32)
         self._traj_pos = 0
+        self._last_respawn_end = t
+        self._det.restart_progress(t + 1)
 
     def _verify_gate(self, k: int) -> float:
         if self.config.use_similarity_gates and self.db is not None and self.db.gates is not None:
@@ -526,6 +779,8 @@ class SafeguardSession:
     def _hold_reason(self) -> str:
         if self._hold is _Hold.NO_PEAK:
             return "holding: failure flagged with no peaked slot (no_peak_policy=hold)"
+        if self._hold is _Hold.BUDGET:
+            return f"holding: the respawn budget ({self.config.max_respawns} per episode) is spent"
         name = self.db.slot_names[self._hold_slot] if self.db is not None else str(self._hold_slot)
         return (
             f"holding: after the respawn to {name!r} the similarity {self._hold_similarity:.4f} "
@@ -537,6 +792,7 @@ class SafeguardSession:
         """The mutable state: fixed header, raw little-endian arrays, CRC-32 of all of it."""
         agg = self._agg
         is_queue = isinstance(agg, ActionQueue)
+        last_progress, prev_step, has_prev, stage = self._det.state()
         header = _HEADER.pack(
             _MAGIC, _VERSION, self.chunk_size, self.action_dim, self.n_slots, self.feature_dim,
             int(is_queue), self.calibration.tide.n_execute, self.step_index,
@@ -545,12 +801,19 @@ class SafeguardSession:
             int(self._phase), int(self._has_start), int(self._hold), self._traj.shape[0], self._traj_pos,
             self._cooldown_left, self._pending_verify, self._hold_slot, self.respawn_count,
             self._stat.smoothed, self._hold_similarity, self._hold_gate,
+            last_progress, prev_step, int(has_prev), self._rung, self._last_respawn_end,
+            max(self._last_motion, -(2**62)), int(self._has_prev_grip), stage,
         )  # fmt: skip
         parts = [header, _le(agg.state_plan(), "<f8")]
         tr = self._tracker
         if tr is not None:
             parts += [_le(tr.max_similarity, "<f4"), _le(tr.best_step, "<i8"), _le(tr.snapshots, "<f4")]
         parts += [_le(self._start, "<f4"), _le(self._hold_pos, "<f4"), _le(self._traj, "<f4")]
+        parts += [
+            _le(self._det.previous_feature, "<f4"),
+            _le(self._prev_grip_pos, "<f4"),
+            _le(self._prev_grip_act, "<f4"),
+        ]
         body = b"".join(parts)
         return body + _CRC.pack(zlib.crc32(body))
 
@@ -578,13 +841,19 @@ class SafeguardSession:
                 f"do not match this session's {mine}"
             )
         (step_index, agg_steps, has_chunk, phase, has_start, hold, traj_len, traj_pos, cooldown,
-         pending, hold_slot, respawns, smoothed, hold_sim, hold_gate) = h[8:]  # fmt: skip
+         pending, hold_slot, respawns, smoothed, hold_sim, hold_gate, last_progress, prev_step,
+         has_prev, rung, last_end, last_motion, has_prev_grip, stage) = h[8:]  # fmt: skip
+        g = self._grip_idx.size
         expected = (
-            _HEADER.size + 8 * k * d + (4 * s + 8 * s + 4 * s * d) + 8 * d + 4 * traj_len * d + _CRC.size
-        )
+            _HEADER.size + 8 * k * d + (4 * s + 8 * s + 4 * s * d) + 8 * d + 4 * traj_len * d
+            + 4 * fd + 8 * g + _CRC.size
+        )  # fmt: skip
         if len(view) != expected:
             raise ValueError(f"session state is {len(view)} bytes, expected {expected}")
-        if not (0 <= phase <= 2 and 0 <= hold <= 2 and traj_pos <= traj_len and step_index >= 0):
+        if not (
+            0 <= phase <= 2 and 0 <= hold <= 3 and traj_pos <= traj_len and step_index >= 0
+            and 0 <= stage < max(1, s)
+        ):  # fmt: skip
             raise ValueError("session state fields out of range")
         off = _HEADER.size
         plan, off = _take(view, off, "<f8", (k, d))
@@ -595,6 +864,9 @@ class SafeguardSession:
         start, off = _take(view, off, "<f4", (d,))
         hold_pos, off = _take(view, off, "<f4", (d,))
         traj, off = _take(view, off, "<f4", (traj_len, d))
+        prev_feat, off = _take(view, off, "<f4", (fd,))
+        grip_pos, off = _take(view, off, "<f4", (g,))
+        grip_act, off = _take(view, off, "<f4", (g,))
         # All parsed: now mutate.
         if isinstance(self._agg, ActionQueue):
             self._agg.load_state(plan.astype(np.float64), agg_steps, bool(has_chunk))
@@ -619,6 +891,13 @@ class SafeguardSession:
         self._hold_gate = hold_gate
         self._start[...] = start
         self._hold_pos[...] = hold_pos
+        self._det.load(last_progress, prev_step, bool(has_prev), prev_feat.astype(np.float32), stage)
+        self._rung = rung
+        self._last_respawn_end = last_end
+        self._last_motion = last_motion
+        self._has_prev_grip = bool(has_prev_grip)
+        self._prev_grip_pos[...] = grip_pos
+        self._prev_grip_act[...] = grip_act
 
     @classmethod
     def from_bytes(

@@ -107,6 +107,15 @@ class SlotTracker:
         score = np.where(ok, self.best_step, -1)
         return int(self.n_slots - 1 - np.argmax(score[::-1]))
 
+    def forget_after(self, step: int) -> None:
+        """Forget the slots whose maximum came after ``step``: after a respawn to a checkpoint
+        reached at ``step``, the checkpoints the robot passed later count as not passed."""
+        later = self.best_step > step
+        if later.any():
+            self.max_similarity[later] = -np.inf
+            self.best_step[later] = -1
+            self.snapshots[later] = 0.0
+
     def reset(self) -> None:
         """Forget all slot data (a new episode; respawns keep it)."""
         self.max_similarity.fill(-np.inf)

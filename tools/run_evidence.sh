@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
 # `make evidence`: the paper's tables for every shipped model (results/*.json, *.md, figures/),
+# with the product default and the paper's configuration side by side,
 # then results/README.md. Rollouts are cached under runs/eval/, so a re-run only redoes what changed.
 # Long: roughly 5-20 min per model on one CPU thread (act_fm and act_vision are the slow ones).
 # Override with MODELS="drawer/act handover/act" EPISODES=50 DETECTION_EPISODES=60, and choose the
@@ -14,12 +15,11 @@ DETECTION_EPISODES=${DETECTION_EPISODES:-60}
 PARTS=" ${PARTS:-models ablations timing report} "
 
 if [[ $PARTS == *" models "* ]]; then
-  for m in $MODELS; do
-    task=${m%%/*}
-    echo "== $m"
-    $R eval detection --task "$task" --policy "$ART/$m" --episodes "$DETECTION_EPISODES"
-    $R eval success --task "$task" --policy "$ART/$m" --episodes "$EPISODES"
-  done
+  # Per model: the recovery checkpoint DB and the detector suite (the product default), then
+  # detection (rewind, paper, timeout beside the baselines) and success (none, perturb, paper;
+  # plain policy, product default, paper mode): tools/run_recovery_evidence.sh.
+  # shellcheck disable=SC2086
+  DETECTION_EPISODES=$DETECTION_EPISODES PYTHON=$PY tools/run_recovery_evidence.sh "$EPISODES" $MODELS
 fi
 
 # Ablations of the default pick_place/act (the perturbed condition is where respawns matter).

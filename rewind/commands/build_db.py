@@ -4,7 +4,9 @@
         --keyframes heuristic --out models/pick_place/act/checkpoint_db
 
 Slot timestamps come from ``--keyframes``: ``heuristic`` (recorded phase transitions, else
-gripper events; `rewind.keyframes.heuristic_slots`), ``manual`` (an annotation file,
+gripper events; `rewind.keyframes.heuristic_slots`), ``recovery`` (every grasp's ``pre_grasp``
+with the gripper still open, ``grasped`` and ``released``: the slots the product default respawns
+to and tracks progress on; `rewind.keyframes.recovery_slots`), ``manual`` (an annotation file,
 ``--annotations``) or ``vlm`` (an OpenAI-compatible endpoint shown one camera's frames). The
 feature at each slot frame is the policy's encoder feature (the same one the safeguard matches
 online); templates are chosen per slot by the paper's KDE rule (`rewind.templates`). The DB pins
@@ -23,10 +25,20 @@ from rich.progress import track
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", required=True, type=Path, help="LeRobot v3 dataset of demonstrations")
     parser.add_argument("--policy", required=True, type=Path, help="policy checkpoint directory")
-    parser.add_argument("--keyframes", choices=("heuristic", "manual", "vlm"), default="heuristic")
+    parser.add_argument(
+        "--keyframes", choices=("heuristic", "recovery", "manual", "vlm"), default="heuristic"
+    )
     parser.add_argument("--annotations", type=Path, default=None, help="manual: the annotation JSON file")
     parser.add_argument("--slots", default="grasped,placed", help="comma-separated slot names, in task order")
     parser.add_argument("--gripper-dim", type=int, default=6, help="heuristic: action index of the gripper")
+    parser.add_argument(
+        "--gripper-dims",
+        default=None,
+        help="recovery: comma-separated action indices of the grippers (default: index 6 of every 7-dim arm)",
+    )
+    parser.add_argument(
+        "--lead-frames", type=int, default=15, help="recovery: frames before a grasp closes for pre_grasp"
+    )
     parser.add_argument(
         "--mode", choices=("kde", "mean"), default="kde", help="template rule (mean = ablation)"
     )
@@ -62,6 +74,27 @@ def run(args: argparse.Namespace) -> int:
         ann, missing = heuristic_annotations(episodes, slot_names, gripper_dim=args.gripper_dim)
         if missing:
             console.print(f"heuristic found too few events in episodes {list(missing)}; left out")
+    elif args.keyframes == "recovery":
+        from rewind.keyframes import recovery_annotations
+        from rewind.safeguard import piper_gripper_dims
+
+        if args.gripper_dims is None:
+            dims = piper_gripper_dims(spec.action_size)
+        else:
+            try:
+                dims = tuple(int(p) for p in args.gripper_dims.split(",") if p.strip())
+            except ValueError:
+                raise SystemExit(f"--gripper-dims: not a list of integers: {args.gripper_dims!r}") from None
+        if not dims:
+            raise SystemExit("recovery keyframes need at least one gripper dimension (--gripper-dims)")
+        try:
+            ann, missing = recovery_annotations(episodes, dims, lead_frames=args.lead_frames)
+        except ValueError as exc:
+            raise SystemExit(str(exc)) from None
+        if missing:
+            console.print(
+                f"{len(missing)} episodes with another gripper-event sequence left out: {list(missing)}"
+            )
     else:
         if not (args.vlm_url and args.vlm_model and args.vlm_camera):
             raise SystemExit("--keyframes vlm needs --vlm-url, --vlm-model and --vlm-camera")

@@ -9,6 +9,11 @@ policy's action scale, aggregation as recorded) and writes one `Calibration` JSO
 ``--out``: ``pooled.json`` (per-step alpha, the paper) and ``episode_max.json`` (per-episode
 alpha) by default. Every calibration pins the policy digest; records from another policy are
 refused.
+
+With ``--detectors progress,change`` (any of tide, progress, change) and ``--db`` (the
+checkpoint DB the session will track, e.g. the recovery DB), it writes ``detectors.json``
+instead: the product default's detector suite (`rewind.detectors`), each detector's threshold a
+split-conformal bound on the successes' per-episode maxima, ``--alpha-total`` split evenly.
 """
 
 from __future__ import annotations
@@ -19,8 +24,18 @@ import math
 import warnings
 from pathlib import Path
 
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
 from rich.console import Console
 from rich.progress import track
+
+if TYPE_CHECKING:
+    from rewind.conformal import Calibration
+    from rewind.policies.base import PolicySpec
+    from rewind.policies.rollout import RolloutRecord
+    from rewind.templates import CheckpointDB
+    from rewind.tide import TideSettings
 
 MODES = ("pooled", "episode_max", "time_varying")
 
@@ -34,6 +49,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ema", type=float, default=0.0, help="TIDE smoothing (calibrate what you alarm on)")
     parser.add_argument("--step-decay", type=float, default=None)
     parser.add_argument("--out", required=True, type=Path, help="directory for <mode>.json")
+    parser.add_argument(
+        "--detectors", default=None, help="write detectors.json for these (tide,progress,change)"
+    )
+    parser.add_argument(
+        "--db", type=Path, default=None, help="--detectors: the checkpoint DB the session tracks"
+    )
+    parser.add_argument("--alpha-total", type=float, default=0.05, help="--detectors: episode-level budget")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -64,6 +86,38 @@ def run(args: argparse.Namespace) -> int:
     ok = [r for r in records if r.meta.success]
     if not ok:
         raise SystemExit(f"{args.rollouts}: no successful rollouts to calibrate on")
+    if args.detectors is not None:
+        from rewind.templates import CheckpointDB
+
+        if args.db is None:
+            raise SystemExit("--detectors needs --db (the checkpoint DB the session tracks)")
+        try:
+            db = CheckpointDB.load(args.db)
+        except (OSError, ValueError) as exc:
+            raise SystemExit(f"--db {args.db}: {exc}") from None
+        if db.policy_digest != spec.digest:
+            raise SystemExit(f"--db {args.db} was built for another policy")
+        names = [d.strip() for d in args.detectors.split(",") if d.strip()]
+        ema = args.ema if args.ema > 0 else 0.98
+        tide_sm = TideSettings(
+            action_scale=tide.action_scale, step_decay=tide.step_decay, ema=ema,
+            aggregation=tide.aggregation, n_execute=tide.n_execute, ensemble_m=tide.ensemble_m,
+        )  # fmt: skip
+        try:
+            cal = suite_calibration(
+                ok, db, spec, names, alpha_total=args.alpha_total, trim=args.trim, tide=tide_sm
+            )
+        except ValueError as exc:
+            raise SystemExit(str(exc)) from None
+        args.out.mkdir(parents=True, exist_ok=True)
+        cal.save(args.out / "detectors.json")
+        assert cal.detectors is not None
+        for e in cal.detectors.entries:
+            Console().print(
+                f"{e.detector.value}: threshold {e.threshold:.6g} over {e.n_scores} episodes "
+                f"(alpha {e.alpha:.4g}, effective {e.alpha_effective:.4g})"
+            )
+        return 0
     series = [tide_series(r.chunks, tide) for r in track(ok, description="TIDE series")]
     args.out.mkdir(parents=True, exist_ok=True)
     console = Console()
@@ -94,3 +148,36 @@ def run(args: argparse.Namespace) -> int:
         }
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return 0
+
+
+def suite_calibration(
+    records: Sequence[RolloutRecord],
+    db: CheckpointDB,
+    spec: PolicySpec,
+    detectors: Sequence[str],
+    *,
+    alpha_total: float,
+    trim: int,
+    tide: TideSettings,
+    per_stage: bool = False,
+    gate_position: bool = False,
+) -> Calibration:
+    """A `Calibration` holding the detector suite, from successful rollout records (every step
+    queried) and the checkpoint DB the session will track."""
+    from rewind.conformal import Calibration, CalibrationMode
+    from rewind.detectors import SuiteRecord, calibrate_suite
+    from rewind.safeguard import piper_gripper_dims
+    from rewind.tide import tide_series
+
+    if any(not bool(r.queried.all()) for r in records):
+        raise ValueError("the detector suite calibrates on rollouts that queried the policy every step")
+    recs = [SuiteRecord(tide_series(r.chunks, tide), r.features, r.positions, r.actions) for r in records]
+    dset, tide_thr = calibrate_suite(
+        recs, db.templates, detectors, alpha_total=alpha_total, trim=trim, control_hz=spec.control_hz,
+        gripper_dims=piper_gripper_dims(spec.action_size), per_stage=per_stage, gate_position=gate_position,
+    )  # fmt: skip
+    return Calibration(
+        mode=CalibrationMode.EPISODE_MAX, alpha=tide_thr.alpha, n_scores=tide_thr.n_scores,
+        threshold=tide_thr.threshold, trim=trim, tide=tide, chunk_size=spec.chunk_size,
+        policy_digest=spec.digest, source_episodes=tuple(r.meta.episode_index for r in records), detectors=dset,
+    )  # fmt: skip

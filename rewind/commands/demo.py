@@ -39,12 +39,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--perturbation", default="knock_cube", help="'none' for undisturbed episodes")
     parser.add_argument(
         "--calibration",
-        default="calibration/smoothed/pooled.json",
+        default="calibration/detectors.json",
         help="calibration file relative to the shipped policy directory",
     )
     parser.add_argument(
         "--checkpoint-db",
-        default="checkpoint_db",
+        default="recovery_db",
         help="checkpoint DB directory relative to the shipped policy directory (or absolute)",
     )
     parser.add_argument("--out", type=Path, default=None, help="run directory (default runs/demo-<time>)")

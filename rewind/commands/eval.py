@@ -56,10 +56,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     d.add_argument("--baseline-epochs", type=int, default=100)
     d.add_argument("--clusters", type=int, default=64)
     d.add_argument("--methods", default=None, help="comma-separated subset (default: all)")
+    d.add_argument(
+        "--timeout-episodes", type=int, default=None,
+        help="calibration successes for the timeout baseline (default: as many as the shipped suite used)",
+    )  # fmt: skip
+
+    q = sub.add_parser("suite", parents=[common, pol], help="calibrate the product default's detector suite")
+    q.add_argument("--calibration-episodes", type=int, default=60, help="successes from CALIBRATION_SEEDS")
+    q.add_argument("--detectors", default="progress,change")
+    q.add_argument("--alpha-total", type=float, default=0.05)
+    q.add_argument("--trim", type=int, default=30)
+    q.add_argument("--db", type=Path, default=None, help="default: <policy>/recovery_db")
+    q.add_argument("--per-stage", action="store_true", help="per-stage scales (a fit/calibrate split)")
+    q.add_argument("--save", type=Path, default=None, help="default: <policy>/calibration/detectors.json")
+    q.add_argument(
+        "--gate-position", action="store_true", help="the change gate also counts measured gripper motion"
+    )
 
     s = sub.add_parser("success", parents=[common, pol], help="plain policy vs Rewind-IL success rates")
     _safeguard_args(s)
-    s.add_argument("--conditions", default="none,perturb")
+    s.add_argument("--conditions", default="none,perturb,paper")
+    s.add_argument("--arms", default="rewind,paper_mode", help="safeguarded arms beside the plain policy")
 
     a = sub.add_parser("ablations", parents=[common, pol], help="Rewind-IL design choices")
     _safeguard_args(a)
@@ -97,6 +114,7 @@ def run(args: argparse.Namespace) -> int:
     handler: Callable[[argparse.Namespace], int] = {
         "detection": _detection,
         "success": _success,
+        "suite": _suite,
         "ablations": _ablations,
         "timing": _timing,
         "report": _report,
@@ -216,6 +234,7 @@ def _detection(args: argparse.Namespace) -> int:
     outcomes = evaluate_detection(
         cal, test, fit, tide=tide, chunk_size=spec.chunk_size, settings=settings, methods=methods
     )
+    outcomes.update(_product_detection(args, policy, test, tide, settings))
     entry = {
         m: {k: _clean(v) if isinstance(v, float) else v for k, v in o.result.to_dict().items()}
         for m, o in outcomes.items()
@@ -254,6 +273,52 @@ def _detection(args: argparse.Namespace) -> int:
             f"{m:>14}: TPR {_fmt(o.result.tpr)} TNR {_fmt(o.result.tnr)} BA {_fmt(o.result.balanced_accuracy)}"
         )
     return 0
+
+
+def _product_detection(args, policy, test, tide, settings):  # type: ignore[no-untyped-def]
+    """`rewind` (the shipped detector suite), `paper` (raw TIDE, pooled, as the paper specifies)
+    and the `timeout` baseline (a conformal bound on the suite's calibration successes' length)."""
+    import dataclasses
+
+    from rewind.conformal import Calibration
+    from rewind.eval.detection import Thresholding, evaluate_scores, evaluate_suite, evaluate_timeout
+    from rewind.eval.records import CALIBRATION_SEEDS, RolloutSet, successful_rollouts
+    from rewind.safeguard import piper_gripper_dims
+    from rewind.templates import CheckpointDB
+    from rewind.tide import tide_series
+
+    out = {}
+    spec = policy.spec
+    cal10 = successful_rollouts(
+        policy, args.task, RolloutSet(args.work, spec.digest, None, "calibration"), seed_start=CALIBRATION_SEEDS,
+        n_success=args.calibration_episodes, max_tries=20 * args.calibration_episodes,
+    )  # fmt: skip
+    raw_cal = [tide_series(r.chunks, tide) for r in cal10]
+    raw_test = [tide_series(r.chunks, tide) for r in test]
+    out["paper"] = evaluate_scores(
+        "paper", raw_cal, raw_test, test, Thresholding.POOLED, dataclasses.replace(settings, alpha=0.001),
+        tide, spec.chunk_size, spec.control_hz,
+    )  # fmt: skip
+    suite_path = args.policy / "calibration" / "detectors.json"
+    db_path = args.policy / "recovery_db"
+    if not (suite_path.exists() and db_path.exists()):
+        return out
+    suite = Calibration.load(suite_path)
+    assert suite.detectors is not None
+    db = CheckpointDB.load(db_path)
+    n_cal = args.timeout_episodes or suite.detectors.entries[0].n_scores
+    cal_set = successful_rollouts(
+        policy, args.task, RolloutSet(args.work, spec.digest, None, "calibration"), seed_start=CALIBRATION_SEEDS,
+        n_success=n_cal, max_tries=20 * n_cal,
+    )  # fmt: skip
+    out["rewind"] = evaluate_suite(
+        test, suite.detectors, db.templates, tide=suite.tide, gripper_dims=piper_gripper_dims(spec.action_size),
+        trim=suite.trim,
+    )  # fmt: skip
+    out["timeout"] = evaluate_timeout(
+        [r.meta.steps for r in cal_set], test, alpha=suite.detectors.alpha_total
+    )
+    return out
 
 
 def _plot_detection(outcomes, test, path: Path, key: str) -> None:  # type: ignore[no-untyped-def]
@@ -309,8 +374,9 @@ def _load_safeguard(args: argparse.Namespace, policy):  # type: ignore[no-untype
 def _config(policy, peak_gap_s: float, no_peak_policy: str, *, gates: bool = False):  # type: ignore[no-untyped-def]
     from rewind.safeguard import NoPeakPolicy, SafeguardConfig
 
-    return SafeguardConfig(
-        control_hz=policy.spec.control_hz,
+    # The ablations vary the paper's Algorithm 1, one knob at a time.
+    return SafeguardConfig.paper(
+        policy.spec.control_hz,
         peak_gap_s=peak_gap_s,
         no_peak_policy=NoPeakPolicy(no_peak_policy),
         use_similarity_gates=gates,
@@ -341,76 +407,236 @@ def _baseline(args: argparse.Namespace, policy, perturbation: str | None, seeds:
     ]
 
 
+def _suite(args: argparse.Namespace) -> int:
+    from rewind.commands.calibrate import suite_calibration
+    from rewind.eval.records import CALIBRATION_SEEDS, RolloutSet, successful_rollouts
+    from rewind.policies import load_policy
+    from rewind.templates import CheckpointDB
+    from rewind.tide import Aggregation, TideSettings
+
+    console = Console()
+    policy = load_policy(args.policy)
+    spec = policy.spec
+    db_path = args.db or args.policy / "recovery_db"
+    if not db_path.exists():
+        raise SystemExit(
+            f"no checkpoint DB at {db_path} (rewind build-db --keyframes recovery --out {db_path})"
+        )
+    db = CheckpointDB.load(db_path)
+    if db.policy_digest != spec.digest:
+        raise SystemExit(f"{db_path} was built for another policy")
+    console.print(
+        f"{spec.policy_id}: {args.calibration_episodes} calibration successes from seed {CALIBRATION_SEEDS}"
+    )
+    cal_set = successful_rollouts(
+        policy, args.task, RolloutSet(args.work, spec.digest, None, "calibration"), seed_start=CALIBRATION_SEEDS,
+        n_success=args.calibration_episodes, max_tries=20 * args.calibration_episodes,
+    )  # fmt: skip
+    tide = TideSettings(action_scale=spec.action_scale, aggregation=Aggregation.ENSEMBLE, ema=0.98)
+    names = [d.strip() for d in args.detectors.split(",") if d.strip()]
+    cal = suite_calibration(
+        cal_set,
+        db,
+        spec,
+        names,
+        alpha_total=args.alpha_total,
+        trim=args.trim,
+        tide=tide,
+        per_stage=args.per_stage,
+        gate_position=args.gate_position,
+    )
+    out = args.save or args.policy / "calibration" / "detectors.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cal.save(out)
+    assert cal.detectors is not None
+    for e in cal.detectors.entries:
+        console.print(
+            f"  {e.detector.value}: threshold {e.threshold:.5g} ({e.n_scores} episodes, alpha {e.alpha:.3g})"
+        )
+    console.print(f"-> {out}")
+    return 0
+
+
+ARMS = ("rewind", "paper_mode")
+
+
+def _arm_safeguard(args: argparse.Namespace, policy, arm: str):  # type: ignore[no-untyped-def]
+    """(session, description) of one safeguarded arm: the product default or the paper's Algorithm 1."""
+    from rewind.conformal import Calibration
+    from rewind.eval.success import make_session
+    from rewind.safeguard import SafeguardConfig
+    from rewind.templates import CheckpointDB
+
+    hz = policy.spec.control_hz
+    if arm == "paper_mode":
+        cal_path = args.policy / "calibration" / "pooled.json"
+        db_path = args.policy / "checkpoint_db"
+        config = SafeguardConfig.paper(hz, peak_gap_s=args.peak_gap_s)
+        what = (
+            "paper mode: raw TIDE (pooled, alpha 0.001) alone, latest peaked slot's snapshot, slot data kept"
+        )
+    else:
+        cal_path = args.calibration or args.policy / "calibration" / "detectors.json"
+        db_path = args.db or args.policy / "recovery_db"
+        config = SafeguardConfig(control_hz=hz, peak_gap_s=args.peak_gap_s)
+        what = (
+            f"product default: detectors of `{cal_path.name}`, respawn target `{config.respawn_target.value}`, "
+            f"budget {config.max_respawns} respawns"
+        )
+    cal = Calibration.load(cal_path)
+    db = CheckpointDB.load(db_path) if db_path.exists() else None
+    return make_session(policy, cal, db, config), f"{what} (`{cal_path}`, DB `{db_path}`)"
+
+
+def _condition_perturbations(task: str, cond: str, seeds: Sequence[int], hard: str) -> list[str | None]:
+    from rewind.sim.perturbations import suite_perturbation
+
+    if cond == "none":
+        return [None] * len(seeds)
+    if cond == "perturb":
+        return [hard] * len(seeds)
+    return [suite_perturbation(task, "paper", s) for s in seeds]
+
+
+def _grouped(task: str, policy, perts: Sequence[str | None], seeds: Sequence[int], run):  # type: ignore[no-untyped-def]
+    """Run ``run(perturbation, seeds)`` per perturbation and return the results in seed order."""
+    out: list[object] = [None] * len(seeds)
+    for p in dict.fromkeys(perts):
+        idx = [i for i, q in enumerate(perts) if q == p]
+        for i, r in zip(idx, run(p, [seeds[i] for i in idx]), strict=True):
+            out[i] = r
+    return out
+
+
+def _median_delay_s(eps, hz: float) -> float | None:  # type: ignore[no-untyped-def]
+    delays = [
+        (e.first_alarm - e.perturbation_step) / hz
+        for e in eps
+        if e.perturbation_step is not None
+        and e.first_alarm is not None
+        and e.first_alarm >= e.perturbation_step
+    ]
+    return round(float(np.median(delays)), 4) if delays else None
+
+
 def _success(args: argparse.Namespace) -> int:
-    from rewind.eval.records import TEST_SEEDS
-    from rewind.eval.success import Rate, make_session
+    from rewind.eval.records import TEST_SEEDS, RolloutSet, rollouts
+    from rewind.eval.success import Rate
     from rewind.policies import load_policy
 
     console = Console()
     policy = load_policy(args.policy)
     key = policy.spec.policy_id
-    cal, cal_path, db, db_path = _load_safeguard(args, policy)
-    pert = _perturbation(args.task, args.perturbation)
+    hz = policy.spec.control_hz
+    hard = _perturbation(args.task, args.perturbation)
     start = TEST_SEEDS if args.seed_start is None else args.seed_start
-    seeds = range(start, start + args.episodes)
-    config = _config(policy, args.peak_gap_s, args.no_peak_policy)
-    session = make_session(policy, cal, db, config)
-    rows = []
-    example = None
-    for cond in [c.strip() for c in args.conditions.split(",") if c.strip()]:
-        if cond not in ("none", "perturb"):
-            raise SystemExit("--conditions: none and/or perturb")
-        p = None if cond == "none" else pert
-        console.print(f"{key} / {cond}: plain policy")
-        base = _baseline(args, policy, p, seeds)
-        console.print(f"{key} / {cond}: Rewind-IL")
-        eps = _arm_rates(args.task, policy, p, seeds, session)
-        b, r = Rate(sum(base), len(base)), Rate(sum(e.success for e in eps), len(eps))
-        _merge(args.out / "success.json", f"{key}/{cond}", {"baseline": b.to_dict(), "rewind": r.to_dict()})
-        respawned = [e for e in eps if e.respawns]
-        targets: dict[str, int] = {}
-        for e in eps:
-            for tname in e.respawn_targets:
-                targets[tname] = targets.get(tname, 0) + 1
-        rescued = sum(e.success and not bs for e, bs in zip(eps, base, strict=True))
-        lost = sum(bs and not e.success for e, bs in zip(eps, base, strict=True))
-        rows.append((cond, b, r, len(respawned), targets, rescued, lost, sum(e.held for e in eps)))
-        if example is None or (cond == "perturb" and respawned):
-            pick = next((e for e in eps if e.respawns and e.success), respawned[0] if respawned else eps[0])
-            example = (cond, pick)
-        console.print(
-            f"  baseline {b.successes}/{b.n}  rewind {r.successes}/{r.n}  respawned episodes {len(respawned)}"
-        )
+    seeds = list(range(start, start + args.episodes))
+    arms = [a.strip() for a in args.arms.split(",") if a.strip()]
+    if not arms or any(a not in ARMS for a in arms):
+        raise SystemExit(f"--arms: a comma-separated subset of {ARMS}")
+    sessions = {a: _arm_safeguard(args, policy, a) for a in arms}
+    conds = [c.strip() for c in args.conditions.split(",") if c.strip()]
+    if not conds or any(c not in ("none", "perturb", "paper") for c in conds):
+        raise SystemExit("--conditions: a comma-separated subset of none, perturb, paper")
     lines = [
         f"# Success: {key}",
         "",
-        f"Seeds {start}..{start + args.episodes - 1}, same seeds in both arms; perturbation `{pert}`. "
-        f"Safeguard: calibration `{cal_path}` (mode {cal.mode.value}, threshold {cal.threshold:.4g}, "
-        f"EMA {cal.tide.ema}), checkpoint DB `{db_path if db is not None else 'none'}`, "
-        f"peak_gap_s {args.peak_gap_s}, no_peak_policy `{args.no_peak_policy}`; a flagged failure "
-        "respawns to the latest peaked slot's snapshot action.",
+        f"Seeds {start}..{start + args.episodes - 1}, the same seeds in every arm. Conditions: `none`; "
+        f"`perturb`, the hard suite (`{hard}`); `paper`, the paper-protocol suite (one of the task's "
+        "paper perturbations per seed, alternating). Arms:",
         "",
-        "| condition | plain policy | 95% CI | Rewind-IL | 95% CI | lift (pp) | episodes with a respawn | respawn targets | rescued | lost | held |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        *[f"- `{a}`: {sessions[a][1]}" for a in arms],
+        "",
+        "| condition | arm | success | 95% CI | lift (pp) | rescued | lost | episodes with a respawn | "
+        "respawns | fired by | targets | held | median alarm delay (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for cond, b, r, nresp, targets, rescued, lost, held in rows:
+    example = None
+    for cond in conds:
+        perts = _condition_perturbations(args.task, cond, seeds, hard)
+
+        def plain(p, ss):  # type: ignore[no-untyped-def]
+            return [
+                r.meta.success
+                for r in rollouts(policy, args.task, RolloutSet(args.work, policy.spec.digest, p, "test"), ss)
+            ]
+
+        console.print(f"{key} / {cond}: plain policy")
+        base = [bool(b) for b in _grouped(args.task, policy, perts, seeds, plain)]
+        b = Rate(sum(base), len(base))
+        entry: dict[str, object] = {"baseline": b.to_dict(), "seeds": [seeds[0], seeds[-1]]}
+        if cond != "none":
+            entry["perturbations"] = {str(p): perts.count(p) for p in dict.fromkeys(perts)}
         lb, ub = b.interval
-        lr, ur = r.interval
         lines.append(
-            f"| {cond} | {b.rate:.1%} ({b.successes}/{b.n}) | [{lb:.1%}, {ub:.1%}] | {r.rate:.1%} ({r.successes}/{r.n}) | "
-            f"[{lr:.1%}, {ur:.1%}] | {100 * (r.rate - b.rate):+.1f} | {nresp} | "
-            f"{', '.join(f'{k}: {v}' for k, v in sorted(targets.items())) or '-'} | {rescued} | {lost} | {held} |"
+            f"| {cond} | plain | {b.rate:.1%} ({b.successes}/{b.n}) | [{lb:.1%}, {ub:.1%}] | | | | | | | | | |"
         )
-    lines += ["", "rescued: failed without Rewind-IL, succeeded with it (same seed); lost: the reverse.", ""]
+        for arm in arms:
+            session = sessions[arm][0]
+            console.print(f"{key} / {cond}: {arm}")
+
+            def guarded(p, ss, session=session):  # type: ignore[no-untyped-def]
+                return _arm_rates(args.task, policy, p, ss, session)
+
+            eps = _grouped(args.task, policy, perts, seeds, guarded)
+            r = Rate(sum(e.success for e in eps), len(eps))
+            rescued = sum(e.success and not bs for e, bs in zip(eps, base, strict=True))
+            lost = sum(bs and not e.success for e, bs in zip(eps, base, strict=True))
+            delay = _median_delay_s(eps, hz) if cond != "none" else None
+            fired: dict[str, int] = {}
+            targets: dict[str, int] = {}
+            for e in eps:
+                for dname, tname in zip(e.respawn_detectors, e.respawn_targets, strict=True):
+                    fired[dname] = fired.get(dname, 0) + 1
+                    targets[tname] = targets.get(tname, 0) + 1
+            arm_entry: dict[str, object] = {
+                **r.to_dict(), "rescued": rescued, "lost": lost,
+                "episodes_with_respawn": sum(1 for e in eps if e.respawns),
+                "respawns": sum(e.respawns for e in eps), "held": sum(e.held for e in eps),
+                "respawns_by_detector": fired,
+            }  # fmt: skip
+            if cond != "none":
+                arm_entry["median_alarm_delay_s"] = delay
+                arm_entry["alarmed_after_perturbation"] = sum(
+                    1 for e in eps if e.perturbation_step is not None and e.first_alarm is not None
+                    and e.first_alarm >= e.perturbation_step
+                )  # fmt: skip
+                arm_entry["perturbation_fired"] = sum(1 for e in eps if e.perturbation_step is not None)
+            entry[arm] = arm_entry
+            if arm == "rewind":
+                entry["rescued"], entry["lost"] = rescued, lost
+                if cond != "none":
+                    entry["median_alarm_delay_s"] = delay
+            lr, ur = r.interval
+            lines.append(
+                f"| {cond} | {arm} | {r.rate:.1%} ({r.successes}/{r.n}) | [{lr:.1%}, {ur:.1%}] | "
+                f"{100 * (r.rate - b.rate):+.1f} | {rescued} | {lost} | {arm_entry['episodes_with_respawn']} | "
+                f"{arm_entry['respawns']} | {', '.join(f'{k}: {v}' for k, v in sorted(fired.items())) or '-'} | "
+                f"{', '.join(f'{k}: {v}' for k, v in sorted(targets.items())) or '-'} | {arm_entry['held']} | "
+                f"{_fmt(delay) if cond != 'none' else ''} |"
+            )
+            console.print(
+                f"  baseline {b.successes}/{b.n}  {arm} {r.successes}/{r.n}  rescued {rescued} lost {lost}"
+            )
+            if arm == "rewind" and (example is None or cond != "none"):
+                pick = next((e for e in eps if e.respawns and e.success), None)
+                if pick is not None:
+                    example = (cond, pick)
+        _merge(args.out / "success.json", f"{key}/{cond}", entry)
+    lines += [
+        "",
+        "rescued: the plain policy failed and the arm succeeded (same seed); lost: the reverse. "
+        "Median alarm delay: from the perturbation to the arm's first alarm at or after it, over the "
+        "episodes with such an alarm.",
+        "",
+    ]
     (args.out / f"success_{_slug(key)}.md").write_text("\n".join(lines))
-    if example is not None and db is not None:
+    rewind_db = sessions["rewind"][0].db if "rewind" in sessions else None
+    if example is not None and rewind_db is not None:
         _plot_similarity(
-            example[1],
-            db.slot_names,
-            policy.spec.control_hz,
-            args.out / "figures" / f"similarity_{_slug(key)}.png",
-            f"{key} ({example[0]})",
-        )
+            example[1], rewind_db.slot_names, hz,
+            args.out / "figures" / f"similarity_{_slug(key)}.png", f"{key} ({example[0]}, product default)",
+        )  # fmt: skip
     return 0
 
 

@@ -40,6 +40,7 @@ from rewind.conformal import (
     episode_max_scores,
     pooled_scores,
 )
+from rewind.detectors import Detector, DetectorSet, SuiteRecord, first_alarm_step, suite_scores
 from rewind.eval.baselines import DETECTORS, TrainSettings
 from rewind.eval.metrics import DetectionResult, detection_metrics, failure_onset, first_alarm
 from rewind.policies.rollout import RolloutRecord
@@ -241,3 +242,60 @@ def evaluate_detection(
             mode = Thresholding.TIME_VARYING if m == "fail_detect" else Thresholding.POOLED
             out[m] = evaluate_scores(m, cal_s, test_s, test, mode, settings, tide, chunk_size, fps)
     return out
+
+
+def evaluate_suite(
+    test: Sequence[RolloutRecord],
+    detectors: DetectorSet,
+    templates: npt.NDArray[np.float32],
+    *,
+    tide: TideSettings,
+    gripper_dims: Sequence[int],
+    trim: int,
+    method: str = "rewind",
+) -> MethodOutcome:
+    """The product default's detector suite (thresholds as shipped) on labelled test rollouts:
+    the same scores and gate `SafeguardSession` alarms on (`rewind.detectors.suite_scores`)."""
+    if not test:
+        raise ValueError("empty test set")
+    fps = test[0].meta.control_hz
+    alarms: list[int | None] = []
+    shown: list[F64] = []
+    for r in test:
+        rec = SuiteRecord(tide_series(r.chunks, tide), r.features, r.positions, r.actions)
+        sc = suite_scores(
+            rec, templates, control_hz=fps, gripper_dims=gripper_dims, margin=detectors.progress_margin,
+            gate_eps=detectors.gate_eps, gate_steps=detectors.gate_steps, gate_position=detectors.gate_position,
+            progress_scale=detectors.progress_scale, change_scale=detectors.change_scale,
+        )  # fmt: skip
+        t, _ = first_alarm_step(sc, detectors, trim)
+        alarms.append(t)
+        shown.append(sc[Detector.PROGRESS] / max(detectors.threshold(Detector.PROGRESS), 1e-9))
+    result = detection_metrics(alarms, [r.meta.success for r in test], [onset_of(r) for r in test], fps=fps)
+    thr = Threshold(Thresholding.EPISODE_MAX, 1.0, None, detectors.entries[0].n_scores, detectors.alpha_total)
+    return MethodOutcome(method, result, thr, tuple(alarms), tuple(shown))
+
+
+def evaluate_timeout(
+    calibration_lengths: Sequence[int], test: Sequence[RolloutRecord], *, alpha: float
+) -> MethodOutcome:
+    """The episode-length baseline: alarm once an episode runs longer than a split-conformal
+    bound on the calibration successes' lengths (successes end at success, failures run on)."""
+    if not test or not calibration_lengths:
+        raise ValueError("need calibration lengths and a test set")
+    lengths = np.asarray(calibration_lengths, dtype=np.float64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", InfiniteThresholdWarning)
+        q = conformal_threshold(lengths, alpha)
+    a_eff = alpha
+    if not math.isfinite(q):
+        q, a_eff = float(lengths.max()), 1.0 / (lengths.size + 1)
+    fps = test[0].meta.control_hz
+    alarms: list[int | None] = []
+    for r in test:
+        t = math.floor(q) + 1  # the first step past the bound
+        alarms.append(t if t < r.meta.steps else None)
+    result = detection_metrics(alarms, [r.meta.success for r in test], [onset_of(r) for r in test], fps=fps)
+    ramps = tuple(np.arange(r.meta.steps, dtype=np.float64) for r in test)
+    return MethodOutcome("timeout", result, Threshold(Thresholding.EPISODE_MAX, q, None, lengths.size, a_eff),
+                         tuple(alarms), ramps)  # fmt: skip

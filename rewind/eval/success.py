@@ -41,7 +41,8 @@ class SafeguardEpisode:
     tide: (T,) the alarmed statistic per step (NaN where undefined or not computed).
     threshold: (T,) the threshold in force. similarities: (T, S) cosine similarity per slot.
     kinds: (T,) int8 DecisionKind per step. respawn_steps: steps where a respawn started, with
-    the target slot name of each.
+    the target slot name of each and the detectors that fired it. first_alarm: the first step any
+    detector fired (None if none did).
     """
 
     seed: int
@@ -54,6 +55,8 @@ class SafeguardEpisode:
     kinds: npt.NDArray[np.int8]
     respawn_steps: tuple[int, ...]
     respawn_targets: tuple[str, ...]
+    respawn_detectors: tuple[str, ...] = ()
+    first_alarm: int | None = None
 
     @property
     def respawns(self) -> int:
@@ -81,6 +84,8 @@ def run_safeguarded(
     kinds = np.zeros(max_steps, np.int8)
     starts: list[int] = []
     targets: list[str] = []
+    fired_by: list[str] = []
+    first_alarm: int | None = None
     policy.reset()
     session.reset_episode()
     obs = env.reset(seed)
@@ -90,15 +95,18 @@ def run_safeguarded(
     while t < max_steps:
         position = obs.state[pos_idx].astype(np.float32)
         chunk = feature = None
-        if session.needs_chunk:
+        if session.needs_chunk or session.wants_feature:  # features during trajectories too
             chunk, feature = policy.predict_chunk(obs)
         d = session.step(chunk, feature, position)
         tide[t], thr[t], kinds[t] = d.tide, d.threshold, int(d.kind)
         if d.similarities.size:
             sims[t] = d.similarities
+        if d.failing and first_alarm is None:
+            first_alarm = t
         if d.respawn is not None:
             starts.append(t)
             targets.append(d.respawn.slot_name)
+            fired_by.append(d.detector)
         obs, _, terminated, truncated, info = env.step(d.action.astype(np.float32))
         success = bool(getattr(info, "success", False))
         if perturbation_step is None:
@@ -117,6 +125,8 @@ def run_safeguarded(
         kinds=kinds[:t],
         respawn_steps=tuple(starts),
         respawn_targets=tuple(targets),
+        respawn_detectors=tuple(fired_by),
+        first_alarm=first_alarm,
     )
 
 

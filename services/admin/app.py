@@ -118,6 +118,7 @@ def _trace_json(trace: list[TraceEntry]) -> dict[str, list[object]]:
         "tide": [_num(e.tide) for e in trace],
         "threshold": [_num(e.threshold) for e in trace],
         "failing": [e.failing for e in trace],
+        "detector": [e.detector for e in trace],
         "similarities": [[_num(v) for v in e.similarities] for e in trace],
         "reason": [e.reason for e in trace],
     }

@@ -82,6 +82,9 @@ def encode_decision(result: StepResult, out: types_pb2.Decision, step_index: int
     out.timings.inference_ms = result.inference_ms
     out.timings.safeguard_us = max(result.safeguard_us, 0)
     out.reason = d.reason
+    out.detector = d.detector
+    out.progress_s = d.progress_s
+    out.change_score = d.change
     if d.respawn is not None:
         r = out.respawn
         r.slot_index = d.respawn.slot_index

@@ -140,6 +140,7 @@ class TraceEntry:
     similarities: tuple[float, ...]
     unix_ms: int
     reason: str = ""
+    detector: str = ""  # which detectors fired ("" when none)
 
     def to_json(self) -> str:
         return json.dumps(
@@ -152,6 +153,7 @@ class TraceEntry:
                 [round(s, 5) for s in self.similarities],
                 self.unix_ms,
                 self.reason,
+                self.detector,
             ],
             separators=(",", ":"),
             allow_nan=False,
@@ -159,7 +161,9 @@ class TraceEntry:
 
     @classmethod
     def from_json(cls, text: str | bytes) -> TraceEntry:
-        step, kind, tide, threshold, failing, sims, unix_ms, reason = json.loads(text)
+        fields = json.loads(text)
+        step, kind, tide, threshold, failing, sims, unix_ms, reason = fields[:8]
+        detector = fields[8] if len(fields) > 8 else ""  # entries written before the detector suite
         return cls(
             int(step),
             TraceKind(int(kind)),
@@ -169,6 +173,7 @@ class TraceEntry:
             tuple(float(s) for s in sims),
             int(unix_ms),
             str(reason),
+            str(detector),
         )
 
 

@@ -251,7 +251,12 @@ class SessionManager:
     @staticmethod
     def _artifacts(meta: SessionMeta, db: CheckpointDB, cal: Calibration) -> Artifacts:
         try:
-            config = SafeguardConfig().with_overrides(dict(meta.overrides))
+            overrides = dict(meta.overrides)
+            preset = str(overrides.pop("preset", "default")).strip().lower()
+            if preset not in ("default", "paper"):
+                raise ValueError(f"preset must be 'default' or 'paper', got {preset!r}")
+            base = SafeguardConfig.paper() if preset == "paper" else SafeguardConfig()
+            config = base.with_overrides(overrides)
         except (ValueError, TypeError) as exc:
             raise SessionError(ErrorKind.INVALID_ARGUMENT, f"config_overrides: {exc}") from None
         return Artifacts(cal, db, config)
@@ -264,7 +269,9 @@ class SessionManager:
             # Monitor mode detects and reports only: without slots and with no_peak_policy=act the
             # core can never respawn or hold; similarities are computed beside it (`_monitor_sims`).
             db = None
-            config = config.with_overrides({"no_peak_policy": "act", "use_similarity_gates": False})
+            config = config.with_overrides(
+                {"no_peak_policy": "act", "use_similarity_gates": False, "respawn_target": "latest_peaked"}
+            )
         try:
             return SafeguardSession(config, artifacts.calibration, db)
         except ValueError as exc:
@@ -385,7 +392,7 @@ class SessionManager:
             self._check_order(live, step_index)
             inference_ms = 0.0
             chunk = feature = None
-            if live.core.needs_chunk:
+            if live.core.needs_chunk or live.core.wants_feature:  # features during trajectories too
                 remaining = budget - (time.perf_counter() - t0)
                 try:
                     if remaining <= 0:
@@ -481,7 +488,8 @@ class SessionManager:
             decision = Decision(
                 kind=decision.kind, action=decision.action, tide=decision.tide, threshold=decision.threshold,
                 failing=decision.failing, similarities=sims, step_index=decision.step_index,
-                reason=decision.reason,
+                reason=decision.reason, detector=decision.detector, progress_s=decision.progress_s,
+                change=decision.change,
             )  # fmt: skip
         summary = live.summary.after(
             failing=decision.failing,
@@ -489,6 +497,14 @@ class SessionManager:
             hold=decision.kind is DecisionKind.HOLD,
             tide=decision.tide,
         )
+        if decision.detector and (decision.respawn is not None or decision.kind is DecisionKind.HOLD):
+            log.info(
+                "failure flagged",
+                extra={
+                    "session_id": live.meta.session_id, "step": step_index, "detector": decision.detector,
+                    "decision": decision.kind.name, "reason": decision.reason,
+                },
+            )  # fmt: skip
         state = live.core.to_bytes() if self.store.holds_state else None
         hold = await self._commit(live, state, summary, step_index, decision, position)
         if hold is not None:
@@ -537,6 +553,7 @@ class SessionManager:
             similarities=tuple(float(s) for s in decision.similarities),
             unix_ms=now_unix_ms(),
             reason=decision.reason,
+            detector=decision.detector,
         )
         commit = Commit(live.version, live.epoch, state, summary, step_index, trace)
         try:

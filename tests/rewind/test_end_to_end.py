@@ -20,7 +20,7 @@ def test_detects_failure_and_respawns_to_latest_peaked_slot(synth, slot_db) -> N
 
     fail_at = 250
     ro = rollout_factory(777, 320, fail_at=fail_at)
-    config = SafeguardConfig(control_hz=HZ, peak_gap_s=1.0, max_joint_speed_rad_s=0.5, cooldown_s=0.5)
+    config = SafeguardConfig.paper(control_hz=HZ, peak_gap_s=1.0, max_joint_speed_rad_s=0.5, cooldown_s=0.5)
     session = SafeguardSession(config, cal, slot_db)
     position = ro.reference[0].copy()
     respawn = None

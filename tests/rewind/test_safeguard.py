@@ -35,7 +35,7 @@ def const(v: float, k: int = 4) -> np.ndarray:
 FA = np.array([1.0, 0.0], np.float32)  # matches slot a
 FB = np.array([0.0, 1.0], np.float32)  # matches slot b
 ZERO = np.zeros(D, np.float32)
-CFG = SafeguardConfig(control_hz=10.0, peak_gap_s=0.2, cooldown_s=0.3, gripper_dims=(2,),
+CFG = SafeguardConfig.paper(control_hz=10.0, peak_gap_s=0.2, cooldown_s=0.3, gripper_dims=(2,),
                       max_joint_speed_rad_s=1.0, max_gripper_speed_m_s=0.1)  # fmt: skip
 
 

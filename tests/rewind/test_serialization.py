@@ -41,10 +41,10 @@ def _cal(synth, threshold: float, **tide_kwargs) -> Calibration:
 @pytest.mark.parametrize(
     ("config", "tide_kwargs"),
     [
-        (SafeguardConfig(cooldown_s=0.5, max_joint_speed_rad_s=2.0), {"ema": 0.3, "step_decay": 0.95}),
-        (SafeguardConfig(verify_after_respawn=True, verify_min_similarity=0.99), {}),
+        (SafeguardConfig.paper(cooldown_s=0.5, max_joint_speed_rad_s=2.0), {"ema": 0.3, "step_decay": 0.95}),
+        (SafeguardConfig.paper(verify_after_respawn=True, verify_min_similarity=0.99), {}),
         (
-            SafeguardConfig(execution="queue", n_execute=5, no_peak_policy="respawn_start"),
+            SafeguardConfig.paper(execution="queue", n_execute=5, no_peak_policy="respawn_start"),
             {"aggregation": Aggregation.QUEUE, "n_execute": 5},
         ),
     ],

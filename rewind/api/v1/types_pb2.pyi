@@ -276,18 +276,33 @@ class Decision(_message.Message):
     SESSION_EPOCH_FIELD_NUMBER: _builtins.int
     TIMINGS_FIELD_NUMBER: _builtins.int
     REASON_FIELD_NUMBER: _builtins.int
+    DETECTOR_FIELD_NUMBER: _builtins.int
+    PROGRESS_S_FIELD_NUMBER: _builtins.int
+    CHANGE_SCORE_FIELD_NUMBER: _builtins.int
     kind: Global___DecisionKind.ValueType
     tide: _builtins.float
     """TIDE of this step in the policy's normalized action space."""
     threshold: _builtins.float
     """The calibrated threshold in force (may be +inf when calibration data were too few)."""
     failing: _builtins.bool
-    """TIDE exceeded the threshold at this step."""
+    """A failure detector fired at this step (TIDE over its threshold, for calibrations that hold
+    TIDE alone; any detector of the calibration's suite otherwise: see `detector`).
+    """
     step_index: _builtins.int
     session_epoch: _builtins.int
     """Incremented whenever the session state is re-created; clients drop decisions of older epochs."""
     reason: _builtins.str
     """Why a HOLD or RESPAWN happened; empty for a plain ACT."""
+    detector: _builtins.str
+    """Which detectors fired this step, "+"-joined in the order "change", "progress", "tide"
+    (e.g. "change+progress"); empty when none did. "change": the step-to-step jump of the encoder
+    feature beyond its calibrated bound (a disturbance); "progress": too long since any checkpoint
+    slot's similarity last reached a new high (a stall); "tide": the paper's chunk disagreement.
+    """
+    progress_s: _builtins.float
+    """Seconds since the last slot progress (NaN without a checkpoint DB or during a trajectory)."""
+    change_score: _builtins.float
+    """The sudden-change score 1 - cos(f_t, f_{t-1}) (NaN when the previous step had no feature)."""
     @_builtins.property
     def action(self) -> Global___Tensor:
         """(D,) float32 action to execute now (for HOLD: the current position)."""
@@ -316,10 +331,13 @@ class Decision(_message.Message):
         session_epoch: _builtins.int = ...,
         timings: Global___DecisionTimings | None = ...,
         reason: _builtins.str = ...,
+        detector: _builtins.str = ...,
+        progress_s: _builtins.float = ...,
+        change_score: _builtins.float = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["action", b"action", "respawn", b"respawn", "timings", b"timings"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["action", b"action", "failing", b"failing", "kind", b"kind", "reason", b"reason", "respawn", b"respawn", "session_epoch", b"session_epoch", "slot_similarities", b"slot_similarities", "step_index", b"step_index", "threshold", b"threshold", "tide", b"tide", "timings", b"timings"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["action", b"action", "change_score", b"change_score", "detector", b"detector", "failing", b"failing", "kind", b"kind", "progress_s", b"progress_s", "reason", b"reason", "respawn", b"respawn", "session_epoch", b"session_epoch", "slot_similarities", b"slot_similarities", "step_index", b"step_index", "threshold", b"threshold", "tide", b"tide", "timings", b"timings"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 

@@ -36,11 +36,15 @@ def test_detection_writes_every_method(dirs: tuple[Path, Path]) -> None:
     _run(
         "detection", "--task", "pick_place", "--policy", str(POLICY), "--episodes", "3",
         "--calibration-episodes", "2", "--trim", "5", "--baseline-epochs", "1", "--clusters", "4",
-        "--fit-source", "rollouts", "--fit-episodes", "1", "--work", str(work), "--out", str(out),
+        "--fit-source", "rollouts", "--fit-episodes", "1", "--timeout-episodes", "2",
+        "--work", str(work), "--out", str(out),
     )  # fmt: skip
     doc = json.loads((out / "detection.json").read_text())
     row = doc["pick_place/act"]
     assert set(row) == {
+        "rewind",
+        "paper",
+        "timeout",
         "tide",
         "tide_smoothed",
         "tide_episode",
@@ -54,6 +58,40 @@ def test_detection_writes_every_method(dirs: tuple[Path, Path]) -> None:
         assert r["n_success"] + r["n_failure"] == 3
     assert (out / "figures" / "tide_pick_place_act.png").stat().st_size > 0
     assert "| `tide` |" in (out / "detection_pick_place_act.md").read_text()
+    assert "| `rewind` |" in (out / "detection_pick_place_act.md").read_text()
+
+
+def test_suite_calibration_commands(dirs: tuple[Path, Path], tmp_path: Path) -> None:
+    """`rewind eval suite` and `rewind calibrate --detectors` write a detector-suite calibration
+    that the session loads; the shipped file is left alone."""
+    from rewind.conformal import Calibration
+    from rewind.eval.records import RolloutSet
+    from rewind.policies.spec import read_spec
+
+    work, _ = dirs
+    shipped = (POLICY / "calibration" / "detectors.json").read_bytes()
+    _run(
+        "suite", "--task", "pick_place", "--policy", str(POLICY), "--calibration-episodes", "2",
+        "--work", str(work), "--save", str(tmp_path / "suite.json"),
+    )  # fmt: skip
+    cal = Calibration.load(tmp_path / "suite.json")
+    assert cal.detectors is not None
+    assert cal.detectors.names == ("progress", "change")
+    assert all(e.n_scores == 2 for e in cal.detectors.entries)
+    assert (POLICY / "calibration" / "detectors.json").read_bytes() == shipped
+    records = RolloutSet(work, read_spec(POLICY).digest, None, "calibration").directory
+    assert main([
+        "calibrate", "--rollouts", str(records), "--policy", str(POLICY), "--db", str(POLICY / "recovery_db"),
+        "--detectors", "progress,change,tide", "--out", str(tmp_path / "cli"),
+    ]) == 0  # fmt: skip
+    assert Calibration.load(tmp_path / "cli" / "detectors.json").detectors.names == (
+        "progress",
+        "change",
+        "tide",
+    )  # type: ignore[union-attr]
+    with pytest.raises(SystemExit, match="needs --db"):
+        main(["calibrate", "--rollouts", str(records), "--policy", str(POLICY), "--detectors", "progress",
+              "--out", str(tmp_path / "x")])  # fmt: skip
 
 
 def test_success_and_ablations(dirs: tuple[Path, Path]) -> None:
@@ -63,11 +101,18 @@ def test_success_and_ablations(dirs: tuple[Path, Path]) -> None:
         "--work", str(work), "--out", str(out),
     )  # fmt: skip
     doc = json.loads((out / "success.json").read_text())
-    assert set(doc) == {"pick_place/act/none", "pick_place/act/perturb"}
-    for cell in doc.values():
-        assert set(cell) == {"baseline", "rewind"}
-        assert cell["baseline"]["n"] == cell["rewind"]["n"] == 2
+    assert set(doc) == {"pick_place/act/none", "pick_place/act/perturb", "pick_place/act/paper"}
+    for cond, cell in doc.items():
+        assert {"baseline", "rewind", "paper_mode", "rescued", "lost", "seeds"} <= set(cell)
+        assert cell["baseline"]["n"] == cell["rewind"]["n"] == cell["paper_mode"]["n"] == 2
         assert 0.0 <= cell["rewind"]["success_rate"] <= 1.0
+        assert cell["rescued"] == cell["rewind"]["rescued"]
+        assert cell["lost"] == cell["rewind"]["lost"]
+        if not cond.endswith("/none"):
+            assert "median_alarm_delay_s" in cell
+            assert "perturbations" in cell
+    # the paper suite alternates its two pick_place perturbations by seed
+    assert doc["pick_place/act/paper"]["perturbations"] == {"reset_cube": 1, "nudge_cube": 1}
     _run(
         "ablations", "--task", "pick_place", "--policy", str(POLICY), "--episodes", "1",
         "--only", "peak_gap_s,respawn_target", "--work", str(work), "--out", str(out),

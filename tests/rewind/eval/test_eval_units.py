@@ -75,14 +75,43 @@ def test_readme_checks_targets_from_the_json(tmp_path: Path) -> None:
         "mean_detection_delay_s": 0.5,
     }
     low = {**row, "balanced_accuracy": 0.6}
-    (tmp_path / "detection.json").write_text(json.dumps({"pick_place/act": {"tide": row, "rnd": low}}))
-    succ = {"baseline": {"success_rate": 0.5, "n": 10}, "rewind": {"success_rate": 0.6, "n": 10}}
-    (tmp_path / "success.json").write_text(json.dumps({"pick_place/act/none": succ}))
+    det = {
+        "pick_place/act": {"rewind": row, "fail_detect": low, "timeout": low, "paper": low},
+        "drawer/act": {
+            "rewind": {**row, "balanced_accuracy": 0.97},
+            "fail_detect": {**row, "balanced_accuracy": 0.99},
+        },
+    }
+    (tmp_path / "detection.json").write_text(json.dumps(det))
+    arm = {"success_rate": 0.6, "n": 10, "rescued": 2, "lost": 1, "median_alarm_delay_s": 0.2}
+    succ = {
+        "pick_place/act/none": {
+            "baseline": {"success_rate": 0.5, "n": 10},
+            "rewind": arm,
+            "rescued": 2,
+            "lost": 1,
+        },
+        "pick_place/act/paper": {
+            "baseline": {"success_rate": 0.0, "n": 10},
+            "rewind": {**arm, "success_rate": 0.5, "lost": 0},
+            "paper_mode": {**arm, "success_rate": 0.1, "lost": 0},
+        },
+    }
+    (tmp_path / "success.json").write_text(json.dumps(succ))
     text = write_readme(tmp_path).read_text()
+    assert "`rewind` average balanced accuracy 0.960 over 2 rows (target >= 0.95: met)" in text
+    assert "`rewind` above `fail_detect` on every row: missed (drawer/act)" in text
+    assert "`rewind` above the `timeout` baseline on average: 0.960 vs 0.600 (met)" in text
     assert (
-        "`tide` average balanced accuracy 0.950 (target >= 0.95: met); above every baseline on average: yes"
+        "success lift, `rewind`, unperturbed: +10.0 pp averaged over 1 policies (target >= +15 pp: missed)"
         in text
     )
-    assert "success lift, none: +10.0 pp" in text
-    assert "missed" in text
+    assert (
+        "success lift, `rewind`, paper protocol: +50.0 pp averaged over 1 policies (target >= +40 pp: met)"
+        in text
+    )
+    assert "success lift, `paper_mode`, paper protocol: +10.0 pp" in text
+    assert "lost <= 2% of episodes on every row: missed (pick_place/act/none 10%)" in text
+    assert "median alarm delay, paper protocol: 0.20 s" in text
+    assert "| pick_place/act | paper protocol | 0.0% (0/10)" in text
     assert (tmp_path / "figures" / "success_bars.png").exists()

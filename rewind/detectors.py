@@ -1,0 +1,519 @@
+"""The detector suite: TIDE, a progress clock and a sudden-change score, fused under one budget.
+
+Every detector is zero-shot: its threshold is a split-conformal bound learned from *successful*
+rollouts only, one score per episode (its maximum from step ``trim`` on), so a detector's
+false-alarm rate is bounded per episode, not per step. The episode-level budget ``alpha_total``
+is split evenly across the detectors that may alarm (a union bound): a successful episode is
+flagged by any of them with probability <= alpha_total.
+
+- ``tide`` (the paper's, eq. 4, optionally smoothed): chunk-to-chunk disagreement. It sees a
+  policy hesitating between modes, and misses a policy that stalls confidently.
+- ``progress``: seconds since any checkpoint slot's similarity last reached a new high (by more
+  than ``progress_margin``). A successful episode keeps approaching its next checkpoint; a stall,
+  a missed grasp that never closes on the object, or a loop that goes nowhere stops the clock's
+  resets. Restarted when a respawn trajectory ends.
+- ``change``: the cosine distance between consecutive encoder features, 1 - cos(f_t, f_{t-1}).
+  An object teleported, pushed or taken away moves the feature in one step by far more than the
+  robot's own motion does, so a disturbance is caught within a step or two.
+
+``DetectorState`` is the online part (a few scalars and the previous unit feature), used alike
+by `rewind.safeguard.SafeguardSession` online and by the evaluation offline
+(``score_series``), so both compute the same numbers.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+import numpy.typing as npt
+
+F32 = npt.NDArray[np.float32]
+F64 = npt.NDArray[np.float64]
+
+
+class Detector(StrEnum):
+    TIDE = "tide"
+    PROGRESS = "progress"
+    CHANGE = "change"
+
+
+# When several detectors fire on one step, the decision names them in this order.
+DETECTOR_ORDER = (Detector.CHANGE, Detector.PROGRESS, Detector.TIDE)
+
+
+@dataclass(frozen=True, slots=True)
+class DetectorThreshold:
+    """One calibrated detector: alarm when its score exceeds ``threshold``.
+
+    alpha: its share of the episode-level budget. n_scores: calibration episodes behind it.
+    alpha_effective: 1/(n+1) when n episodes could not support alpha (the largest score is used).
+    """
+
+    detector: Detector
+    threshold: float
+    alpha: float
+    n_scores: int
+    alpha_effective: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "detector", Detector(self.detector))
+        if math.isnan(self.threshold):
+            raise ValueError(f"{self.detector.value}: threshold must not be NaN")
+        if not 0.0 < self.alpha < 1.0 or not 0.0 < self.alpha_effective < 1.0:
+            raise ValueError(f"{self.detector.value}: alpha must be in (0, 1)")
+        if self.n_scores < 1:
+            raise ValueError(f"{self.detector.value}: needs at least one calibration episode")
+
+
+@dataclass(frozen=True, slots=True)
+class DetectorSet:
+    """The detectors a calibration alarms on, with their thresholds and shared settings.
+
+    alpha_total: the episode-level false-alarm budget split across ``entries``.
+    progress_margin: similarity gain that counts as progress. control_hz: converts steps to s.
+    gate_eps / gate_steps: the change score is blind while any gripper has moved by more than
+        gate_eps (m) within the last gate_steps steps: the robot's own grasps and releases move
+        the feature as much as a disturbance does. gate_position: the measured gripper position
+        counts as well as the command (off: the command alone, so a gripper forced open by
+        something else is a disturbance, not the robot's doing).
+    progress_scale / change_scale: (S,) per-stage scales, or () for none. The stage is the slot
+        whose similarity made the latest progress (the checkpoint being approached); a score is
+        divided by its stage's scale before it meets the threshold, so a stage that is slow or
+        busy by nature (pushing a drawer, a grasp) does not set the bound for the quick ones.
+        The thresholds of progress and change are then in units of their scale.
+    """
+
+    entries: tuple[DetectorThreshold, ...]
+    alpha_total: float
+    progress_margin: float = 1e-3
+    control_hz: float = 30.0
+    gate_eps: float = 1e-3
+    gate_steps: int = 15
+    gate_position: bool = False
+    progress_scale: tuple[float, ...] = ()
+    change_scale: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        for name in ("progress_scale", "change_scale"):
+            v = tuple(float(x) for x in getattr(self, name))
+            if any(not (math.isfinite(x) and x > 0) for x in v):
+                raise ValueError(f"{name} must hold finite values > 0")
+            object.__setattr__(self, name, v)
+        object.__setattr__(self, "entries", tuple(self.entries))
+        names = [e.detector for e in self.entries]
+        if not names or len(set(names)) != len(names):
+            raise ValueError(f"detectors must be distinct and at least one, got {[n.value for n in names]}")
+        if not 0.0 < self.alpha_total < 1.0:
+            raise ValueError(f"alpha_total must be in (0, 1), got {self.alpha_total}")
+        if not (math.isfinite(self.progress_margin) and self.progress_margin >= 0):
+            raise ValueError("progress_margin must be finite and >= 0")
+        if not (math.isfinite(self.control_hz) and self.control_hz > 0):
+            raise ValueError("control_hz must be finite and > 0")
+        if not (math.isfinite(self.gate_eps) and self.gate_eps >= 0) or self.gate_steps < 0:
+            raise ValueError("gate_eps and gate_steps must be >= 0")
+
+    def threshold(self, detector: Detector) -> float:
+        """The threshold of ``detector``, +inf when it does not alarm."""
+        for e in self.entries:
+            if e.detector is detector:
+                return e.threshold
+        return math.inf
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(e.detector.value for e in self.entries)
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "alpha_total": self.alpha_total,
+            "progress_margin": self.progress_margin,
+            "control_hz": self.control_hz,
+            "gate_eps": self.gate_eps,
+            "gate_steps": self.gate_steps,
+            "gate_position": self.gate_position,
+            "progress_scale": list(self.progress_scale),
+            "change_scale": list(self.change_scale),
+            "entries": [
+                {
+                    "detector": e.detector.value,
+                    "threshold": e.threshold if math.isfinite(e.threshold) else repr(e.threshold),
+                    "alpha": e.alpha,
+                    "n_scores": e.n_scores,
+                    "alpha_effective": e.alpha_effective,
+                }
+                for e in self.entries
+            ],
+        }
+
+    @classmethod
+    def from_dict(cls, doc: object) -> DetectorSet:
+        if not isinstance(doc, Mapping):
+            raise ValueError("detectors must be an object")
+        try:
+            entries = []
+            for e in doc["entries"]:
+                thr = e["threshold"]
+                if isinstance(thr, str) and thr not in ("inf", "-inf"):
+                    raise ValueError(f"not a threshold: {thr!r}")
+                entries.append(
+                    DetectorThreshold(
+                        detector=Detector(e["detector"]),
+                        threshold=float(thr),
+                        alpha=float(e["alpha"]),
+                        n_scores=int(e["n_scores"]),
+                        alpha_effective=float(e["alpha_effective"]),
+                    )
+                )
+            return cls(
+                entries=tuple(entries),
+                alpha_total=float(doc["alpha_total"]),
+                progress_margin=float(doc["progress_margin"]),
+                control_hz=float(doc["control_hz"]),
+                gate_eps=float(doc["gate_eps"]),
+                gate_steps=int(doc["gate_steps"]),
+                gate_position=bool(doc.get("gate_position", False)),
+                progress_scale=tuple(float(x) for x in doc.get("progress_scale", ())),
+                change_scale=tuple(float(x) for x in doc.get("change_scale", ())),
+            )
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"malformed detectors: {exc!r}") from exc
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), allow_nan=False)
+
+
+class DetectorState:
+    """Online state of the progress clock and the change score (the TIDE state lives in
+    `rewind.tide.TideStatistic`).
+
+    Per step: ``progress(t, gained)`` with ``gained`` = the largest gain of any slot's similarity
+    over its running maximum this step, and ``change(t, feature)``.
+    """
+
+    __slots__ = ("_prev", "feature_dim", "has_prev", "last_progress", "margin", "prev_step", "stage")
+
+    def __init__(self, feature_dim: int, margin: float) -> None:
+        self.feature_dim = int(feature_dim)
+        self.margin = float(margin)
+        self._prev: F32 = np.zeros(self.feature_dim, dtype=np.float32)
+        self.reset()
+
+    def reset(self) -> None:
+        self.last_progress = 0
+        self.stage = 0
+        self.prev_step = -2
+        self.has_prev = False
+        self._prev.fill(0.0)
+
+    @property
+    def previous_feature(self) -> F32:
+        return self._prev
+
+    def restart_progress(self, step: int) -> None:
+        """The clock starts again at ``step`` (after a respawn trajectory)."""
+        self.last_progress = int(step)
+
+    def progress(self, step: int, gained: float, slot: int = 0) -> int:
+        """Steps since the last progress, counting this step's gain (> margin resets the clock and
+        makes ``slot``, the one that gained most, the current stage)."""
+        if gained > self.margin:
+            self.last_progress = step
+            self.stage = slot
+        return step - self.last_progress
+
+    def change(self, step: int, feature: F32) -> float:
+        """1 - cos(f_t, f_{t-1}); NaN when the previous step had no feature. Stores f_t."""
+        norm = math.sqrt(float(np.dot(feature, feature)))
+        if not (norm > 0.0 and math.isfinite(norm)):
+            raise ValueError("feature must be finite and non-zero")
+        inv = 1.0 / norm
+        score = math.nan
+        if self.has_prev and self.prev_step == step - 1:
+            score = max(0.0, 1.0 - float(np.dot(self._prev, feature)) * inv)
+        np.multiply(feature, inv, out=self._prev)
+        self.has_prev = True
+        self.prev_step = step
+        return score
+
+    def state(self) -> tuple[int, int, bool, int]:
+        return self.last_progress, self.prev_step, self.has_prev, self.stage
+
+    def load(self, last_progress: int, prev_step: int, has_prev: bool, prev: F32, stage: int = 0) -> None:
+        self.last_progress = int(last_progress)
+        self.stage = int(stage)
+        self.prev_step = int(prev_step)
+        self.has_prev = bool(has_prev)
+        self._prev[...] = prev
+
+
+# --- offline: score series of recorded rollouts, and calibration -------------------------------
+@dataclass(frozen=True, slots=True)
+class ScoreSeries:
+    """Per-step scores of one rollout: progress (s) and change, (T,) float64 (NaN where
+    undefined), and the stage (T,) int64 (the slot of the latest progress)."""
+
+    progress_s: F64
+    change: F64
+    stage: npt.NDArray[np.int64]
+
+
+def steady_mask(
+    positions: npt.ArrayLike,
+    actions: npt.ArrayLike,
+    gripper_dims: Sequence[int],
+    *,
+    eps: float,
+    steps: int,
+    use_position: bool = False,
+) -> npt.NDArray[np.bool_]:
+    """(T,) whether no gripper moved by more than ``eps`` (its command, and its position with
+    ``use_position``) within the last ``steps`` steps: the change detector's gate, as
+    `SafeguardSession` applies it online."""
+    pos = np.asarray(positions, dtype=np.float32)
+    act = np.asarray(actions, dtype=np.float32)
+    t_total = pos.shape[0]
+    out = np.ones(t_total, dtype=bool)
+    idx = np.asarray(gripper_dims, dtype=np.intp)
+    if idx.size == 0 or t_total == 0:
+        return out
+    moved = np.zeros(t_total, dtype=bool)
+    moved[1:] = (np.abs(np.diff(act[:, idx], axis=0)) > eps).any(axis=1)
+    if use_position:
+        moved[1:] |= (np.abs(np.diff(pos[:, idx], axis=0)) > eps).any(axis=1)
+    last = -(10**9)
+    for t in range(t_total):
+        if moved[t]:
+            last = t
+        out[t] = t - last > steps
+    return out
+
+
+def score_series(
+    features: npt.ArrayLike, templates: F32, *, control_hz: float, margin: float = 1e-3
+) -> ScoreSeries:
+    """The progress clock and change score of one plain rollout (features (T, d), every step).
+
+    Runs the same `DetectorState` and slot running-maximum the online session runs.
+    """
+    f = np.asarray(features, dtype=np.float32)
+    if f.ndim != 2 or f.shape[1] != templates.shape[1]:
+        raise ValueError(f"features must be (T, {templates.shape[1]}), got {f.shape}")
+    t_total = f.shape[0]
+    st = DetectorState(f.shape[1], margin)
+    best = np.full(templates.shape[0], -np.inf, dtype=np.float32)
+    prog = np.empty(t_total)
+    chg = np.empty(t_total)
+    stage = np.empty(t_total, dtype=np.int64)
+    unit = f / np.linalg.norm(f, axis=1, keepdims=True)
+    sims = (unit @ templates.T).astype(np.float32)  # (T, S)
+    for t in range(t_total):
+        srow = sims[t]
+        gain = srow - best
+        k = int(np.argmax(gain))
+        np.maximum(best, srow, out=best)
+        prog[t] = st.progress(t, float(gain[k]), k) / control_hz
+        chg[t] = st.change(t, f[t])
+        stage[t] = st.stage
+    return ScoreSeries(prog, chg, stage)
+
+
+@dataclass(frozen=True, slots=True)
+class SuiteRecord:
+    """What calibrating the suite needs of one successful rollout (every step queried).
+
+    tide: (T,) the TIDE series with the statistic's settings; features (T, d); positions and
+    actions (T, D) in the action layout.
+    """
+
+    tide: F64
+    features: F32
+    positions: F32
+    actions: F32
+
+
+def suite_scores(
+    record: SuiteRecord,
+    templates: F32,
+    *,
+    control_hz: float,
+    gripper_dims: Sequence[int],
+    margin: float = 1e-3,
+    gate_eps: float = 1e-3,
+    gate_steps: int = 15,
+    gate_position: bool = False,
+    progress_scale: Sequence[float] = (),
+    change_scale: Sequence[float] = (),
+) -> dict[Detector, F64]:
+    """Per-step score of every detector on one plain rollout, as the online session alarms on
+    them: progress and change divided by their stage's scale (when scales are given), the change
+    score NaN where the gripper gate blinds it."""
+    s = score_series(record.features, templates, control_hz=control_hz, margin=margin)
+    steady = steady_mask(
+        record.positions,
+        record.actions,
+        gripper_dims,
+        eps=gate_eps,
+        steps=gate_steps,
+        use_position=gate_position,
+    )
+    change = np.where(steady, s.change, np.nan)
+    prog = s.progress_s
+    if progress_scale:
+        prog = prog / np.asarray(progress_scale)[s.stage]
+    if change_scale:
+        change = change / np.asarray(change_scale)[s.stage]
+    return {Detector.TIDE: np.asarray(record.tide, dtype=np.float64), Detector.PROGRESS: prog,
+            Detector.CHANGE: change}  # fmt: skip
+
+
+def stage_scales(
+    values: Sequence[F64], stages: Sequence[npt.NDArray[np.int64]], n_slots: int, *, trim: int, floor: float
+) -> tuple[float, ...]:
+    """(S,) the largest value seen in each stage (from step ``trim`` on), at least ``floor``; a
+    stage never seen takes the largest value of any stage."""
+    best = np.full(n_slots, -np.inf)
+    for v, st in zip(values, stages, strict=True):
+        v = np.asarray(v, dtype=np.float64)[trim:]
+        st = np.asarray(st)[trim:]
+        ok = ~np.isnan(v)
+        np.maximum.at(best, st[ok], v[ok])
+    seen = np.isfinite(best)
+    top = float(best[seen].max()) if seen.any() else floor
+    best[~seen] = top
+    return tuple(float(max(x, floor)) for x in best)
+
+
+def calibrate_suite(
+    records: Sequence[SuiteRecord],
+    templates: F32,
+    detectors: Sequence[Detector | str],
+    *,
+    alpha_total: float,
+    trim: int,
+    control_hz: float,
+    gripper_dims: Sequence[int],
+    margin: float = 1e-3,
+    gate_eps: float = 1e-3,
+    gate_steps: int = 15,
+    gate_position: bool = False,
+    per_stage: bool = False,
+    fit_fraction: float = 0.5,
+    progress_floor_s: float = 0.5,
+    change_floor: float = 0.005,
+) -> tuple[DetectorSet, DetectorThreshold]:
+    """Thresholds for ``detectors`` from successful rollouts: alpha_total split evenly, one
+    per-episode maximum per detector (from step ``trim`` on). Also returns TIDE's episode-level
+    threshold (its share when it alarms, alpha_total otherwise) for the calibration's TIDE field.
+
+    per_stage: the leading ``fit_fraction`` of the episodes fix each stage's scale (its largest
+    score there, at least the floor); the thresholds are then conformal bounds on the remaining
+    episodes' scaled maxima (a split, so the bound stays valid). Without it: one scale (1).
+    """
+    names = tuple(Detector(d) for d in detectors)
+    if not names:
+        raise ValueError("name at least one detector")
+    if not records:
+        raise ValueError("no successful rollouts to calibrate on")
+    alpha = alpha_total / len(names)
+    p_scale: tuple[float, ...] = ()
+    c_scale: tuple[float, ...] = ()
+    if per_stage:
+        if not 0.0 < fit_fraction < 1.0 or len(records) < 2:
+            raise ValueError("per-stage scales need 0 < fit_fraction < 1 and at least 2 rollouts")
+        n_fit = min(max(1, round(len(records) * fit_fraction)), len(records) - 1)
+        raw = [
+            score_series(r.features, templates, control_hz=control_hz, margin=margin) for r in records[:n_fit]
+        ]
+        steadies = [
+            steady_mask(
+                r.positions,
+                r.actions,
+                gripper_dims,
+                eps=gate_eps,
+                steps=gate_steps,
+                use_position=gate_position,
+            )
+            for r in records[:n_fit]
+        ]
+        s_count = templates.shape[0]
+        stages = [x.stage for x in raw]
+        p_scale = stage_scales(
+            [x.progress_s for x in raw], stages, s_count, trim=trim, floor=progress_floor_s
+        )
+        c_scale = stage_scales(
+            [np.where(st, x.change, np.nan) for x, st in zip(raw, steadies, strict=True)], stages, s_count,
+            trim=trim, floor=change_floor,
+        )  # fmt: skip
+        records = records[n_fit:]
+    scores = [
+        suite_scores(r, templates, control_hz=control_hz, gripper_dims=gripper_dims, margin=margin,
+                     gate_eps=gate_eps, gate_steps=gate_steps, gate_position=gate_position,
+                     progress_scale=p_scale, change_scale=c_scale)
+        for r in records
+    ]  # fmt: skip
+    entries = []
+    for det in names:
+        maxima = episode_maxima([s[det] for s in scores], trim)
+        if maxima.size == 0:  # e.g. the change score blinded in every episode: it never alarms
+            maxima = np.zeros(1)
+        entries.append(fit_threshold(det, maxima, alpha))
+    tide_alpha = alpha if Detector.TIDE in names else alpha_total
+    tide = fit_threshold(Detector.TIDE, episode_maxima([s[Detector.TIDE] for s in scores], trim), tide_alpha)
+    dset = DetectorSet(
+        tuple(entries), alpha_total, margin, control_hz, gate_eps, gate_steps, gate_position, p_scale, c_scale
+    )
+    return dset, tide
+
+
+def episode_maxima(series: Sequence[F64], trim: int) -> F64:
+    """One score per episode: the maximum defined value from step ``trim`` on."""
+    out = []
+    for s in series:
+        tail = np.asarray(s, dtype=np.float64)[trim:]
+        tail = tail[~np.isnan(tail)]
+        if tail.size:
+            out.append(float(tail.max()))
+    return np.asarray(out)
+
+
+def fit_threshold(detector: Detector, maxima: npt.ArrayLike, alpha: float) -> DetectorThreshold:
+    """Split-conformal (1 - alpha) bound on per-episode maxima; the largest one if n is too small."""
+    from rewind.conformal import conformal_rank
+
+    m = np.sort(np.asarray(maxima, dtype=np.float64).ravel())
+    if m.size < 1 or not np.isfinite(m).all():
+        raise ValueError(f"{detector.value}: need finite per-episode maxima from at least one episode")
+    n = m.size
+    k = conformal_rank(n, alpha)
+    eff = alpha
+    if k > n:
+        k, eff = n, 1.0 / (n + 1)
+    return DetectorThreshold(detector, float(m[k - 1]), alpha, n, eff)
+
+
+def first_alarm_step(
+    scores: Mapping[Detector, F64], thresholds: DetectorSet, start: int
+) -> tuple[int | None, str]:
+    """The first step >= start where any detector of the set exceeds its threshold, and which."""
+    t_total = min(s.size for s in scores.values())
+    fired: list[npt.NDArray[np.bool_]] = []
+    names: list[Detector] = []
+    for det in DETECTOR_ORDER:
+        if det in scores and det.value in thresholds.names:
+            with np.errstate(invalid="ignore"):
+                fired.append(scores[det][:t_total] > thresholds.threshold(det))
+            names.append(det)
+    if not fired:
+        return None, ""
+    any_fired = np.logical_or.reduce(fired)
+    any_fired[:start] = False
+    idx = np.flatnonzero(any_fired)
+    if idx.size == 0:
+        return None, ""
+    t = int(idx[0])
+    return t, "+".join(n.value for n, f in zip(names, fired, strict=True) if f[t])

@@ -1,0 +1,323 @@
+"""The detector suite (rewind.detectors) and the product default's recovery in SafeguardSession."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from rewind.conformal import Calibration
+from rewind.detectors import (
+    Detector,
+    DetectorSet,
+    DetectorState,
+    DetectorThreshold,
+    SuiteRecord,
+    calibrate_suite,
+    first_alarm_step,
+    fit_threshold,
+    score_series,
+    steady_mask,
+    suite_scores,
+)
+from rewind.safeguard import DecisionKind, RespawnTarget, SafeguardConfig, SafeguardSession
+from rewind.templates import CheckpointDB
+from rewind.tide import TideSettings
+
+D = 3  # two joints and a gripper (index 2)
+HZ = 10.0
+FA = np.array([1.0, 0.0, 0.0], np.float32)
+FB = np.array([0.0, 1.0, 0.0], np.float32)
+FC = np.array([0.0, 0.0, 1.0], np.float32)
+
+
+def detset(progress_s: float = 0.5, change: float = 0.5, tide: bool = False) -> DetectorSet:
+    e = [DetectorThreshold(Detector.PROGRESS, progress_s, 0.02, 40, 0.02),
+         DetectorThreshold(Detector.CHANGE, change, 0.02, 40, 0.02)]  # fmt: skip
+    if tide:
+        e.append(DetectorThreshold(Detector.TIDE, 0.5, 0.02, 40, 0.02))
+    return DetectorSet(tuple(e), 0.06 if tide else 0.04, control_hz=HZ, gate_steps=3)
+
+
+def suite_cal(dets: DetectorSet | None = None, trim: int = 0, tide_thr: float = 0.5) -> Calibration:
+    return Calibration(
+        "episode_max", 0.05, 40, tide_thr, trim, TideSettings(np.ones(D, np.float32)), 4, "p",
+        detectors=detset() if dets is None else dets,
+    )  # fmt: skip
+
+
+def db3() -> CheckpointDB:
+    return CheckpointDB(("a", "b", "c"), np.eye(3, dtype=np.float32), "p")
+
+
+def cfg(**kw) -> SafeguardConfig:  # type: ignore[no-untyped-def]
+    base = {
+        "control_hz": HZ,
+        "peak_gap_s": 0.1,
+        "gripper_dims": (2,),
+        "max_joint_speed_rad_s": 5.0,
+        "max_gripper_speed_m_s": 1.0,
+    }
+    base.update(kw)
+    return SafeguardConfig(**base)  # type: ignore[arg-type]
+
+
+def chunk(x: float, g: float = 0.05) -> np.ndarray:
+    return np.tile(np.array([x, x, g], np.float32), (4, 1))
+
+
+def pos(x: float, g: float = 0.05) -> np.ndarray:
+    return np.array([x, x, g], np.float32)
+
+
+# --- the online state and its offline twin -----------------------------------------------------
+def test_detector_state_progress_and_change() -> None:
+    st = DetectorState(3, margin=1e-3)
+    assert st.progress(0, math.inf, 1) == 0
+    assert st.stage == 1
+    assert st.progress(4, 1e-4) == 4  # below the margin: no progress
+    assert st.progress(5, 0.01, 2) == 0
+    assert st.stage == 2
+    assert math.isnan(st.change(0, FA))  # no previous feature
+    assert st.change(1, 2 * FA) == pytest.approx(0.0)
+    assert st.change(2, FB) == pytest.approx(1.0)
+    assert math.isnan(st.change(4, FB))  # step 3 had no feature: undefined, not a jump
+    with pytest.raises(ValueError, match="non-zero"):
+        st.change(5, np.zeros(3, np.float32))
+
+
+def test_fit_threshold_is_the_conformal_rank_or_the_largest() -> None:
+    maxima = np.arange(1, 101, dtype=float)  # n = 100
+    t = fit_threshold(Detector.PROGRESS, maxima, 0.05)
+    assert t.threshold == 96.0
+    assert t.alpha_effective == 0.05
+    small = fit_threshold(Detector.CHANGE, [0.3, 0.1, 0.2], 0.05)
+    assert small.threshold == 0.3
+    assert small.alpha_effective == pytest.approx(0.25)
+    with pytest.raises(ValueError, match="at least one episode"):
+        fit_threshold(Detector.CHANGE, [], 0.05)
+
+
+def test_steady_mask_blinds_after_gripper_motion() -> None:
+    p = np.zeros((10, 3), np.float32)
+    a = np.zeros((10, 3), np.float32)
+    a[4:, 2] = 0.05  # the gripper command moves at step 4
+    m = steady_mask(p, a, (2,), eps=1e-3, steps=3)
+    assert m.tolist() == [True] * 4 + [False] * 4 + [True] * 2
+
+
+def _trace(n: int = 30) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(0)
+    feats = np.abs(rng.normal(size=(n, 3))).astype(np.float32) + 0.1
+    feats[12:20] = feats[12]  # a stall
+    feats[24] = FC * 5  # a jump
+    positions = np.tile(pos(0.0), (n, 1))
+    actions = positions.copy()
+    return feats, positions, actions
+
+
+def test_offline_scores_match_the_online_session() -> None:
+    feats, positions, actions = _trace()
+    dets = detset(progress_s=100.0, change=100.0)  # never alarms: compare the raw scores
+    s = SafeguardSession(cfg(), suite_cal(dets), db3())
+    online_p, online_c = [], []
+    for t in range(feats.shape[0]):
+        d = s.step(chunk(0.0), feats[t], positions[t])
+        assert d.kind is DecisionKind.ACT
+        online_p.append(d.progress_s)
+        online_c.append(d.change)
+    off = score_series(feats, db3().templates, control_hz=HZ)
+    np.testing.assert_allclose(off.progress_s, online_p)
+    np.testing.assert_allclose(off.change, online_c, equal_nan=True, rtol=1e-5, atol=1e-6)
+    assert off.progress_s[19] >= 0.7  # the stall: at least seven steps without progress
+    rec = SuiteRecord(np.zeros(feats.shape[0]), feats, positions, actions)
+    sc = suite_scores(rec, db3().templates, control_hz=HZ, gripper_dims=(2,), gate_steps=3)
+    t, which = first_alarm_step(sc, detset(progress_s=0.5, change=5.0), start=0)
+    assert which == "progress"
+    assert t == int(np.flatnonzero(off.progress_s > 0.5)[0])
+    assert t <= 18
+    t, which = first_alarm_step(sc, detset(progress_s=10.0, change=0.5), start=0)
+    assert which == "change"
+    assert t == 24
+
+
+def test_calibrate_suite_and_json_round_trip(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    feats, positions, actions = _trace()
+    recs = [
+        SuiteRecord(np.full(30, 0.01 * i), feats[i % 3 :], positions[i % 3 :], actions[i % 3 :])
+        for i in range(6)
+    ]
+    dset, tide = calibrate_suite(
+        recs,
+        db3().templates,
+        ("progress", "change"),
+        alpha_total=0.5,
+        trim=2,
+        control_hz=HZ,
+        gripper_dims=(2,),
+    )
+    assert dset.names == ("progress", "change")
+    assert [e.alpha for e in dset.entries] == [0.25, 0.25]
+    maxima = [
+        float(np.nanmax(score_series(r.features, db3().templates, control_hz=HZ).progress_s[2:]))
+        for r in recs
+    ]
+    assert dset.threshold(Detector.PROGRESS) == fit_threshold(Detector.PROGRESS, maxima, 0.25).threshold
+    assert dset.threshold(Detector.TIDE) == math.inf  # not in the set: never alarms
+    assert tide.alpha == 0.5
+    cal = suite_cal(dset)
+    path = tmp_path / "detectors.json"
+    cal.save(path)
+    back = Calibration.load(path)
+    assert back == cal
+    assert back.detectors == dset
+    legacy = json.loads(path.read_text())
+    del legacy["detectors"]
+    assert Calibration.from_json(json.dumps(legacy)).detectors is None  # older files still load
+    with pytest.raises(ValueError, match="malformed"):
+        DetectorSet.from_dict({"entries": [], "alpha_total": 0.05})
+
+
+def test_per_stage_scales_split_the_calibration_set() -> None:
+    feats, positions, actions = _trace()
+    recs = [SuiteRecord(np.zeros(30), feats, positions, actions) for _ in range(4)]
+    dset, _ = calibrate_suite(
+        recs, db3().templates, ("progress",), alpha_total=0.5, trim=0, control_hz=HZ, gripper_dims=(2,),
+        per_stage=True,
+    )  # fmt: skip
+    assert len(dset.progress_scale) == 3
+    assert min(dset.progress_scale) >= 0.5
+    assert dset.entries[0].n_scores == 2  # the other half fixed the scales
+
+
+# --- the product default in the session ---------------------------------------------------------
+def test_progress_stall_respawns_to_the_start_pose() -> None:
+    s = SafeguardSession(cfg(), suite_cal(), db3())
+    d = s.step(chunk(0.2), FA, pos(0.2))
+    for t in range(1, 6):  # no new similarity high: the clock runs
+        d = s.step(chunk(0.2), FA, pos(0.2))
+        assert d.kind is DecisionKind.ACT
+        assert d.progress_s == pytest.approx(t / HZ)
+    d = s.step(chunk(0.2), FA, pos(0.2))  # 0.6 s > 0.5 s
+    assert d.kind is DecisionKind.RESPAWN
+    assert d.detector == "progress"
+    assert d.failing
+    assert d.respawn is not None
+    assert d.respawn.slot_name == "start"
+    np.testing.assert_array_equal(d.respawn.target_action, pos(0.2))
+    assert "no progress for 0.60 s > 0.50 s" in d.reason
+
+
+def test_change_alarms_only_while_the_grippers_are_steady() -> None:
+    s = SafeguardSession(cfg(), suite_cal(), db3())
+    for _ in range(5):
+        assert s.step(chunk(0.1), FA, pos(0.1)).kind is DecisionKind.ACT
+    d = s.step(chunk(0.1), FB, pos(0.1))
+    assert d.kind is DecisionKind.RESPAWN
+    assert d.detector == "change"
+    assert d.change == pytest.approx(1.0)
+    # The same jump right after the gripper moved is the robot's own doing: no alarm.
+    s = SafeguardSession(cfg(), suite_cal(), db3())
+    for t in range(5):
+        assert s.step(chunk(0.1, g=0.01 * t), FA, pos(0.1, g=0.01 * t)).kind is DecisionKind.ACT
+    d = s.step(chunk(0.1, g=0.04), FB, pos(0.1, g=0.04))
+    assert d.kind is DecisionKind.ACT
+    assert not d.failing
+    assert d.change == pytest.approx(1.0)
+
+
+def test_no_alarm_before_the_calibrated_trim() -> None:
+    s = SafeguardSession(cfg(), suite_cal(trim=8), db3())
+    for _ in range(8):
+        d = s.step(chunk(0.2), FA, pos(0.2))
+        assert d.kind is DecisionKind.ACT
+        assert not d.failing
+    assert s.step(chunk(0.2), FA, pos(0.2)).detector == "progress"
+
+
+def _stall_until_respawn(s: SafeguardSession, feature: np.ndarray, x: float, g: float) -> tuple[int, object]:
+    for i in range(40):
+        d = s.step(chunk(x, g), feature, pos(x, g))
+        if d.kind is DecisionKind.RESPAWN:
+            return i, d
+    raise AssertionError("no respawn")
+
+
+def test_ladder_skips_closed_gripper_checkpoints_then_steps_down() -> None:
+    config = cfg(
+        respawn_target=RespawnTarget.LADDER,
+        ladder_window_s=2.0,
+        gripper_open_min_m=0.04,
+        max_joint_speed_rad_s=0.5,
+    )
+    two = CheckpointDB(("a", "b"), np.eye(3, dtype=np.float32)[:2], "p")
+    s = SafeguardSession(config, suite_cal(detset(change=5.0)), two)  # progress alone
+    s.step(chunk(0.1, 0.05), FA, pos(0.1, 0.05))  # slot a peaks with the gripper open
+    s.step(chunk(0.3, 0.0), FB, pos(0.3, 0.0))  # slot b peaks with the gripper (nearly) closed
+    _, d = _stall_until_respawn(s, FB, 0.3, 0.0)
+    assert d.respawn.slot_name == "a"  # type: ignore[attr-defined]  # b holds something: not a target
+    while not s.needs_chunk:
+        s.step(None, FA, pos(0.1, 0.05))
+    _, d = _stall_until_respawn(s, FA, 0.1, 0.05)  # stalls again soon after: one rung lower
+    assert d.respawn.slot_name == "start"  # type: ignore[attr-defined]
+
+
+def test_respawn_forgets_later_slots_and_tracks_during_the_trajectory() -> None:
+    config = cfg(respawn_target=RespawnTarget.LADDER, gripper_open_min_m=0.04, max_joint_speed_rad_s=0.5)
+    s = SafeguardSession(config, suite_cal(detset(change=5.0)), db3())  # progress alone
+    s.step(chunk(0.1), FA, pos(0.1))
+    s.step(chunk(0.3), FB, pos(0.3))
+    s.step(chunk(0.5, 0.0), FC, pos(0.5, 0.0))  # slot c peaks holding something
+    _, d = _stall_until_respawn(s, FC, 0.5, 0.0)
+    assert d.respawn.slot_name == "b"  # type: ignore[attr-defined]
+    tr = s._tracker
+    assert tr is not None
+    assert tr.best_step[2] == -1
+    assert tr.best_step[1] == 1
+    assert s.wants_feature
+    assert not s.needs_chunk
+    s.step(None, FC, pos(0.5))  # a trajectory row: tracking goes on
+    assert tr.best_step[2] >= 0
+    # The paper keeps all slot data.
+    p = SafeguardSession(SafeguardConfig.paper(HZ, peak_gap_s=0.1, gripper_dims=(2,)), suite_cal(), db3())
+    assert p.config.forget_later_slots is False
+    assert p.config.respawn_target is RespawnTarget.LATEST_PEAKED
+
+
+def test_respawn_budget_then_hold() -> None:
+    s = SafeguardSession(cfg(max_respawns=1), suite_cal(), db3())
+    _stall_until_respawn(s, FA, 0.2, 0.05)
+    while not s.needs_chunk:
+        s.step(None, FA, pos(0.2))
+    for _ in range(40):
+        d = s.step(chunk(0.2), FA, pos(0.2))
+        if d.kind is not DecisionKind.ACT:
+            break
+    assert d.kind is DecisionKind.HOLD
+    assert "respawn budget" in d.reason
+    assert d.detector == "progress"
+    assert s.step(None, FA, pos(0.2)).kind is DecisionKind.HOLD  # sticky
+
+
+def test_retry_jitter_is_seeded_and_for_stalls_only() -> None:
+    def first_target(**kw):  # type: ignore[no-untyped-def]
+        s = SafeguardSession(cfg(retry_jitter_rad=0.1, **kw), suite_cal(), db3())
+        _, d = _stall_until_respawn(s, FA, 0.2, 0.05)
+        return d.respawn.target_action  # type: ignore[attr-defined]
+
+    a, b = first_target(), first_target()
+    np.testing.assert_array_equal(a, b)
+    assert 0 < np.abs(a[:2] - 0.2).max() <= 0.1
+    assert a[2] == np.float32(0.05)
+
+
+def test_tide_smoothing_survives_a_respawn_unless_asked() -> None:
+    dets = detset(progress_s=100.0, change=100.0, tide=True)
+    tide = TideSettings(np.ones(D, np.float32), ema=0.5)
+    cal = Calibration("episode_max", 0.05, 40, 0.5, 0, tide, 4, "p", detectors=dets)
+    for reset in (False, True):
+        s = SafeguardSession(cfg(reset_statistic_on_respawn=reset), cal, db3())
+        s.step(chunk(0.0), FA, pos(0.0))
+        d = s.step(chunk(3.0), FA, pos(0.0))
+        assert d.detector == "tide"
+        assert math.isnan(s._stat.smoothed) is reset

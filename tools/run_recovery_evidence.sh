@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# The product default's artifacts and evidence for some models: recovery DB, detector suite,
+# detection (rewind, paper, timeout beside the baselines) and success (none, perturb, paper;
+# plain, rewind, paper_mode). Usage: tools/run_recovery_evidence.sh EPISODES MODEL...
+# (tools/run_evidence.sh runs it for every shipped model).
+set -euo pipefail
+PY=${PYTHON:-.venv/bin/python}
+R="$PY -m rewind.cli"
+ART=rewind/artifacts
+EPISODES=$1; shift
+DETECTION_EPISODES=${DETECTION_EPISODES:-60}
+for m in "$@"; do
+  task=${m%%/*}
+  ds=$($PY -c "import json,sys; print(json.load(open('$ART/$m/manifest.json'))['provenance']['dataset'])")
+  [ -d "$ds" ] || { echo "missing dataset $ds (tools/make_artifacts.sh makes it)"; exit 1; }
+  echo "== $m ($(date +%T))"
+  $R build-db --dataset "$ds" --policy "$ART/$m" --keyframes recovery --out "$ART/$m/recovery_db"
+  $R eval suite --task "$task" --policy "$ART/$m"
+  $R eval detection --task "$task" --policy "$ART/$m" --episodes "$DETECTION_EPISODES"
+  $R eval success --task "$task" --policy "$ART/$m" --episodes "$EPISODES"
+done
+echo "== done ($(date +%T))"

@@ -1,0 +1,143 @@
+"""Design comparisons for the product default, on tuning seeds only (500000 and up).
+
+These seeds are never used to calibrate, fit baselines or evaluate (`rewind.eval.records`): this
+script is where the default's choices (respawn target, detector set) were measured, and it writes
+what it measured to ``results/tuning.json``. Rollouts are cached like the evaluation's.
+
+    .venv/bin/python tools/tune_recovery.py --model pick_place/act --episodes 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+TUNE_SEEDS = 500_000
+
+
+def main() -> int:
+    import torch
+    from rich.console import Console
+
+    from rewind.conformal import Calibration
+    from rewind.detectors import DETECTOR_ORDER, Detector, DetectorSet, first_alarm_step
+    from rewind.eval.records import RolloutSet, make_env_for, rollouts
+    from rewind.eval.success import run_safeguarded
+    from rewind.policies import load_policy
+    from rewind.safeguard import SafeguardConfig, SafeguardSession, piper_gripper_dims
+    from rewind.sim.perturbations import perturbations_for, suite_perturbation
+    from rewind.templates import CheckpointDB
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--model", default="pick_place/act", help="<task>/<name> under rewind/artifacts")
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--detection-episodes", type=int, default=60)
+    p.add_argument("--targets", default="start,ladder")
+    p.add_argument("--conditions", default="none,perturb,paper")
+    p.add_argument("--work", type=Path, default=Path("runs/eval"))
+    p.add_argument("--out", type=Path, default=Path("results/tuning.json"))
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    console = Console()
+    task = args.model.split("/")[0]
+    pdir = Path("rewind/artifacts") / args.model
+    policy = load_policy(pdir)
+    spec = policy.spec
+    cal = Calibration.load(pdir / "calibration" / "detectors.json")
+    assert cal.detectors is not None
+    db = CheckpointDB.load(pdir / "recovery_db")
+    seeds = list(range(TUNE_SEEDS, TUNE_SEEDS + args.episodes))
+    out: dict[str, object] = {"model": args.model, "seeds": [seeds[0], seeds[-1]]}
+
+    # Which detectors: every subset of the shipped suite (+ TIDE at its episode-level threshold).
+    from rewind.detectors import DetectorThreshold, SuiteRecord, suite_scores
+    from rewind.eval.detection import onset_of
+    from rewind.eval.metrics import detection_metrics
+    from rewind.tide import tide_series
+
+    dseeds = list(range(TUNE_SEEDS, TUNE_SEEDS + args.detection_episodes))
+    test = rollouts(policy, task, RolloutSet(args.work, spec.digest, None, "tune"), dseeds)
+    scores = [
+        suite_scores(
+            SuiteRecord(tide_series(r.chunks, cal.tide), r.features, r.positions, r.actions), db.templates,
+            control_hz=spec.control_hz, gripper_dims=piper_gripper_dims(spec.action_size),
+            gate_eps=cal.detectors.gate_eps, gate_steps=cal.detectors.gate_steps, gate_position=cal.detectors.gate_position,
+        )
+        for r in test
+    ]  # fmt: skip
+    # TIDE (smoothed) at the calibration's episode-level threshold, beside the shipped detectors.
+    entries = {e.detector: e for e in cal.detectors.entries}
+    entries.setdefault(
+        Detector.TIDE, DetectorThreshold(Detector.TIDE, cal.threshold, cal.alpha, cal.n_scores, cal.alpha)
+    )
+    combos = [(d,) for d in DETECTOR_ORDER] + [
+        (Detector.CHANGE, Detector.PROGRESS),
+        (Detector.CHANGE, Detector.PROGRESS, Detector.TIDE),
+    ]
+    det_rows = {}
+    for combo in combos:
+        dset = DetectorSet(tuple(entries[d] for d in combo), 0.05, control_hz=spec.control_hz)
+        alarms = [first_alarm_step(s, dset, cal.trim)[0] for s in scores]
+        res = detection_metrics(
+            alarms, [r.meta.success for r in test], [onset_of(r) for r in test], fps=spec.control_hz
+        )
+        det_rows["+".join(d.value for d in combo)] = {
+            "tpr": res.tpr, "tnr": res.tnr, "balanced_accuracy": res.balanced_accuracy,
+        }  # fmt: skip
+        console.print(f"{'+'.join(d.value for d in combo):24s} BA {res.balanced_accuracy:.3f}", flush=True)
+    out["detectors"] = det_rows
+
+    # Which respawn target, per condition.
+    succ: dict[str, dict[str, object]] = {}
+    for cond in [c.strip() for c in args.conditions.split(",") if c.strip()]:
+        if cond == "none":
+            perts: list[str | None] = [None] * len(seeds)
+        elif cond == "perturb":
+            perts = [perturbations_for(task)[0]] * len(seeds)
+        else:
+            perts = [suite_perturbation(task, "paper", s) for s in seeds]
+        plain: dict[int, bool] = {}
+        for pert in dict.fromkeys(perts):
+            ss = [s for s, q in zip(seeds, perts, strict=True) if q == pert]
+            for s, r in zip(
+                ss, rollouts(policy, task, RolloutSet(args.work, spec.digest, pert, "tune"), ss), strict=True
+            ):
+                plain[s] = r.meta.success
+        row: dict[str, object] = {"plain": sum(plain.values())}
+        for target in [t.strip() for t in args.targets.split(",") if t.strip()]:
+            session = SafeguardSession(
+                SafeguardConfig(control_hz=spec.control_hz, respawn_target=target), cal, db
+            )
+            ok: dict[int, bool] = {}
+            for pert in dict.fromkeys(perts):
+                env = make_env_for(task, policy, pert)
+                try:
+                    for s in [s for s, q in zip(seeds, perts, strict=True) if q == pert]:
+                        ok[s] = run_safeguarded(
+                            env, policy, session, seed=s, max_steps=env.spec.max_steps
+                        ).success
+                finally:
+                    env.close()
+            row[target] = {
+                "success": sum(ok.values()),
+                "rescued": sum(ok[s] and not plain[s] for s in seeds),
+                "lost": sum(plain[s] and not ok[s] for s in seeds),
+            }
+            console.print(
+                f"{cond:8s} {target:14s} plain {row['plain']}/{len(seeds)} -> {row[target]}", flush=True
+            )
+        succ[cond] = row
+    out["respawn_target"] = succ
+    doc = json.loads(args.out.read_text()) if args.out.exists() else {}
+    doc[args.model] = json.loads(
+        json.dumps(out, default=lambda x: float(x) if isinstance(x, np.floating) else x)
+    )
+    args.out.write_text(json.dumps(dict(sorted(doc.items())), indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
