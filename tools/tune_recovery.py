@@ -87,7 +87,7 @@ def main() -> int:
         det_rows["+".join(d.value for d in combo)] = {
             "tpr": res.tpr, "tnr": res.tnr, "balanced_accuracy": res.balanced_accuracy,
         }  # fmt: skip
-        console.print(f"{'+'.join(d.value for d in combo):24s} BA {res.balanced_accuracy:.3f}", flush=True)
+        console.print(f"{'+'.join(d.value for d in combo):24s} BA {res.balanced_accuracy:.3f}")
     out["detectors"] = det_rows
 
     # Which respawn target, per condition.
@@ -126,9 +126,7 @@ def main() -> int:
                 "rescued": sum(ok[s] and not plain[s] for s in seeds),
                 "lost": sum(plain[s] and not ok[s] for s in seeds),
             }
-            console.print(
-                f"{cond:8s} {target:14s} plain {row['plain']}/{len(seeds)} -> {row[target]}", flush=True
-            )
+            console.print(f"{cond:8s} {target:14s} plain {row['plain']}/{len(seeds)} -> {row[target]}")
         succ[cond] = row
     out["respawn_target"] = succ
     doc = json.loads(args.out.read_text()) if args.out.exists() else {}

@@ -45,6 +45,9 @@ class EpisodeRecord:
     similarities: list[list[float]] = field(default_factory=list)
     tick_ms: list[float] = field(default_factory=list)
     phases: list[int] = field(default_factory=list)
+    progress_s: list[float] = field(default_factory=list)
+    change: list[float] = field(default_factory=list)
+    detectors: list[str] = field(default_factory=list)
     success: bool = False
     perturbed_at_step: int | None = None
     alarms: int = 0
@@ -88,12 +91,23 @@ class EpisodeRecord:
             "similarities": sims,
             "tick_ms": np.asarray(self.tick_ms, dtype=np.float64),
             "phases": np.asarray(self.phases, dtype=np.int64),
+            "progress_s": np.asarray(self.progress_s, dtype=np.float64),
+            "change": np.asarray(self.change, dtype=np.float64),
+            # which detector fired, per step: 0 none, bit 1 change, bit 2 progress, bit 4 tide
+            "detector_bits": np.asarray([_detector_bits(d) for d in self.detectors], dtype=np.int8),
         }
 
     def save(self, directory: Path, name: str) -> None:
         directory.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(directory / f"{name}.npz", allow_pickle=False, **self.arrays())
         (directory / f"{name}.json").write_text(json.dumps(self.summary(), indent=2))
+
+
+_DETECTOR_BITS = {"change": 1, "progress": 2, "tide": 4}
+
+
+def _detector_bits(names: str) -> int:
+    return sum(_DETECTOR_BITS.get(n, 0) for n in names.split("+") if n)
 
 
 @dataclass(frozen=True, slots=True)
@@ -141,6 +155,9 @@ def run_episode(
         record.threshold.append(decision.threshold if decision is not None else float("nan"))
         record.failing.append(bool(decision.failing) if decision is not None else False)
         record.similarities.append(list(decision.slot_similarities) if decision is not None else [])
+        record.progress_s.append(decision.progress_s if decision is not None else float("nan"))
+        record.change.append(decision.change_score if decision is not None else float("nan"))
+        record.detectors.append(decision.detector if decision is not None else "")
         record.tick_ms.append(tick_ms)
         record.alarms += int(decision is not None and decision.failing)
         record.holds += int(kind == KIND_HOLD)

@@ -22,9 +22,8 @@ import argparse
 import json
 import math
 import warnings
-from pathlib import Path
-
 from collections.abc import Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 from rich.console import Console

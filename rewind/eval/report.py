@@ -73,7 +73,8 @@ def _pick_episode(run_dir: Path) -> Path | None:
 
 
 def plot_episode(npz: Path, out_png: Path, *, title: str, slot_names: tuple[str, ...] = ()) -> None:
-    """Two panels: TIDE with its threshold, alarms and respawns; per-slot cosine similarity."""
+    """Three panels: TIDE with its threshold; the progress clock and the change score with the
+    steps each detector fired; per-slot cosine similarity. Respawn trajectories are shaded."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -83,26 +84,43 @@ def plot_episode(npz: Path, out_png: Path, *, title: str, slot_names: tuple[str,
     tide: npt.NDArray[np.float64] = rec["tide"]
     thr: npt.NDArray[np.float64] = rec["threshold"]
     t = np.arange(tide.size) / 30.0
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True, constrained_layout=True)
+    has_det = "progress_s" in rec.files
+    fig, axes = plt.subplots(3 if has_det else 2, 1, figsize=(9, 7.5 if has_det else 5.5), sharex=True,
+                             constrained_layout=True)  # fmt: skip
+    ax1, ax_sim = axes[0], axes[-1]
     ax1.semilogy(t, np.where(tide > 0, tide, np.nan), lw=1.2, label="TIDE")
-    ax1.plot(t, thr, "k--", lw=1, label="conformal threshold")
-    alarm = rec["failing"].astype(bool)
-    ax1.plot(t[alarm], tide[alarm], "rx", ms=6, label="alarm")
+    ax1.plot(t, thr, "k--", lw=1, label="TIDE threshold")
+    bits = rec["detector_bits"] if has_det else np.zeros(tide.size, np.int8)
+    alarm = rec["failing"].astype(bool) & ((bits == 0) | ((bits & 4) > 0))
+    ax1.plot(t[alarm], tide[alarm], "rx", ms=6, label="TIDE alarm")
     respawn = rec["kinds"] == KIND_RESPAWN
-    for x in t[respawn]:
-        ax1.axvspan(x, x + 1 / 30, color="orange", alpha=0.25, lw=0)
-        ax2.axvspan(x, x + 1 / 30, color="orange", alpha=0.25, lw=0)
+    for ax in axes:
+        for x in t[respawn]:
+            ax.axvspan(x, x + 1 / 30, color="orange", alpha=0.25, lw=0)
     ax1.set_ylabel("TIDE (normalized units²)")
     ax1.set_title(title)
     ax1.legend(loc="upper left", fontsize=8)
+    if has_det:
+        ax2 = axes[1]
+        ax2.plot(t, rec["progress_s"], lw=1.2, label="progress clock (s)")
+        ax2.set_ylabel("s since slot progress")
+        axc = ax2.twinx()
+        axc.semilogy(
+            t, np.where(rec["change"] > 0, rec["change"], np.nan), lw=1, c="tab:green", label="change"
+        )
+        axc.set_ylabel("change 1 - cos")
+        for bit, name, c in ((1, "change", "tab:green"), (2, "progress", "tab:blue")):
+            fired = (bits & bit) > 0
+            ax2.plot(t[fired], rec["progress_s"][fired], "v", c=c, ms=7, label=f"{name} alarm")
+        ax2.legend(loc="upper left", fontsize=8)
     sims = rec["similarities"]
     for k in range(sims.shape[1] if sims.ndim == 2 else 0):
         name = slot_names[k] if k < len(slot_names) else f"slot {k}"
-        ax2.plot(t, sims[:, k], lw=1.2, label=name)
-    ax2.set_ylabel("cosine similarity")
-    ax2.set_xlabel("time (s); shaded: respawn trajectory")
+        ax_sim.plot(t, sims[:, k], lw=1.2, label=name)
+    ax_sim.set_ylabel("cosine similarity")
+    ax_sim.set_xlabel("time (s); shaded: respawn trajectory")
     if sims.ndim == 2 and sims.shape[1]:
-        ax2.legend(loc="lower right", fontsize=8)
+        ax_sim.legend(loc="lower right", fontsize=8)
     fig.savefig(out_png, dpi=110)
     plt.close(fig)
 

@@ -18,6 +18,8 @@ from rewind.keyframes import (
     load_annotations,
     parse_answer,
     phase_transitions,
+    recovery_annotations,
+    recovery_slots,
     sample_frames,
 )
 
@@ -67,6 +69,28 @@ def test_heuristic_prefers_phases_then_gripper() -> None:
     assert ann.source == "heuristic"
     assert set(ann.frames) == {0}
     assert missing == (5,)
+
+
+def test_recovery_slots_put_a_gripper_open_checkpoint_before_every_grasp() -> None:
+    g = np.concatenate([np.full(40, 0.07), np.full(30, 0.0), np.full(25, 0.07)]).astype(np.float32)
+    names, frames = recovery_slots(_episode(0, None, g), (6,), lead_frames=15, settle_frames=2)
+    assert names == ("pre_grasp_1", "grasped_1", "released_1")
+    assert frames == (25, 42, 72)  # the close crossing at 40: 15 frames before it, 2 after it
+    assert g[frames[0]] == np.float32(0.07)  # the pre-grasp checkpoint has the gripper open
+    # two grippers: names carry the gripper; an episode with another event sequence is left out
+    two = np.zeros((95, 14), np.float32)
+    two[:, 6] = g
+    two[:, 13] = 0.07
+    ep2 = Episode(1, "pick", 30.0, np.zeros((95, 21), np.float32), two)
+    assert recovery_slots(ep2, (6, 13))[0] == ("g0_pre_grasp_1", "g0_grasped_1", "g0_released_1")
+    ann, missing = recovery_annotations(
+        [_episode(0, None, g), _episode(3, None, g), _episode(4, None, g[:50])]
+    )
+    assert ann.slot_names == ("pre_grasp_1", "grasped_1", "released_1")
+    assert set(ann.frames) == {0, 3}
+    assert missing == (4,)
+    with pytest.raises(ValueError, match="no gripper events"):
+        recovery_annotations([_episode(0, None, np.zeros(50, np.float32))])
 
 
 def test_vlm_request_contains_prompt_and_frames() -> None:

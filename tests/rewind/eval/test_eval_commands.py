@@ -157,3 +157,20 @@ def test_timing_and_report(dirs: tuple[Path, Path]) -> None:
     assert "## Detection" in text
     assert "## Task success" in text
     assert "## Timing" in text
+
+
+def test_tune_recovery_tool_writes_its_comparisons(dirs: tuple[Path, Path], tmp_path: Path) -> None:
+    work, _ = dirs
+    out = tmp_path / "tuning.json"
+    subprocess.run(
+        [
+            sys.executable, "tools/tune_recovery.py", "--model", "pick_place/act", "--episodes", "1",
+            "--detection-episodes", "2", "--conditions", "none", "--targets", "start,ladder",
+            "--work", str(work), "--out", str(out),
+        ],
+        check=True,
+    )  # fmt: skip
+    doc = json.loads(out.read_text())["pick_place/act"]
+    assert doc["seeds"] == [500000, 500000]  # tuning seeds, never the evaluation's
+    assert {"change", "progress", "tide", "change+progress", "change+progress+tide"} == set(doc["detectors"])
+    assert set(doc["respawn_target"]["none"]) == {"plain", "start", "ladder"}

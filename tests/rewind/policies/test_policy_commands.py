@@ -185,6 +185,13 @@ def test_build_db_from_demonstrations(tmp_path: Path, tiny_sim_policy: Path) -> 
     assert db.slot_names == ("grasped", "placed")
     assert db.policy_digest == read_spec(tiny_sim_policy).digest
     assert db.templates.shape == (2, 16)
+    rec = tmp_path / "recovery_db"
+    argv = ["build-db", "--dataset", str(data), "--policy", str(tiny_sim_policy), "--keyframes", "recovery"]
+    assert main([*argv, "--out", str(rec)]) == 0
+    rdb = CheckpointDB.load(rec)
+    assert rdb.slot_names == ("pre_grasp_1", "grasped_1", "released_1")
+    with pytest.raises(SystemExit, match="not a list of integers"):
+        main([*argv, "--gripper-dims", "six", "--out", str(rec)])
     with pytest.raises(SystemExit, match="needs --annotations"):
         main(
             [

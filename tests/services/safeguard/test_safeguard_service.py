@@ -83,6 +83,9 @@ def same(decision: types_pb2.Decision, ref) -> None:
     np.testing.assert_array_equal(decode_tensor(decision.action), ref.action)
     assert (math.isnan(decision.tide) and math.isnan(ref.tide)) or decision.tide == ref.tide
     assert decision.failing == ref.failing
+    assert decision.detector == ref.detector  # which detector fired travels on the wire
+    for wire, core in ((decision.progress_s, ref.progress_s), (decision.change_score, ref.change)):
+        assert (math.isnan(wire) and math.isnan(core)) or wire == pytest.approx(core)
     assert decision.step_index == ref.step_index  # the tests step 0, 1, 2, ...: the core's count too
 
 
@@ -102,6 +105,7 @@ async def test_evaluate_lifecycle_matches_the_core(safeguard, setup):
         assert resp.decision.session_epoch == 1
         kinds.append(resp.decision.kind)
     assert types_pb2.DECISION_KIND_RESPAWN in kinds  # the jump was detected and respawned
+    assert {r.detector for r in ref if r.failing} == {"tide"}  # a TIDE-only calibration
     info = (
         await safeguard.GetSession(sg_pb2.GetSessionRequest(session_id=opened.session_id), metadata=MD)
     ).session
@@ -372,3 +376,26 @@ async def test_metrics_endpoint_counts_steps_decisions_and_respawns(setup):
     assert "rewind_safeguard_respawns_total 1" in text
     assert f"rewind_safeguard_alarms_total {sum(r.failing for r in ref)}" in text
     assert "rewind_safeguard_inference_seconds_count" not in text  # Evaluate runs no inference
+
+
+async def test_paper_preset_respawns_to_the_latest_peaked_slot(safeguard, setup):
+    """`preset=paper` is Algorithm 1 (latest peaked slot); the default respawns to the start pose."""
+    steps = episode(setup, 70, jump_at=45)
+    targets = {}
+    for preset, cfg in (("paper", SafeguardConfig.paper()), ("default", SafeguardConfig())):
+        opened = await safeguard.OpenSession(
+            open_req(config_overrides=[sg_pb2.ConfigOverride(key="preset", string_value=preset)]), metadata=MD
+        )
+        core = SafeguardSession(cfg, setup.calibration, setup.db)
+        for t, (c, f, p) in enumerate(steps):
+            resp = await safeguard.Evaluate(eval_req(opened.session_id, t, c, f, p), metadata=MD)
+            same(resp.decision, core.step(c, f, p))
+            if resp.decision.kind == types_pb2.DECISION_KIND_RESPAWN and resp.decision.HasField("respawn"):
+                targets.setdefault(preset, resp.decision.respawn.slot_name)
+    assert targets["default"] == "start"
+    assert targets["paper"] in setup.db.slot_names
+    with pytest.raises(grpc.aio.AioRpcError) as err:
+        await safeguard.OpenSession(
+            open_req(config_overrides=[sg_pb2.ConfigOverride(key="preset", string_value="fast")]), metadata=MD
+        )
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
