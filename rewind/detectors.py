@@ -81,6 +81,9 @@ class DetectorSet:
         the feature as much as a disturbance does. gate_position: the measured gripper position
         counts as well as the command (off: the command alone, so a gripper forced open by
         something else is a disturbance, not the robot's doing).
+    change_from: the first step the change score was calibrated on and may alarm (-1: the
+        calibration's trim, as the other detectors). Its startup transient is a few steps, so it
+        can watch the approach that the progress clock's trim still hides.
     progress_scale / change_scale: (S,) per-stage scales, or () for none. The stage is the slot
         whose similarity made the latest progress (the checkpoint being approached); a score is
         divided by its stage's scale before it meets the threshold, so a stage that is slow or
@@ -95,6 +98,7 @@ class DetectorSet:
     gate_eps: float = 1e-3
     gate_steps: int = 15
     gate_position: bool = False
+    change_from: int = -1
     progress_scale: tuple[float, ...] = ()
     change_scale: tuple[float, ...] = ()
 
@@ -116,6 +120,8 @@ class DetectorSet:
             raise ValueError("control_hz must be finite and > 0")
         if not (math.isfinite(self.gate_eps) and self.gate_eps >= 0) or self.gate_steps < 0:
             raise ValueError("gate_eps and gate_steps must be >= 0")
+        if self.change_from < -1:
+            raise ValueError("change_from must be >= -1")
 
     def threshold(self, detector: Detector) -> float:
         """The threshold of ``detector``, +inf when it does not alarm."""
@@ -136,6 +142,7 @@ class DetectorSet:
             "gate_eps": self.gate_eps,
             "gate_steps": self.gate_steps,
             "gate_position": self.gate_position,
+            "change_from": self.change_from,
             "progress_scale": list(self.progress_scale),
             "change_scale": list(self.change_scale),
             "entries": [
@@ -177,6 +184,7 @@ class DetectorSet:
                 gate_eps=float(doc["gate_eps"]),
                 gate_steps=int(doc["gate_steps"]),
                 gate_position=bool(doc.get("gate_position", False)),
+                change_from=int(doc.get("change_from", -1)),
                 progress_scale=tuple(float(x) for x in doc.get("progress_scale", ())),
                 change_scale=tuple(float(x) for x in doc.get("change_scale", ())),
             )
@@ -401,6 +409,7 @@ def calibrate_suite(
     gate_eps: float = 1e-3,
     gate_steps: int = 15,
     gate_position: bool = False,
+    change_from: int = 5,
     per_stage: bool = False,
     fit_fraction: float = 0.5,
     progress_floor_s: float = 0.5,
@@ -447,7 +456,7 @@ def calibrate_suite(
         )
         c_scale = stage_scales(
             [np.where(st, x.change, np.nan) for x, st in zip(raw, steadies, strict=True)], stages, s_count,
-            trim=trim, floor=change_floor,
+            trim=change_from, floor=change_floor,
         )  # fmt: skip
         records = records[n_fit:]
     scores = [
@@ -458,15 +467,16 @@ def calibrate_suite(
     ]  # fmt: skip
     entries = []
     for det in names:
-        maxima = episode_maxima([s[det] for s in scores], trim)
+        maxima = episode_maxima([s[det] for s in scores], change_from if det is Detector.CHANGE else trim)
         if maxima.size == 0:  # e.g. the change score blinded in every episode: it never alarms
             maxima = np.zeros(1)
         entries.append(fit_threshold(det, maxima, alpha))
     tide_alpha = alpha if Detector.TIDE in names else alpha_total
     tide = fit_threshold(Detector.TIDE, episode_maxima([s[Detector.TIDE] for s in scores], trim), tide_alpha)
     dset = DetectorSet(
-        tuple(entries), alpha_total, margin, control_hz, gate_eps, gate_steps, gate_position, p_scale, c_scale
-    )
+        tuple(entries), alpha_total, margin, control_hz, gate_eps, gate_steps, gate_position, change_from,
+        p_scale, c_scale,
+    )  # fmt: skip
     return dset, tide
 
 
@@ -499,19 +509,24 @@ def fit_threshold(detector: Detector, maxima: npt.ArrayLike, alpha: float) -> De
 def first_alarm_step(
     scores: Mapping[Detector, F64], thresholds: DetectorSet, start: int
 ) -> tuple[int | None, str]:
-    """The first step >= start where any detector of the set exceeds its threshold, and which."""
+    """The first step where any detector of the set exceeds its threshold, and which: from
+    ``start`` on (the change score from the set's ``change_from`` when that is set)."""
     t_total = min(s.size for s in scores.values())
     fired: list[npt.NDArray[np.bool_]] = []
     names: list[Detector] = []
     for det in DETECTOR_ORDER:
         if det in scores and det.value in thresholds.names:
             with np.errstate(invalid="ignore"):
-                fired.append(scores[det][:t_total] > thresholds.threshold(det))
+                f = scores[det][:t_total] > thresholds.threshold(det)
+            first = (
+                thresholds.change_from if det is Detector.CHANGE and thresholds.change_from >= 0 else start
+            )
+            f[:first] = False
+            fired.append(f)
             names.append(det)
     if not fired:
         return None, ""
     any_fired = np.logical_or.reduce(fired)
-    any_fired[:start] = False
     idx = np.flatnonzero(any_fired)
     if idx.size == 0:
         return None, ""

@@ -164,7 +164,7 @@ class SafeguardConfig:
     reset_statistic_on_respawn: restart TIDE's smoothing at a respawn (off: the calibrated
         statistic keeps its state).
     alarm_from_step: the first step that may alarm; -1 uses the calibration's trim (the steps
-        the calibration never scored).
+        the calibration never scored), and the change score's own calibrated start.
     retry_jitter_rad: a respawn to the start pose fired by the progress detector (a stall) adds
         a seeded offset of up to this much to every arm joint of the target, so a deterministic
         policy does not replay the same stall from the same state (0: exactly the start pose).
@@ -410,6 +410,9 @@ class SafeguardSession:
         self._gate_steps = 15 if dets is None else dets.gate_steps
         self._gate_position = False if dets is None else dets.gate_position
         self._alarm_from = calibration.trim if config.alarm_from_step < 0 else config.alarm_from_step
+        self._change_from = self._alarm_from
+        if config.alarm_from_step < 0 and dets is not None and dets.change_from >= 0:
+            self._change_from = dets.change_from
         gripper = piper_gripper_dims(d) if config.gripper_dims is None else config.gripper_dims
         self._grip_idx = np.asarray(gripper, dtype=np.intp)
         self._prev_grip_pos: F32 = np.zeros(self._grip_idx.size, dtype=np.float32)
@@ -554,9 +557,9 @@ class SafeguardSession:
         threshold = self.calibration.threshold_at(t)
         fired = ""
         stage = self._det.stage
+        if t >= self._change_from and change > self._change_limit[stage] and steady:
+            fired = Detector.CHANGE.value
         if t >= self._alarm_from:
-            if change > self._change_limit[stage] and steady:
-                fired = Detector.CHANGE.value
             if progress_steps > self._progress_limit[stage]:
                 fired = f"{fired}+{Detector.PROGRESS.value}" if fired else Detector.PROGRESS.value
             if self._tide_alarms and tide > threshold:

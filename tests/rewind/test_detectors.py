@@ -321,3 +321,18 @@ def test_tide_smoothing_survives_a_respawn_unless_asked() -> None:
         d = s.step(chunk(3.0), FA, pos(0.0))
         assert d.detector == "tide"
         assert math.isnan(s._stat.smoothed) is reset
+
+
+def test_the_change_score_watches_from_its_own_calibrated_start() -> None:
+    dets = DetectorSet(detset().entries, 0.04, control_hz=HZ, gate_steps=3, change_from=2)
+    s = SafeguardSession(cfg(), suite_cal(dets, trim=8), db3())
+    s.step(chunk(0.1), FA, pos(0.1))
+    s.step(chunk(0.1), FA, pos(0.1))
+    d = s.step(chunk(0.1), FB, pos(0.1))  # step 2 < trim 8, but >= change_from
+    assert d.detector == "change"
+    feats = np.stack([FA, FA, FB, FB]).astype(np.float32)
+    sc = suite_scores(SuiteRecord(np.zeros(4), feats, np.tile(pos(0.1), (4, 1)), np.tile(pos(0.1), (4, 1))),
+                      db3().templates, control_hz=HZ, gripper_dims=(2,), gate_steps=3)  # fmt: skip
+    assert first_alarm_step(sc, dets, start=8) == (2, "change")
+    late = DetectorSet(detset().entries, 0.04, control_hz=HZ, gate_steps=3)
+    assert first_alarm_step(sc, late, start=8) == (None, "")
