@@ -1,5 +1,9 @@
 """Design comparisons for the product default, on tuning seeds only (500000 and up).
 
+Two parts: which detectors (balanced accuracy of every subset on unperturbed tuning rollouts),
+and which variant of the default (respawn target, change gate, per-stage scales, retry jitter)
+rescues most, per condition.
+
 These seeds are never used to calibrate, fit baselines or evaluate (`rewind.eval.records`): this
 script is where the default's choices (respawn target, detector set) were measured, and it writes
 what it measured to ``results/tuning.json``. Rollouts are cached like the evaluation's.
@@ -35,7 +39,11 @@ def main() -> int:
     p.add_argument("--model", default="pick_place/act", help="<task>/<name> under rewind/artifacts")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--detection-episodes", type=int, default=60)
-    p.add_argument("--targets", default="start,ladder")
+    p.add_argument(
+        "--calibration-episodes", type=int, default=None,
+        help="successes the recalibrated variants use (default: as many as the shipped suite)",
+    )  # fmt: skip
+    p.add_argument("--variants", default="default,ladder,gate_position,per_stage,retry_jitter")
     p.add_argument("--conditions", default="none,perturb,paper")
     p.add_argument("--work", type=Path, default=Path("runs/eval"))
     p.add_argument("--out", type=Path, default=Path("results/tuning.json"))
@@ -90,7 +98,42 @@ def main() -> int:
         console.print(f"{'+'.join(d.value for d in combo):24s} BA {res.balanced_accuracy:.3f}")
     out["detectors"] = det_rows
 
-    # Which respawn target, per condition.
+    # Design variants of the default, per condition: the respawn target, the change gate, per-stage
+    # scales, retry jitter. A variant that changes the calibration recalibrates on the same
+    # calibration rollouts the shipped suite came from.
+    from rewind.commands.calibrate import suite_calibration
+    from rewind.eval.records import CALIBRATION_SEEDS, successful_rollouts
+
+    n_cal = args.calibration_episodes or cal.detectors.entries[0].n_scores
+    cal_set = successful_rollouts(
+        policy, task, RolloutSet(args.work, spec.digest, None, "calibration"), seed_start=CALIBRATION_SEEDS,
+        n_success=n_cal, max_tries=20 * n_cal,
+    )  # fmt: skip
+    names = list(cal.detectors.names)
+
+    def recalibrated(**kw: bool) -> Calibration:
+        return suite_calibration(
+            cal_set,
+            db,
+            spec,
+            names,
+            alpha_total=cal.detectors.alpha_total,
+            trim=cal.trim,
+            tide=cal.tide,
+            **kw,
+        )
+
+    variants: dict[str, tuple[Calibration, dict[str, object]]] = {
+        "default": (cal, {}),
+        "ladder": (cal, {"respawn_target": "ladder"}),
+        "gate_position": (recalibrated(gate_position=True), {}),
+        "per_stage": (recalibrated(per_stage=True), {}),
+        "retry_jitter": (cal, {"retry_jitter_rad": 0.1}),
+    }
+    chosen = [v.strip() for v in args.variants.split(",") if v.strip()]
+    unknown = set(chosen) - set(variants)
+    if unknown:
+        raise SystemExit(f"--variants: unknown {sorted(unknown)}; have {sorted(variants)}")
     succ: dict[str, dict[str, object]] = {}
     for cond in [c.strip() for c in args.conditions.split(",") if c.strip()]:
         if cond == "none":
@@ -107,28 +150,34 @@ def main() -> int:
             ):
                 plain[s] = r.meta.success
         row: dict[str, object] = {"plain": sum(plain.values())}
-        for target in [t.strip() for t in args.targets.split(",") if t.strip()]:
-            session = SafeguardSession(
-                SafeguardConfig(control_hz=spec.control_hz, respawn_target=target), cal, db
-            )
-            ok: dict[int, bool] = {}
+        for name in chosen:
+            vcal, over = variants[name]
+            config = SafeguardConfig(control_hz=spec.control_hz, **over)  # type: ignore[arg-type]
+            session = SafeguardSession(config, vcal, db)
+            eps = {}
             for pert in dict.fromkeys(perts):
                 env = make_env_for(task, policy, pert)
                 try:
                     for s in [s for s, q in zip(seeds, perts, strict=True) if q == pert]:
-                        ok[s] = run_safeguarded(
-                            env, policy, session, seed=s, max_steps=env.spec.max_steps
-                        ).success
+                        eps[s] = run_safeguarded(env, policy, session, seed=s, max_steps=env.spec.max_steps)
                 finally:
                     env.close()
-            row[target] = {
-                "success": sum(ok.values()),
-                "rescued": sum(ok[s] and not plain[s] for s in seeds),
-                "lost": sum(plain[s] and not ok[s] for s in seeds),
+            delays = [
+                (e.first_alarm - e.perturbation_step) / spec.control_hz
+                for e in eps.values()
+                if e.perturbation_step is not None
+                and e.first_alarm is not None
+                and e.first_alarm >= e.perturbation_step
+            ]
+            row[name] = {
+                "success": sum(e.success for e in eps.values()),
+                "rescued": sum(eps[s].success and not plain[s] for s in seeds),
+                "lost": sum(plain[s] and not eps[s].success for s in seeds),
+                "median_alarm_delay_s": float(np.median(delays)) if delays else None,
             }
-            console.print(f"{cond:8s} {target:14s} plain {row['plain']}/{len(seeds)} -> {row[target]}")
+            console.print(f"{cond:8s} {name:14s} plain {row['plain']}/{len(seeds)} -> {row[name]}")
         succ[cond] = row
-    out["respawn_target"] = succ
+    out["variants"] = succ
     doc = json.loads(args.out.read_text()) if args.out.exists() else {}
     doc[args.model] = json.loads(
         json.dumps(out, default=lambda x: float(x) if isinstance(x, np.floating) else x)

@@ -165,7 +165,8 @@ def test_tune_recovery_tool_writes_its_comparisons(dirs: tuple[Path, Path], tmp_
     subprocess.run(
         [
             sys.executable, "tools/tune_recovery.py", "--model", "pick_place/act", "--episodes", "1",
-            "--detection-episodes", "2", "--conditions", "none", "--targets", "start,ladder",
+            "--detection-episodes", "2", "--calibration-episodes", "2", "--conditions", "none",
+            "--variants", "default,ladder,per_stage",
             "--work", str(work), "--out", str(out),
         ],
         check=True,
@@ -173,4 +174,4 @@ def test_tune_recovery_tool_writes_its_comparisons(dirs: tuple[Path, Path], tmp_
     doc = json.loads(out.read_text())["pick_place/act"]
     assert doc["seeds"] == [500000, 500000]  # tuning seeds, never the evaluation's
     assert {"change", "progress", "tide", "change+progress", "change+progress+tide"} == set(doc["detectors"])
-    assert set(doc["respawn_target"]["none"]) == {"plain", "start", "ladder"}
+    assert set(doc["variants"]["none"]) == {"plain", "default", "ladder", "per_stage"}
