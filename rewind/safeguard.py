@@ -415,6 +415,7 @@ class SafeguardSession:
             self._change_from = dets.change_from
         gripper = piper_gripper_dims(d) if config.gripper_dims is None else config.gripper_dims
         self._grip_idx = np.asarray(gripper, dtype=np.intp)
+        self._grip_list = tuple(int(i) for i in gripper)
         self._prev_grip_pos: F32 = np.zeros(self._grip_idx.size, dtype=np.float32)
         self._prev_grip_act: F32 = np.zeros(self._grip_idx.size, dtype=np.float32)
         self._gain: F32 = np.empty(self.n_slots, dtype=np.float32)
@@ -629,21 +630,26 @@ class SafeguardSession:
         return "; ".join(parts)
 
     def _note_motion(self, t: int, position: F32, action: F32) -> bool:
-        """Record gripper motion at step t; whether no gripper moved within the gate window."""
-        idx = self._grip_idx
-        if idx.size:
-            pos = position[idx]
-            act = action[idx]
-            if self._has_prev_grip:
-                eps = self._gate_eps
-                moved = float(np.max(np.abs(act - self._prev_grip_act))) > eps or (
-                    self._gate_position and float(np.max(np.abs(pos - self._prev_grip_pos))) > eps
-                )
-                if moved:
-                    self._last_motion = t
-            self._prev_grip_pos[...] = pos
-            self._prev_grip_act[...] = act
+        """Record gripper motion at step t; whether no gripper moved within the gate window.
+
+        Scalar Python for the one or two grippers of an arm: no array temporaries on the hot path.
+        """
+        prev_act, prev_pos = self._prev_grip_act, self._prev_grip_pos
+        eps, check = self._gate_eps, self._has_prev_grip
+        moved = False
+        for j, i in enumerate(self._grip_list):
+            a, p = float(action[i]), float(position[i])
+            if check and (
+                abs(a - float(prev_act[j])) > eps
+                or (self._gate_position and abs(p - float(prev_pos[j])) > eps)
+            ):
+                moved = True
+            prev_act[j] = a
+            prev_pos[j] = p
+        if self._grip_list:
             self._has_prev_grip = True
+        if moved:
+            self._last_motion = t
         return t - self._last_motion > self._gate_steps
 
     def _start_target(self, t: int, fired: str) -> F32:

@@ -90,3 +90,41 @@ def test_rejects_corrupt_and_mismatched_state(synth, slot_db) -> None:
     with pytest.raises(ValueError, match="checksum"):
         other.load_bytes(data[:-8] + data[-4:])
     assert other.to_bytes() == before  # failed load leaves the session untouched
+
+
+def test_product_default_with_a_detector_suite_restores_bit_identically(synth, slot_db) -> None:
+    """The default's extra state (progress clock, previous feature, gripper gate, ladder rung,
+    respawn budget) survives to_bytes at every step: decisions stay identical."""
+    import dataclasses
+
+    from rewind.detectors import Detector, DetectorSet, DetectorThreshold
+
+    ro = synth.make_rollout(3, 400, fail_at=200)
+    dets = DetectorSet(
+        (DetectorThreshold(Detector.PROGRESS, 0.4, 0.02, 40, 0.02), DetectorThreshold(Detector.CHANGE, 0.05, 0.02, 40, 0.02)),
+        0.04, control_hz=30.0, gate_steps=5, change_from=3,
+    )  # fmt: skip
+    cal = dataclasses.replace(_cal(synth, 0.02), detectors=dets)
+    for config in (
+        SafeguardConfig(max_respawns=3),
+        SafeguardConfig(respawn_target="ladder", retry_jitter_rad=0.05),
+    ):
+        a = SafeguardSession(config, cal, slot_db)
+        b = SafeguardSession(config, cal, slot_db)
+        position = ro.reference[0].copy()
+        fired = set()
+        for t in range(400):
+            feature = ro.features[t] if t % 11 else None
+            chunk = ro.chunks[t] if a.needs_chunk or a.wants_feature else None
+            da = a.step(chunk, feature, position)
+            b = SafeguardSession.from_bytes(b.to_bytes(), config, cal, slot_db)
+            db_ = b.step(chunk, feature, position)
+            assert same(da, db_), f"diverged at step {t}"
+            assert (da.detector, da.progress_s == da.progress_s and da.progress_s) == (
+                db_.detector, db_.progress_s == db_.progress_s and db_.progress_s,
+            )  # fmt: skip
+            fired.add(da.detector)
+            position = da.action
+        assert a.to_bytes() == b.to_bytes()
+        assert a.respawn_count >= 1
+        assert fired - {""}
