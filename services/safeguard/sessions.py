@@ -392,7 +392,8 @@ class SessionManager:
             self._check_order(live, step_index)
             inference_ms = 0.0
             chunk = feature = None
-            if live.core.needs_chunk or live.core.wants_feature:  # features during trajectories too
+            needs_chunk = live.core.needs_chunk
+            if needs_chunk or live.core.wants_feature:  # features during trajectories too
                 remaining = budget - (time.perf_counter() - t0)
                 try:
                     if remaining <= 0:
@@ -403,6 +404,10 @@ class SessionManager:
                 except InferenceError as exc:
                     if exc.failure is InferenceFailure.INVALID_ARGUMENT:
                         raise SessionError(ErrorKind.INVALID_ARGUMENT, exc.message) from None
+                    if not needs_chunk:
+                        # Mid-trajectory the feature only feeds the tracker: the planned row
+                        # does not depend on it, so the trajectory goes on without it.
+                        return await self._advance(live, None, None, position, step_index, t0, inference_ms)
                     return await self._service_hold(live, position, step_index, str(exc), t0, inference_ms)
                 if pred.policy_digest != live.meta.policy_digest:
                     return await self._service_hold(
