@@ -256,6 +256,12 @@ def _detection(args: argparse.Namespace) -> int:
     for m, o in outcomes.items():
         r, th = o.result, o.threshold
         thr_text = f"band h={th.value:.4g}" if th.band is not None else f"{th.value:.4g}"
+        if m == "rewind":
+            from rewind.conformal import Calibration
+
+            suite = Calibration.load(args.policy / "calibration" / "detectors.json").detectors
+            assert suite is not None
+            thr_text = ", ".join(f"{e.detector.value} {e.threshold:.4g}" for e in suite.entries)
         lines.append(
             f"| `{m}` | {thr_text} ({th.thresholding.value}) | {th.n_scores} | {th.alpha_effective:.3g} | "
             f"{_fmt(r.tpr)} | {_fmt(r.tnr)} | {_fmt(r.balanced_accuracy)} | {_fmt(r.mean_detection_delay_s)} |"
