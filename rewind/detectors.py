@@ -203,12 +203,22 @@ class DetectorState:
     over its running maximum this step, and ``change(t, feature)``.
     """
 
-    __slots__ = ("_prev", "feature_dim", "has_prev", "last_progress", "margin", "prev_step", "stage")
+    __slots__ = (
+        "_prev",
+        "_scratch",
+        "feature_dim",
+        "has_prev",
+        "last_progress",
+        "margin",
+        "prev_step",
+        "stage",
+    )
 
     def __init__(self, feature_dim: int, margin: float) -> None:
         self.feature_dim = int(feature_dim)
         self.margin = float(margin)
         self._prev: F32 = np.zeros(self.feature_dim, dtype=np.float32)
+        self._scratch: F32 = np.zeros(self.feature_dim, dtype=np.float32)
         self.reset()
 
     def reset(self) -> None:
@@ -234,16 +244,24 @@ class DetectorState:
             self.stage = slot
         return step - self.last_progress
 
-    def change(self, step: int, feature: F32) -> float:
-        """1 - cos(f_t, f_{t-1}); NaN when the previous step had no feature. Stores f_t."""
-        norm = math.sqrt(float(np.dot(feature, feature)))
-        if not (norm > 0.0 and math.isfinite(norm)):
-            raise ValueError("feature must be finite and non-zero")
-        inv = 1.0 / norm
+    def change(self, step: int, feature: F32, unit: F32 | None = None, inv_norm: float = math.nan) -> float:
+        """1 - cos(f_t, f_{t-1}); NaN when the previous step had no feature. Stores f_t / |f_t|.
+
+        unit, inv_norm: f_t / |f_t| and 1 / |f_t| when the caller has them already (the slot
+        tracker normalizes every feature), which saves a norm and a scaling per step; the result
+        is the same to the bit.
+        """
+        if unit is None or math.isnan(inv_norm):
+            norm = math.sqrt(float(np.dot(feature, feature)))
+            if not (norm > 0.0 and math.isfinite(norm)):
+                raise ValueError("feature must be finite and non-zero")
+            inv_norm = 1.0 / norm
+            np.multiply(feature, inv_norm, out=self._scratch)
+            unit = self._scratch
         score = math.nan
         if self.has_prev and self.prev_step == step - 1:
-            score = max(0.0, 1.0 - float(np.dot(self._prev, feature)) * inv)
-        np.multiply(feature, inv, out=self._prev)
+            score = max(0.0, 1.0 - float(np.dot(self._prev, feature)) * inv_norm)
+        self._prev[...] = unit
         self.has_prev = True
         self.prev_step = step
         return score

@@ -513,7 +513,7 @@ class SafeguardSession:
             if feature is not None and self.config.track_during_respawn:
                 assert self._tracker is not None
                 self._tracker.record(sims, row, t)
-                change = self._det.change(t, feature)
+                change = self._det.change(t, feature, self._tracker.unit_feature, self._tracker.inv_norm)
             self._note_motion(t, position, row)
             if self._traj_pos == n:
                 self._end_trajectory(t)
@@ -553,7 +553,7 @@ class SafeguardSession:
             best = int(gain.argmax())
             progress_steps = self._det.progress(t, float(gain[best]), best)
             tracker.record(sims, action, t)
-            change = self._det.change(t, feature)
+            change = self._det.change(t, feature, tracker.unit_feature, tracker.inv_norm)
         steady = self._note_motion(t, position, action)
         threshold = self.calibration.threshold_at(t)
         fired = ""

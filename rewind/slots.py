@@ -30,6 +30,7 @@ class SlotTracker:
     __slots__ = (
         "_feat",
         "_improved",
+        "_inv_norm",
         "_sims",
         "action_dim",
         "best_step",
@@ -60,6 +61,17 @@ class SlotTracker:
         self._sims: F32 = np.empty(s, dtype=np.float32)
         self._feat: F32 = np.empty(templates.shape[1], dtype=np.float32)
         self._improved = np.empty(s, dtype=bool)
+        self._inv_norm = math.nan
+
+    @property
+    def unit_feature(self) -> F32:
+        """The last feature ``similarities`` normalized (a view of an internal buffer)."""
+        return self._feat
+
+    @property
+    def inv_norm(self) -> float:
+        """1 / |f| of the last feature ``similarities`` saw."""
+        return self._inv_norm
 
     @property
     def n_slots(self) -> int:
@@ -74,7 +86,8 @@ class SlotTracker:
         norm = math.sqrt(float(np.dot(feature, feature)))
         if not (norm > 0.0 and math.isfinite(norm)):
             raise ValueError("feature must be finite and non-zero")
-        np.multiply(feature, 1.0 / norm, out=self._feat)
+        self._inv_norm = 1.0 / norm
+        np.multiply(feature, self._inv_norm, out=self._feat)
         np.dot(self.templates, self._feat, out=self._sims)
         return self._sims
 
