@@ -33,6 +33,9 @@ ship() {  # ship <task> <name> <models dir> <dataset>
   $R calibrate --rollouts "runs/$task/$name/calib_smoothed" --policy "$dst" --alpha 0.001 --ema 0.98 \
     --modes pooled,episode_max --out "$dst/calibration/smoothed"
   $R build-db --dataset "$data" --policy "$dst" --keyframes heuristic --out "$dst/checkpoint_db"
+  # The product default: the recovery checkpoints and the detector suite (60 calibration successes).
+  $R build-db --dataset "$data" --policy "$dst" --keyframes recovery --out "$dst/recovery_db"
+  $R eval suite --task "$task" --policy "$dst" --threads "$THREADS"
 }
 
 if [ "${1:-}" = ship ]; then
