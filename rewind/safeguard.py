@@ -418,7 +418,6 @@ class SafeguardSession:
         self._grip_list = tuple(int(i) for i in gripper)
         self._prev_grip_pos: F32 = np.zeros(self._grip_idx.size, dtype=np.float32)
         self._prev_grip_act: F32 = np.zeros(self._grip_idx.size, dtype=np.float32)
-        self._gain: F32 = np.empty(self.n_slots, dtype=np.float32)
         self._max_step: F64 = max_step
         self._nan_sims: F32 = np.full(self.n_slots, np.nan, dtype=np.float32)
         self._nan_sims.setflags(write=False)
@@ -549,10 +548,8 @@ class SafeguardSession:
         if feature is not None:
             tracker = self._tracker
             assert tracker is not None
-            gain = np.subtract(sims, tracker.max_similarity, out=self._gain)
-            best = int(gain.argmax())
-            progress_steps = self._det.progress(t, float(gain[best]), best)
-            tracker.record(sims, action, t)
+            gained, best = tracker.record_gain(sims, action, t)
+            progress_steps = self._det.progress(t, gained, best)
             change = self._det.change(t, feature, tracker.unit_feature, tracker.inv_norm)
         steady = self._note_motion(t, position, action)
         threshold = self.calibration.threshold_at(t)

@@ -97,6 +97,20 @@ class SlotTracker:
         self.record(sims, action, step)
         return sims
 
+    def record_gain(self, sims: F32, action: F32, step: int) -> tuple[float, int]:
+        """``record``, returning the largest gain of a slot over its previous maximum and that slot
+        ((-inf, -1) when no slot improved: the common case once past the peaks, at no extra cost)."""
+        improved = np.greater(sims, self.max_similarity, out=self._improved)
+        if not improved.any():
+            return -math.inf, -1
+        gain = sims - self.max_similarity
+        best = int(np.argmax(gain))
+        out = float(gain[best])
+        np.copyto(self.max_similarity, sims, where=improved)
+        np.copyto(self.best_step, step, where=improved)
+        np.copyto(self.snapshots, action[None, :], where=improved[:, None])
+        return out, best
+
     def record(self, sims: F32, action: F32, step: int) -> None:
         # Strictly greater keeps the first step of a tie, as argmax over t' <= t does.
         improved = np.greater(sims, self.max_similarity, out=self._improved)
