@@ -249,10 +249,13 @@ def targets_section(det: dict[str, dict[str, object]], succ: dict[str, dict[str,
             lines.append(
                 f"- paper mode (`paper`, raw TIDE) average balanced accuracy {p:.3f} on the same rows"
             )
+    # Averages over the rows of this protocol (both arms on the same seeds); older rows, made
+    # before paper mode was run beside the default, are in the table but not in the averages.
+    current = {k: v for k, v in succ.items() if isinstance(v.get("paper_mode"), dict)}
     for cond, target in (("none", 15.0), ("paper", 40.0), ("perturb", None)):
         for arm in ("rewind", "paper_mode"):
             lifts = [
-                lf for k, v in succ.items() if k.endswith("/" + cond) and (lf := _lift(v, arm)) is not None
+                lf for k, v in current.items() if k.endswith("/" + cond) and (lf := _lift(v, arm)) is not None
             ]
             if not lifts:
                 continue
