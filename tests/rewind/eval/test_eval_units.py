@@ -85,9 +85,15 @@ def test_readme_checks_targets_from_the_json(tmp_path: Path) -> None:
     (tmp_path / "detection.json").write_text(json.dumps(det))
     arm = {"success_rate": 0.6, "n": 10, "rescued": 2, "lost": 1, "median_alarm_delay_s": 0.2}
     succ = {
+        # a row of an earlier protocol (no paper_mode arm): shown, not averaged
+        "drawer/act/none": {
+            "baseline": {"success_rate": 0.5, "n": 10},
+            "rewind": {"success_rate": 0.0, "n": 10},
+        },
         "pick_place/act/none": {
             "baseline": {"success_rate": 0.5, "n": 10},
             "rewind": arm,
+            "paper_mode": arm,
             "rescued": 2,
             "lost": 1,
         },
