@@ -57,6 +57,14 @@ def run(args: argparse.Namespace) -> int:
     if not (policy_dir / "model.safetensors").is_file():
         console.print(f"[red]no shipped model at {policy_dir}[/] (make artifacts builds them)")
         return 1
+    for label, rel in (("calibration", args.calibration), ("checkpoint DB", args.checkpoint_db)):
+        if not (policy_dir / rel).exists():
+            console.print(
+                f"[red]{policy_dir} ships no {label} {rel!r}[/] (the product default's artifacts: "
+                f"`rewind build-db --keyframes recovery` and `rewind eval suite`; or pass "
+                f"--calibration calibration/smoothed/pooled.json --checkpoint-db checkpoint_db)"
+            )
+            return 1
     out: Path = args.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"

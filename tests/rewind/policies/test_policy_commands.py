@@ -206,3 +206,18 @@ def test_build_db_from_demonstrations(tmp_path: Path, tiny_sim_policy: Path) -> 
                 str(out),
             ]
         )
+
+
+def test_demo_refuses_missing_artifacts_before_starting_anything(tmp_path: Path) -> None:
+    """A calibration the model does not ship: one line, exit 1, no run directory, no services."""
+    argv = [
+        "demo",
+        "--task",
+        "pick_place",
+        "--calibration",
+        "calibration/none.json",
+        "--out",
+        str(tmp_path / "run"),
+    ]
+    assert main(argv) == 1
+    assert not (tmp_path / "run").exists()
