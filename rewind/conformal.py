@@ -79,6 +79,18 @@ def conformal_threshold(scores: npt.ArrayLike, alpha: float) -> float:
     return float(np.partition(s, k - 1)[k - 1])
 
 
+def conformal_threshold_or_max(scores: npt.ArrayLike, alpha: float) -> tuple[float, float]:
+    """(threshold, alpha actually used): the split-conformal threshold, or, where the scores
+    cannot support alpha (k > n), the largest score, whose miscoverage is 1/(n + 1)."""
+    s = np.asarray(scores, dtype=np.float64).ravel()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", InfiniteThresholdWarning)
+        q = conformal_threshold(s, alpha)
+    if math.isfinite(q):
+        return q, alpha
+    return float(s.max()), 1.0 / (s.size + 1)
+
+
 def trim_series(series: npt.ArrayLike, trim: int) -> F64:
     """Drop ``trim`` frames at both ends (startup and completion transients)."""
     if trim < 0:

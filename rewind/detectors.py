@@ -511,17 +511,13 @@ def episode_maxima(series: Sequence[F64], trim: int) -> F64:
 
 def fit_threshold(detector: Detector, maxima: npt.ArrayLike, alpha: float) -> DetectorThreshold:
     """Split-conformal (1 - alpha) bound on per-episode maxima; the largest one if n is too small."""
-    from rewind.conformal import conformal_rank
+    from rewind.conformal import conformal_threshold_or_max
 
-    m = np.sort(np.asarray(maxima, dtype=np.float64).ravel())
+    m = np.asarray(maxima, dtype=np.float64).ravel()
     if m.size < 1 or not np.isfinite(m).all():
         raise ValueError(f"{detector.value}: need finite per-episode maxima from at least one episode")
-    n = m.size
-    k = conformal_rank(n, alpha)
-    eff = alpha
-    if k > n:
-        k, eff = n, 1.0 / (n + 1)
-    return DetectorThreshold(detector, float(m[k - 1]), alpha, n, eff)
+    q, eff = conformal_threshold_or_max(m, alpha)
+    return DetectorThreshold(detector, q, alpha, m.size, eff)
 
 
 def first_alarm_step(

@@ -414,10 +414,9 @@ class SafeguardSession:
         if config.alarm_from_step < 0 and dets is not None and dets.change_from >= 0:
             self._change_from = dets.change_from
         gripper = piper_gripper_dims(d) if config.gripper_dims is None else config.gripper_dims
-        self._grip_idx = np.asarray(gripper, dtype=np.intp)
-        self._grip_list = tuple(int(i) for i in gripper)
-        self._prev_grip_pos: F32 = np.zeros(self._grip_idx.size, dtype=np.float32)
-        self._prev_grip_act: F32 = np.zeros(self._grip_idx.size, dtype=np.float32)
+        self._grip = [int(i) for i in gripper]  # a list: scalar loops and fancy indexing alike
+        self._prev_grip_pos: F32 = np.zeros(len(self._grip), dtype=np.float32)
+        self._prev_grip_act: F32 = np.zeros(len(self._grip), dtype=np.float32)
         self._max_step: F64 = max_step
         self._nan_sims: F32 = np.full(self.n_slots, np.nan, dtype=np.float32)
         self._nan_sims.setflags(write=False)
@@ -634,7 +633,7 @@ class SafeguardSession:
         prev_act, prev_pos = self._prev_grip_act, self._prev_grip_pos
         eps, check = self._gate_eps, self._has_prev_grip
         moved = False
-        for j, i in enumerate(self._grip_list):
+        for j, i in enumerate(self._grip):
             a, p = float(action[i]), float(position[i])
             if check and (
                 abs(a - float(prev_act[j])) > eps
@@ -643,7 +642,7 @@ class SafeguardSession:
                 moved = True
             prev_act[j] = a
             prev_pos[j] = p
-        if self._grip_list:
+        if self._grip:
             self._has_prev_grip = True
         if moved:
             self._last_motion = t
@@ -655,15 +654,15 @@ class SafeguardSession:
         if j > 0 and Detector.PROGRESS.value in fired.split("+"):
             rng = np.random.default_rng([self.respawn_count, t])
             offset = rng.uniform(-j, j, self.action_dim).astype(np.float32)
-            offset[self._grip_idx] = 0.0
+            offset[self._grip] = 0.0
             target += offset
         return target
 
     def _valid_target(self, k: int) -> bool:
-        if not self.config.valid_targets_only or self._grip_idx.size == 0:
+        if not self.config.valid_targets_only or not self._grip:
             return True
         assert self._tracker is not None
-        return bool(np.all(self._tracker.snapshots[k, self._grip_idx] >= self.config.gripper_open_min_m))
+        return bool(np.all(self._tracker.snapshots[k, self._grip] >= self.config.gripper_open_min_m))
 
     def _pick_target(self, t: int) -> int:
         """-1: the start pose; >= 0: a slot; -2: none (no_peak_policy decides)."""
@@ -849,7 +848,7 @@ class SafeguardSession:
         (step_index, agg_steps, has_chunk, phase, has_start, hold, traj_len, traj_pos, cooldown,
          pending, hold_slot, respawns, smoothed, hold_sim, hold_gate, last_progress, prev_step,
          has_prev, rung, last_end, last_motion, has_prev_grip, stage) = h[8:]  # fmt: skip
-        g = self._grip_idx.size
+        g = len(self._grip)
         expected = (
             _HEADER.size + 8 * k * d + (4 * s + 8 * s + 4 * s * d) + 8 * d + 4 * traj_len * d
             + 4 * fd + 8 * g + _CRC.size

@@ -29,10 +29,10 @@ def main() -> int:
     from rewind.conformal import Calibration
     from rewind.detectors import DETECTOR_ORDER, Detector, DetectorSet, first_alarm_step
     from rewind.eval.records import RolloutSet, make_env_for, rollouts
-    from rewind.eval.success import run_safeguarded
+    from rewind.eval.success import median_alarm_delay_s, run_safeguarded
     from rewind.policies import load_policy
     from rewind.safeguard import SafeguardConfig, SafeguardSession, piper_gripper_dims
-    from rewind.sim.perturbations import perturbations_for, suite_perturbation
+    from rewind.sim.perturbations import condition_perturbations
     from rewind.templates import CheckpointDB
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -136,12 +136,7 @@ def main() -> int:
         raise SystemExit(f"--variants: unknown {sorted(unknown)}; have {sorted(variants)}")
     succ: dict[str, dict[str, object]] = {}
     for cond in [c.strip() for c in args.conditions.split(",") if c.strip()]:
-        if cond == "none":
-            perts: list[str | None] = [None] * len(seeds)
-        elif cond == "perturb":
-            perts = [perturbations_for(task)[0]] * len(seeds)
-        else:
-            perts = [suite_perturbation(task, "paper", s) for s in seeds]
+        perts = condition_perturbations(task, cond, seeds)
         plain: dict[int, bool] = {}
         for pert in dict.fromkeys(perts):
             ss = [s for s, q in zip(seeds, perts, strict=True) if q == pert]
@@ -162,18 +157,11 @@ def main() -> int:
                         eps[s] = run_safeguarded(env, policy, session, seed=s, max_steps=env.spec.max_steps)
                 finally:
                     env.close()
-            delays = [
-                (e.first_alarm - e.perturbation_step) / spec.control_hz
-                for e in eps.values()
-                if e.perturbation_step is not None
-                and e.first_alarm is not None
-                and e.first_alarm >= e.perturbation_step
-            ]
             row[name] = {
                 "success": sum(e.success for e in eps.values()),
                 "rescued": sum(eps[s].success and not plain[s] for s in seeds),
                 "lost": sum(plain[s] and not eps[s].success for s in seeds),
-                "median_alarm_delay_s": float(np.median(delays)) if delays else None,
+                "median_alarm_delay_s": median_alarm_delay_s(list(eps.values()), spec.control_hz),
             }
             console.print(f"{cond:8s} {name:14s} plain {row['plain']}/{len(seeds)} -> {row[name]}")
         succ[cond] = row

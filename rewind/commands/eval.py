@@ -234,7 +234,7 @@ def _detection(args: argparse.Namespace) -> int:
     outcomes = evaluate_detection(
         cal, test, fit, tide=tide, chunk_size=spec.chunk_size, settings=settings, methods=methods
     )
-    outcomes.update(_product_detection(args, policy, test, tide, settings))
+    outcomes.update(_product_detection(args, policy, cal, test, tide, settings, outcomes))
     entry = {
         m: {k: _clean(v) if isinstance(v, float) else v for k, v in o.result.to_dict().items()}
         for m, o in outcomes.items()
@@ -281,9 +281,10 @@ def _detection(args: argparse.Namespace) -> int:
     return 0
 
 
-def _product_detection(args, policy, test, tide, settings):  # type: ignore[no-untyped-def]
-    """`rewind` (the shipped detector suite), `paper` (raw TIDE, pooled, as the paper specifies)
-    and the `timeout` baseline (a conformal bound on the suite's calibration successes' length)."""
+def _product_detection(args, policy, cal, test, tide, settings, outcomes):  # type: ignore[no-untyped-def]
+    """`rewind` (the shipped detector suite), `paper` (raw TIDE, pooled, at the paper's alpha:
+    the `tide` row itself when that ran at 0.001) and the `timeout` baseline (a conformal bound on
+    the suite's calibration successes' length)."""
     import dataclasses
 
     from rewind.conformal import Calibration
@@ -295,16 +296,13 @@ def _product_detection(args, policy, test, tide, settings):  # type: ignore[no-u
 
     out = {}
     spec = policy.spec
-    cal10 = successful_rollouts(
-        policy, args.task, RolloutSet(args.work, spec.digest, None, "calibration"), seed_start=CALIBRATION_SEEDS,
-        n_success=args.calibration_episodes, max_tries=20 * args.calibration_episodes,
-    )  # fmt: skip
-    raw_cal = [tide_series(r.chunks, tide) for r in cal10]
-    raw_test = [tide_series(r.chunks, tide) for r in test]
-    out["paper"] = evaluate_scores(
-        "paper", raw_cal, raw_test, test, Thresholding.POOLED, dataclasses.replace(settings, alpha=0.001),
-        tide, spec.chunk_size, spec.control_hz,
-    )  # fmt: skip
+    if "tide" in outcomes and settings.alpha == 0.001:
+        out["paper"] = dataclasses.replace(outcomes["tide"], method="paper")
+    else:
+        out["paper"] = evaluate_scores(
+            "paper", [tide_series(r.chunks, tide) for r in cal], [tide_series(r.chunks, tide) for r in test], test,
+            Thresholding.POOLED, dataclasses.replace(settings, alpha=0.001), tide, spec.chunk_size, spec.control_hz,
+        )  # fmt: skip
     suite_path = args.policy / "calibration" / "detectors.json"
     db_path = args.policy / "recovery_db"
     if not (suite_path.exists() and db_path.exists()):
@@ -494,16 +492,6 @@ def _arm_safeguard(args: argparse.Namespace, policy, arm: str):  # type: ignore[
     return make_session(policy, cal, db, config), f"{what} (`{cal_path}`, DB `{db_path}`)"
 
 
-def _condition_perturbations(task: str, cond: str, seeds: Sequence[int], hard: str) -> list[str | None]:
-    from rewind.sim.perturbations import suite_perturbation
-
-    if cond == "none":
-        return [None] * len(seeds)
-    if cond == "perturb":
-        return [hard] * len(seeds)
-    return [suite_perturbation(task, "paper", s) for s in seeds]
-
-
 def _grouped(task: str, policy, perts: Sequence[str | None], seeds: Sequence[int], run):  # type: ignore[no-untyped-def]
     """Run ``run(perturbation, seeds)`` per perturbation and return the results in seed order."""
     out: list[object] = [None] * len(seeds)
@@ -514,21 +502,11 @@ def _grouped(task: str, policy, perts: Sequence[str | None], seeds: Sequence[int
     return out
 
 
-def _median_delay_s(eps, hz: float) -> float | None:  # type: ignore[no-untyped-def]
-    delays = [
-        (e.first_alarm - e.perturbation_step) / hz
-        for e in eps
-        if e.perturbation_step is not None
-        and e.first_alarm is not None
-        and e.first_alarm >= e.perturbation_step
-    ]
-    return round(float(np.median(delays)), 4) if delays else None
-
-
 def _success(args: argparse.Namespace) -> int:
     from rewind.eval.records import TEST_SEEDS, RolloutSet, rollouts
-    from rewind.eval.success import Rate
+    from rewind.eval.success import Rate, median_alarm_delay_s
     from rewind.policies import load_policy
+    from rewind.sim.perturbations import condition_perturbations
 
     console = Console()
     policy = load_policy(args.policy)
@@ -559,7 +537,7 @@ def _success(args: argparse.Namespace) -> int:
     ]
     example = None
     for cond in conds:
-        perts = _condition_perturbations(args.task, cond, seeds, hard)
+        perts = condition_perturbations(args.task, cond, seeds, hard)
 
         def plain(p, ss):  # type: ignore[no-untyped-def]
             return [
@@ -588,7 +566,8 @@ def _success(args: argparse.Namespace) -> int:
             r = Rate(sum(e.success for e in eps), len(eps))
             rescued = sum(e.success and not bs for e, bs in zip(eps, base, strict=True))
             lost = sum(bs and not e.success for e, bs in zip(eps, base, strict=True))
-            delay = _median_delay_s(eps, hz) if cond != "none" else None
+            median = median_alarm_delay_s(eps, hz) if cond != "none" else None
+            delay = None if median is None else round(median, 4)
             fired: dict[str, int] = {}
             targets: dict[str, int] = {}
             for e in eps:

@@ -36,7 +36,7 @@ from rewind.conformal import (
     CalibrationMode,
     InfiniteThresholdWarning,
     calibrate,
-    conformal_threshold,
+    conformal_threshold_or_max,
     episode_max_scores,
     pooled_scores,
 )
@@ -149,12 +149,7 @@ def fit_threshold(
         if thresholding is Thresholding.POOLED
         else episode_max_scores(series, trim)
     )
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", InfiniteThresholdWarning)
-        q = conformal_threshold(scores, alpha)
-    a_eff = alpha
-    if not math.isfinite(q):
-        q, a_eff = float(scores.max()), 1.0 / (scores.size + 1)
+    q, a_eff = conformal_threshold_or_max(scores, alpha)
     return Threshold(thresholding, q, None, int(scores.size), a_eff)
 
 
@@ -284,12 +279,7 @@ def evaluate_timeout(
     if not test or not calibration_lengths:
         raise ValueError("need calibration lengths and a test set")
     lengths = np.asarray(calibration_lengths, dtype=np.float64)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", InfiniteThresholdWarning)
-        q = conformal_threshold(lengths, alpha)
-    a_eff = alpha
-    if not math.isfinite(q):
-        q, a_eff = float(lengths.max()), 1.0 / (lengths.size + 1)
+    q, a_eff = conformal_threshold_or_max(lengths, alpha)
     fps = test[0].meta.control_hz
     alarms: list[int | None] = []
     for r in test:

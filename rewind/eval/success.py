@@ -180,6 +180,19 @@ def run_oracle_respawn(
     return success, respawned
 
 
+def median_alarm_delay_s(episodes: Sequence[SafeguardEpisode], control_hz: float) -> float | None:
+    """Median seconds from the perturbation to the first alarm at or after it, over the episodes
+    with such an alarm (None when there is none)."""
+    delays = [
+        (e.first_alarm - e.perturbation_step) / control_hz
+        for e in episodes
+        if e.perturbation_step is not None
+        and e.first_alarm is not None
+        and e.first_alarm >= e.perturbation_step
+    ]
+    return float(np.median(delays)) if delays else None
+
+
 @dataclass(frozen=True, slots=True)
 class Rate:
     """A success rate over n episodes with its 95% Wilson interval."""

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import abc
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import mujoco
@@ -276,7 +277,19 @@ class ResetCube(Perturbation):
         task.cube.place(data, (origin[0] + dx, origin[1] + dy, TABLE_TOP + task.CUBE_HALF), yaw)
 
 
-class NudgeCube(Perturbation):
+class _Nudge(Perturbation):
+    """A cube slid a seeded 4-7 cm across the table while the gripper closes in on it."""
+
+    max_delay = 5
+    ARM_RADIUS = 0.06
+    MARGIN = 0.03
+
+    def _draw_target(self, task: Task, rng: np.random.Generator) -> tuple[float, float, float]:
+        dx, dy = _draw_offset(rng, 0.04, 0.07)
+        return (dx, dy, float(rng.uniform(-0.4, 0.4)))
+
+
+class NudgeCube(_Nudge):
     """pick_place, paper suite: spoils the approach. While the gripper closes in on the cube
     (within 6 cm in xy and 8 cm above it, nothing grasped yet), the operator slides the cube
     4-7 cm across the table, so the grasp under way misses and the pick has to start over.
@@ -287,14 +300,7 @@ class NudgeCube(Perturbation):
 
     name = "nudge_cube"
     task = "pick_place"
-    max_delay = 5
-    ARM_RADIUS = 0.06
     ARM_HEIGHT = 0.08  # TCP at most this far above the cube centre: the descent to the grasp
-    MARGIN = 0.03
-
-    def _draw_target(self, task: Task, rng: np.random.Generator) -> tuple[float, float, float]:
-        dx, dy = _draw_offset(rng, 0.04, 0.07)
-        return (dx, dy, float(rng.uniform(-0.4, 0.4)))
 
     def _armed(self, task: Task, data: mujoco.MjData, phase: int) -> bool:
         assert isinstance(task, PickPlace)
@@ -346,7 +352,7 @@ class ReopenDrawer(Perturbation):
         data.qvel[cube.dadr : cube.dadr + 6] = 0.0
 
 
-class NudgeDrawerCube(Perturbation):
+class NudgeDrawerCube(_Nudge):
     """drawer, paper suite: spoils the approach to the cube. With the drawer open and the gripper
     closing in on the cube on the table (within 6 cm in xy, not grasped), the operator slides the
     cube 4-7 cm across the table, so the grasp misses and the placing has to start over.
@@ -357,16 +363,9 @@ class NudgeDrawerCube(Perturbation):
 
     name = "nudge_drawer_cube"
     task = "drawer"
-    max_delay = 5
-    ARM_RADIUS = 0.06
-    MARGIN = 0.03
     CABINET_DEPTH = 0.19  # m of housing behind the cabinet origin (Drawer.objects_xml)
     CABINET_HALF_WIDTH = 0.11
     DRAWER_FRONT = 0.012  # m the tray front sticks out toward the robot past the opening
-
-    def _draw_target(self, task: Task, rng: np.random.Generator) -> tuple[float, float, float]:
-        dx, dy = _draw_offset(rng, 0.04, 0.07)
-        return (dx, dy, float(rng.uniform(-0.4, 0.4)))
 
     def _armed(self, task: Task, data: mujoco.MjData, phase: int) -> bool:
         assert isinstance(task, Drawer)
@@ -463,6 +462,21 @@ SUITES: dict[str, dict[str, tuple[str, ...]]] = {
 def perturbations_for(task: str) -> tuple[str, ...]:
     """Names of the perturbations defined for a task (both suites; the hard one first)."""
     return tuple(name for name, p in PERTURBATIONS.items() if p.task == task)
+
+
+def condition_perturbations(
+    task: str, condition: str, seeds: Sequence[int], hard: str | None = None
+) -> list[str | None]:
+    """The perturbation of each seed's episode under an evaluation condition: ``none`` (None),
+    ``perturb`` (the hard suite's ``hard``, default the task's first perturbation) or ``paper``
+    (`suite_perturbation` of the paper-protocol suite)."""
+    if condition == "none":
+        return [None] * len(seeds)
+    if condition == "perturb":
+        return [hard or perturbations_for(task)[0]] * len(seeds)
+    if condition == "paper":
+        return [suite_perturbation(task, "paper", s) for s in seeds]
+    raise ValueError(f"unknown condition {condition!r}: none, perturb or paper")
 
 
 def suite_perturbation(task: str, suite: str, seed: int) -> str:
