@@ -14,11 +14,11 @@ import numpy as np
 from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
 from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
 from rewind.api.v1 import types_pb2
-from services.common.convert import ConversionError
-from services.common.tensors import TensorError, decode_tensor
+from services.common.convert import ConversionError, policy_info_to_proto
+from services.common.tensors import TensorError, decode_tensor, encode_tensor
 from services.safeguard import convert
 from services.safeguard.metrics import SafeguardMetrics
-from services.safeguard.sessions import ErrorKind, SessionError, SessionManager
+from services.safeguard.sessions import ErrorKind, SessionError, SessionManager, StepResult
 
 log = logging.getLogger(__name__)
 _T = TypeVar("_T")
@@ -61,7 +61,7 @@ async def _streamed(
     requests: AsyncIterator[Any],
     context: grpc.aio.ServicerContext,
     response_type: Callable[[], Any],
-    handle: Callable[[Any, types_pb2.Decision], Awaitable[None]],
+    handle: Callable[[Any, types_pb2.Decision], Awaitable[object]],
 ) -> AsyncIterator[Any]:
     """One response per request, in order; the first bad request aborts the stream with its code
     (the session is unchanged by it, as for the unary call)."""
@@ -89,11 +89,14 @@ class SafeguardServicer(sg_grpc.SafeguardServiceServicer):
         convert.encode_pin(meta.checkpoint_db, resp.checkpoint_db)
         convert.encode_pin(meta.calibration, resp.calibration)
         resp.session_epoch = epoch
+        spec = await self._m.policy_spec(meta)
+        if spec is not None:
+            policy_info_to_proto(spec, resp.policy)
         return resp
 
     async def _step(
         self, request: sg_pb2.StepRequest | sg_pb2.StreamStepsRequest, out: types_pb2.Decision
-    ) -> None:
+    ) -> StepResult:
         """Step with inference and encode the decision into ``out`` (the response's own field)."""
         if not request.HasField("observation"):
             raise ConversionError("observation is required")
@@ -101,13 +104,17 @@ class SafeguardServicer(sg_grpc.SafeguardServiceServicer):
         if self._metrics is not None:
             self._metrics.observe(result)
         convert.encode_decision(result, out, request.observation.step_index)
+        return result
 
     @_unary
     async def Step(
         self, request: sg_pb2.StepRequest, context: grpc.aio.ServicerContext
     ) -> sg_pb2.StepResponse:
         resp = sg_pb2.StepResponse()
-        await self._step(request, resp.decision)
+        result = await self._step(request, resp.decision)
+        if request.include_prediction and result.chunk is not None and result.feature is not None:
+            encode_tensor(result.chunk, out=resp.chunk)
+            encode_tensor(result.feature, out=resp.feature)
         return resp
 
     async def StreamSteps(

@@ -19,7 +19,7 @@ import math
 import time
 import uuid
 from collections.abc import Awaitable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TypeVar
 
 import numpy as np
@@ -91,12 +91,18 @@ class OpenRequest:
 
 @dataclass(frozen=True, slots=True)
 class StepResult:
-    """A decision with the session's epoch and where the time went."""
+    """A decision with the session's epoch and where the time went.
+
+    chunk: (K, D) float32 and feature: (d,) float32 the policy returned this step (Step only;
+        None when it was not queried), for clients that record episodes.
+    """
 
     decision: Decision
     epoch: int
     inference_ms: float
     safeguard_us: int
+    chunk: F32 | None = None
+    feature: F32 | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -277,6 +283,10 @@ class SessionManager:
         except ValueError as exc:
             raise SessionError(ErrorKind.INVALID_ARGUMENT, f"session configuration: {exc}") from None
 
+    async def policy_spec(self, meta: SessionMeta) -> PolicySpec | None:
+        """The spec of the policy ``meta`` steps (cached), None without an inference service."""
+        return await self._spec(meta.policy_id) if self.inference is not None else None
+
     async def get(self, session_id: str) -> StoredSession:
         try:
             return await self._store(self.store.load(session_id))
@@ -416,7 +426,8 @@ class SessionManager:
                         f"the session pinned {live.meta.policy_digest[:12]}", t0, inference_ms,
                     )  # fmt: skip
                 chunk, feature = pred.chunk, pred.feature
-            return await self._advance(live, chunk, feature, position, step_index, t0, inference_ms)
+            result = await self._advance(live, chunk, feature, position, step_index, t0, inference_ms)
+            return replace(result, chunk=chunk, feature=feature)
 
     async def evaluate(
         self, session_id: str, step_index: int, chunk: F32, feature: F32, proprio: F32

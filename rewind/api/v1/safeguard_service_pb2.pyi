@@ -8,6 +8,7 @@ from google.protobuf import descriptor as _descriptor
 from google.protobuf import message as _message
 from google.protobuf.internal import containers as _containers
 from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
+from rewind.api.v1 import inference_service_pb2 as _inference_service_pb2
 from rewind.api.v1 import types_pb2 as _types_pb2
 import builtins as _builtins
 import sys
@@ -152,6 +153,7 @@ class OpenSessionResponse(_message.Message):
     CHECKPOINT_DB_FIELD_NUMBER: _builtins.int
     CALIBRATION_FIELD_NUMBER: _builtins.int
     SESSION_EPOCH_FIELD_NUMBER: _builtins.int
+    POLICY_FIELD_NUMBER: _builtins.int
     session_id: _builtins.str
     policy_digest: _builtins.str
     session_epoch: _builtins.int
@@ -159,6 +161,13 @@ class OpenSessionResponse(_message.Message):
     def checkpoint_db(self) -> Global___ArtifactRef: ...
     @_builtins.property
     def calibration(self) -> Global___ArtifactRef: ...
+    @_builtins.property
+    def policy(self) -> _inference_service_pb2.PolicyInfo:
+        """The policy the session steps, as the inference service's GetPolicyInfo describes it (unset
+        when this safeguard has no inference service): a client checks its observation against it
+        before the first step.
+        """
+
     def __init__(
         self,
         *,
@@ -167,10 +176,11 @@ class OpenSessionResponse(_message.Message):
         checkpoint_db: Global___ArtifactRef | None = ...,
         calibration: Global___ArtifactRef | None = ...,
         session_epoch: _builtins.int = ...,
+        policy: _inference_service_pb2.PolicyInfo | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["calibration", b"calibration", "checkpoint_db", b"checkpoint_db"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["calibration", b"calibration", "checkpoint_db", b"checkpoint_db", "policy", b"policy"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["calibration", b"calibration", "checkpoint_db", b"checkpoint_db", "policy_digest", b"policy_digest", "session_epoch", b"session_epoch", "session_id", b"session_id"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["calibration", b"calibration", "checkpoint_db", b"checkpoint_db", "policy", b"policy", "policy_digest", b"policy_digest", "session_epoch", b"session_epoch", "session_id", b"session_id"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -183,9 +193,14 @@ class StepRequest(_message.Message):
     SESSION_ID_FIELD_NUMBER: _builtins.int
     OBSERVATION_FIELD_NUMBER: _builtins.int
     DEADLINE_MS_FIELD_NUMBER: _builtins.int
+    INCLUDE_PREDICTION_FIELD_NUMBER: _builtins.int
     session_id: _builtins.str
     deadline_ms: _builtins.int
     """Budget for inference + safeguard; past it the decision is HOLD."""
+    include_prediction: _builtins.bool
+    """Also return the chunk and feature the decision was made from (a client recording episodes
+    in the rollout-record format that calibration reads).
+    """
     @_builtins.property
     def observation(self) -> _types_pb2.Observation: ...
     def __init__(
@@ -194,10 +209,11 @@ class StepRequest(_message.Message):
         session_id: _builtins.str = ...,
         observation: _types_pb2.Observation | None = ...,
         deadline_ms: _builtins.int = ...,
+        include_prediction: _builtins.bool = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["observation", b"observation"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["deadline_ms", b"deadline_ms", "observation", b"observation", "session_id", b"session_id"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["deadline_ms", b"deadline_ms", "include_prediction", b"include_prediction", "observation", b"observation", "session_id", b"session_id"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -208,16 +224,28 @@ class StepResponse(_message.Message):
     DESCRIPTOR: _descriptor.Descriptor
 
     DECISION_FIELD_NUMBER: _builtins.int
+    CHUNK_FIELD_NUMBER: _builtins.int
+    FEATURE_FIELD_NUMBER: _builtins.int
     @_builtins.property
     def decision(self) -> _types_pb2.Decision: ...
+    @_builtins.property
+    def chunk(self) -> _types_pb2.Tensor:
+        """With include_prediction, when the policy was queried this step: (K, D) float32 chunk in the
+        robot's action units and (d,) float32 feature; unset otherwise.
+        """
+
+    @_builtins.property
+    def feature(self) -> _types_pb2.Tensor: ...
     def __init__(
         self,
         *,
         decision: _types_pb2.Decision | None = ...,
+        chunk: _types_pb2.Tensor | None = ...,
+        feature: _types_pb2.Tensor | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["decision", b"decision"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["chunk", b"chunk", "decision", b"decision", "feature", b"feature"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["decision", b"decision"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["chunk", b"chunk", "decision", b"decision", "feature", b"feature"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 

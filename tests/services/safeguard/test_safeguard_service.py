@@ -326,6 +326,35 @@ async def test_step_and_stream_lifecycle(stack):
         assert summary.steps == len(obs)
 
 
+async def test_open_session_describes_the_policy_and_step_returns_the_prediction_on_request(stack):
+    stub, spec, _setup, _ = stack
+    opened = await stub.OpenSession(open_req(mode=sg_pb2.SESSION_MODE_MONITOR))
+    info = opened.policy  # what GetPolicyInfo says, so a client can check its observation first
+    assert (info.digest, info.action_dim, info.chunk_size) == (spec.digest, spec.action_size, spec.chunk_size)
+    assert tuple(info.observation_spec.state_names) == spec.state_names
+    assert [(c.name, c.height, c.width) for c in info.observation_spec.cameras] == [
+        (c.name, c.height, c.width) for c in spec.cameras
+    ]
+    obs = observations(spec, 2)
+    plain = await stub.Step(
+        sg_pb2.StepRequest(session_id=opened.session_id, observation=obs[0], deadline_ms=1000)
+    )
+    assert not plain.HasField("chunk")  # the 30 Hz path stays lean
+    assert not plain.HasField("feature")
+    rec = await stub.Step(
+        sg_pb2.StepRequest(
+            session_id=opened.session_id, observation=obs[1], deadline_ms=1000, include_prediction=True
+        )
+    )
+    chunk = decode_tensor(rec.chunk)
+    feature = decode_tensor(rec.feature)
+    assert chunk.shape == (spec.chunk_size, spec.action_size)
+    assert feature.shape == (spec.feature_dim,)
+    # Monitor mode executes the temporal ensemble; its second step's action mixes the two chunks.
+    assert rec.decision.kind == types_pb2.DECISION_KIND_ACT
+    await stub.CloseSession(sg_pb2.CloseSessionRequest(session_id=opened.session_id))
+
+
 async def test_step_holds_at_the_current_position_when_inference_is_down(stack):
     stub, spec, _, inference = stack
     obs = observations(spec, 3)
