@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "rollout": ("rewind.commands.rollout", "roll a plain policy out in sim and record every step"),
     "calibrate": ("rewind.commands.calibrate", "calibrate TIDE thresholds from successful rollouts"),
     "build-db": ("rewind.commands.build_db", "build a checkpoint DB from demonstrations through a policy"),
+    "label": ("rewind.commands.label", "label recorded episodes success or failure (or list their labels)"),
     "eval": (
         "rewind.commands.eval",
         "reproduce the paper's tables in sim (detection, success, ablations, timing, report)",

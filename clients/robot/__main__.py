@@ -2,8 +2,16 @@
 
 Ctrl-C / SIGTERM: the arms hold where they are (motors stay enabled, so nothing falls), the
 session is closed and the program exits. SIGUSR1: emergency stop (0x150) on every arm.
-``--simulate`` swaps each CAN channel for a simulated Piper on python-can's virtual bus, for a
-dry run of the whole chain without hardware.
+``--simulate`` swaps each CAN channel for a simulated Piper on python-can's virtual bus (and each
+camera for a test pattern), for a dry run of the whole chain without hardware.
+
+When the session opens, the observation that robot.yaml maps (``observation.state``, the
+cameras' crop/resize) is checked against what the policy reads; a mismatch stops the client
+before the arms are enabled, with one message naming every problem, and exit status 2.
+
+``--record DIR`` (monitor mode) writes each episode as a rollout record that ``rewind calibrate``
+reads; ``--episodes N`` runs N episodes (one session each; an episode ends after ``--max-steps``
+ticks or at Ctrl-C), ``--label-prompt`` asks for each episode's success/failure at its end.
 """
 
 from __future__ import annotations
@@ -15,15 +23,20 @@ import signal
 import sys
 import uuid
 from contextlib import ExitStack
+from pathlib import Path
 from types import FrameType
+from typing import TextIO
 
 import can
 
-from clients.robot.cameras import CameraError, OpenCVCamera
+from clients.recording import EpisodeBuffer, next_episode_index, save_episode
+from clients.robot.cameras import CameraError, OpenCVCamera, SimulatedCamera
 from clients.robot.config import ConfigError, RobotConfig, load_config
 from clients.robot.control import ControlLoop, Outcome, TickReport
+from clients.robot.mapping import MappingError, ObservationLayout, observation_layout
 from clients.robot.piper import ARM_ACTION_DIM, ArmError, PiperArm, PiperBus
-from clients.robot.safeguard import SafeguardClient, SafeguardError
+from clients.robot.recording import LabelPrompt, TickRecorder, recorded_policy
+from clients.robot.safeguard import SafeguardClient, SafeguardError, Session
 from clients.robot.simulated import SimulatedPiper
 from services.common.channel import sync_channel
 
@@ -39,6 +52,15 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
         "--resume-estop",
         action="store_true",
         help="an operator decision: send the e-stop resume (0x150 0x02) to arms that report an e-stop",
+    )
+    parser.add_argument(
+        "--record", type=Path, default=None, metavar="DIR", help="record monitor-mode episodes into DIR"
+    )
+    parser.add_argument("--episodes", type=int, default=1, help="episodes to run (one session each)")
+    parser.add_argument(
+        "--label-prompt",
+        action="store_true",
+        help="--record: ask for success/failure on stdin at the end of each episode",
     )
     parser.add_argument("--log-level", default="INFO")
     return parser.parse_args(argv)
@@ -60,11 +82,39 @@ def _log_tick(report: TickReport) -> None:
         )
 
 
+def _layout(config: RobotConfig, session: Session) -> ObservationLayout:
+    if session.policy is None:
+        raise MappingError(
+            "the safeguard did not say which policy the session steps (it has no inference service, "
+            "or predates this client): the observation cannot be checked"
+        )
+    return observation_layout(config, session.policy)
+
+
 def run(
-    config: RobotConfig, *, simulate: bool = False, max_steps: int | None = None, resume_estop: bool = False
+    config: RobotConfig,
+    *,
+    simulate: bool = False,
+    max_steps: int | None = None,
+    resume_estop: bool = False,
+    record: Path | None = None,
+    episodes: int = 1,
+    label_prompt: bool = False,
+    stdin: TextIO | None = None,
+    prompt_out: TextIO | None = None,
 ) -> int:
+    if episodes < 1:
+        raise ConfigError(f"--episodes must be at least 1, got {episodes}")
+    if record is not None and config.safeguard.mode != "monitor":
+        raise ConfigError(
+            "--record records the plain policy for calibration: set safeguard.mode: monitor "
+            f"(it is {config.safeguard.mode!r})"
+        )
+    if label_prompt and record is None:
+        raise ConfigError("--label-prompt labels recorded episodes: it needs --record DIR")
     if simulate:
         config = _simulated(config)
+    prompt = LabelPrompt(stdin or sys.stdin, prompt_out or sys.stderr) if label_prompt else None
     with ExitStack() as stack:
         if simulate:
             for arm_cfg in config.arms:
@@ -74,65 +124,124 @@ def run(
         for arm_cfg in config.arms:
             bus = stack.enter_context(PiperBus.open(arm_cfg))
             arms.append(PiperArm(bus, arm_cfg))
-        cameras = []
+        cameras: list[OpenCVCamera | SimulatedCamera] = []
         for cam_cfg in config.cameras:
-            cam = OpenCVCamera(cam_cfg)
+            cam = SimulatedCamera(cam_cfg) if simulate else OpenCVCamera(cam_cfg)
             stack.callback(cam.close)
             cameras.append(cam)
 
         sg = config.safeguard
         channel = stack.enter_context(sync_channel(sg.target, max_message_bytes=sg.max_message_bytes))
-        client = SafeguardClient(channel, action_dim=ARM_ACTION_DIM * len(arms), token=sg.token())
-        session = client.open_session(
-            robot_id=config.robot_id,
-            policy_id=sg.policy_id,
-            checkpoint_db=sg.checkpoint_db,
-            calibration=sg.calibration,
-            mode=sg.mode,
+        client = SafeguardClient(
+            channel,
+            action_dim=ARM_ACTION_DIM * len(arms),
+            token=sg.token(),
+            include_prediction=record is not None,
         )
         stack.callback(client.close_session)
+        first_index = next_episode_index(record) if record is not None else 0
+        quit_requested = False
+        for episode in range(episodes):
+            session = client.open_session(
+                robot_id=config.robot_id,
+                policy_id=sg.policy_id,
+                checkpoint_db=sg.checkpoint_db,
+                calibration=sg.calibration,
+                mode=sg.mode,
+            )
+            layout = _layout(config, session)  # before the arms are enabled: a mismatch never moves them
+            if episode == 0:
+                for arm in arms:
+                    timeout = config.control.enable_timeout_s
+                    status_known = arm.bus.wait_for(lambda s: s.status is not None, timeout) is not None
+                    if resume_estop and status_known and arm.feedback().in_emergency_stop:
+                        log.warning("arm %s: resuming from emergency stop (--resume-estop)", arm.name)
+                        arm.resume_from_emergency_stop(timeout)
+                    else:
+                        arm.enable(timeout)
 
-        for arm in arms:
-            timeout = config.control.enable_timeout_s
-            status_known = arm.bus.wait_for(lambda s: s.status is not None, timeout) is not None
-            if resume_estop and status_known and arm.feedback().in_emergency_stop:
-                log.warning("arm %s: resuming from emergency stop (--resume-estop)", arm.name)
-                arm.resume_from_emergency_stop(timeout)
-            else:
-                arm.enable(timeout)
+            recorder = None
+            if record is not None:
+                assert session.policy is not None
+                recorder = TickRecorder(EpisodeBuffer(recorded_policy(session.policy)), len(arms))
 
-        loop = ControlLoop(
-            arms,
-            client,
-            session_epoch=session.session_epoch,
-            config=config.control,
-            cameras=cameras,
-            on_tick=_log_tick,
-        )
+            def on_tick(report: TickReport, recorder: TickRecorder | None = recorder) -> None:
+                _log_tick(report)
+                if recorder is not None:
+                    recorder(report)
+
+            loop = ControlLoop(
+                arms,
+                client,
+                session_epoch=session.session_epoch,
+                config=config.control,
+                cameras=cameras,
+                layout=layout,
+                on_tick=on_tick,
+            )
+            stopped = _run_episode(loop, max_steps, stop_all_on_int=record is None or episode == episodes - 1)
+            client.close_session()
+            if recorder is not None:
+                assert record is not None
+                index = first_index + episode
+                steps = recorder.buffer.steps
+                label = prompt(index, steps) if prompt is not None else None
+                save_episode(
+                    record,
+                    recorder.buffer,
+                    episode_index=index,
+                    task=config.robot_id,
+                    seed=index,
+                    success=label,
+                )
+                missing = recorder.buffer.missing_predictions
+                log.info(
+                    "episode %d: %d steps recorded (%s)%s",
+                    index,
+                    steps,
+                    "unlabelled" if label is None else ("success" if label else "failure"),
+                    f", {missing} without a prediction" if missing else "",
+                )
+                quit_requested = prompt is not None and prompt.quit
+            if loop.emergency_stopped or stopped or quit_requested:
+                break
+    return 0
+
+
+def _run_episode(loop: ControlLoop, max_steps: int | None, *, stop_all_on_int: bool) -> bool:
+    """Run one episode's loop with the signal handlers installed; True if the run must end.
+
+    SIGINT ends the episode (and, when no recorded episode follows, the run); SIGTERM ends the
+    run; SIGUSR1 is the emergency stop.
+    """
+    stop_all = False
+
+    def _stop(signum: int, _frame: FrameType | None) -> None:
+        nonlocal stop_all
+        log.info("signal %d: holding position and stopping", signum)
+        stop_all = stop_all or signum == signal.SIGTERM or stop_all_on_int
+        loop.request_stop()
+
+    def _estop(_signum: int, _frame: FrameType | None) -> None:
+        try:
+            loop.emergency_stop("SIGUSR1")
+        except ArmError as exc:  # latched regardless; say loudly which arm may not have heard it
+            log.critical("%s", exc)
+
+    with ExitStack() as stack:
         stack.callback(loop.close)
-
-        def _stop(signum: int, _frame: FrameType | None) -> None:
-            log.info("signal %d: holding position and stopping", signum)
-            loop.request_stop()
-
-        def _estop(_signum: int, _frame: FrameType | None) -> None:
-            try:
-                loop.emergency_stop("SIGUSR1")
-            except ArmError as exc:  # latched regardless; say loudly which arm may not have heard it
-                log.critical("%s", exc)
-
         for signum, handler in ((signal.SIGINT, _stop), (signal.SIGTERM, _stop), (signal.SIGUSR1, _estop)):
             stack.callback(signal.signal, signum, signal.signal(signum, handler))
         stats = loop.run(max_ticks=max_steps)
-        log.info(
-            "stopped after %d ticks: %d act, %d respawn rows, holds %s, overruns %d",
-            stats.ticks,
-            stats.acts,
-            stats.respawn_rows,
-            {k.value: v for k, v in stats.holds.items()},
-            stats.overruns,
-        )
-    return 0
+    log.info(
+        "stopped after %d ticks: %d act, %d respawn rows, holds %s, overruns %d",
+        stats.ticks,
+        stats.acts,
+        stats.respawn_rows,
+        {k.value: v for k, v in stats.holds.items()},
+        stats.overruns,
+    )
+    return stop_all
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -142,10 +251,21 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         config = load_config(args.config)
-        return run(config, simulate=args.simulate, max_steps=args.max_steps, resume_estop=args.resume_estop)
-    except (ConfigError, ArmError, SafeguardError, CameraError) as exc:
+        return run(
+            config,
+            simulate=args.simulate,
+            max_steps=args.max_steps,
+            resume_estop=args.resume_estop,
+            record=args.record,
+            episodes=args.episodes,
+            label_prompt=args.label_prompt,
+        )
+    except (ConfigError, ArmError, SafeguardError, CameraError, OSError) as exc:
         log.error("%s", exc)
         return 2
+    except KeyboardInterrupt:  # at a label prompt: the arms already hold, the session is closed
+        log.info("interrupted")
+        return 130
 
 
 if __name__ == "__main__":

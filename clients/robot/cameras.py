@@ -76,3 +76,26 @@ class OpenCVCamera:
         self._stop.set()
         self._thread.join(timeout=1.0)
         self._cap.release()
+
+
+class SimulatedCamera:
+    """A camera for ``--simulate``: a (height, width, 3) uint8 test pattern at the configured
+    capture size that changes every frame, so the crop/resize path runs without hardware."""
+
+    def __init__(self, config: CameraConfig) -> None:
+        self.name = config.name
+        rows = np.arange(config.height, dtype=np.uint16)[:, None]
+        cols = np.arange(config.width, dtype=np.uint16)[None, :]
+        self._base = np.stack(
+            [(rows + cols) % 256, np.broadcast_to(rows % 256, (config.height, config.width)),
+             np.broadcast_to(cols % 256, (config.height, config.width))],
+            axis=-1,
+        ).astype(np.uint8)  # fmt: skip
+        self._count = 0
+
+    def latest(self) -> ImageArray:
+        self._count += 1
+        return np.roll(self._base, self._count, axis=1)
+
+    def close(self) -> None:
+        pass

@@ -147,18 +147,159 @@ class SafeguardConfig:
 
 @dataclass(frozen=True, slots=True)
 class CameraConfig:
-    """One OpenCV camera; ``name`` must be the image key the policy was trained with."""
+    """One OpenCV camera; ``name`` must be the image key the policy was trained with.
+
+    width, height: the capture size asked of the camera [px].
+    crop: (top, left, height, width) [px] cut from the captured frame first, or None.
+    resize: (height, width) [px] the (cropped) frame is resized to (bilinear), or None. The size
+        that comes out must be the policy's camera size; the session open checks it.
+    """
 
     name: str
     device: int | str = 0
     width: int = 640
     height: int = 480
+    crop: tuple[int, int, int, int] | None = None
+    resize: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
         if not self.name:
             raise ConfigError("camera name must be set")
         if self.width <= 0 or self.height <= 0:
             raise ConfigError(f"camera {self.name!r}: width and height must be positive")
+        if self.crop is not None:
+            crop = _ints(self.crop, 4, f"camera {self.name!r}: crop must be [top, left, height, width]")
+            top, left, h, w = crop
+            if top < 0 or left < 0 or h <= 0 or w <= 0 or top + h > self.height or left + w > self.width:
+                raise ConfigError(
+                    f"camera {self.name!r}: crop {list(crop)} does not fit the {self.height}x{self.width} capture"
+                )
+            object.__setattr__(self, "crop", crop)
+        if self.resize is not None:
+            size = _ints(self.resize, 2, f"camera {self.name!r}: resize must be [height, width]")
+            if min(size) <= 0:
+                raise ConfigError(f"camera {self.name!r}: resize must be positive, got {list(size)}")
+            object.__setattr__(self, "resize", size)
+
+    @property
+    def output_size(self) -> tuple[int, int]:
+        """(height, width) of the frames the policy gets."""
+        if self.resize is not None:
+            return self.resize[0], self.resize[1]
+        if self.crop is not None:
+            return self.crop[2], self.crop[3]
+        return self.height, self.width
+
+
+def _ints(value: Any, n: int, message: str) -> Any:
+    if (
+        not isinstance(value, list | tuple)
+        or len(value) != n
+        or not all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+    ):
+        raise ConfigError(f"{message}, got {value!r}")
+    return tuple(value)
+
+
+# Per-arm readings, in the order of ``ArmFeedback.state_vector``: 7 positions (6 joints [rad],
+# gripper opening [m]), 7 velocities, 7 efforts. A reading is named "<joint>.<quantity>" on a
+# single arm and "<arm>_<joint>.<quantity>" on two, the names the sim's Piper arm uses.
+JOINT_NAMES = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "gripper")
+QUANTITIES = ("pos", "vel", "effort")
+STATE_PRESETS: dict[str, tuple[str, ...]] = {
+    "positions": ("pos",),
+    "positions_velocities_efforts": ("pos", "vel", "effort"),
+}
+DEFAULT_STATE_PRESET = "positions_velocities_efforts"
+
+
+def reading_names(arm_names: tuple[str, ...]) -> dict[str, int]:
+    """Every reading the arms provide -> its index in the concatenated per-arm state vectors."""
+    out: dict[str, int] = {}
+    for a, arm in enumerate(arm_names):
+        prefix = "" if len(arm_names) == 1 else f"{arm}_"
+        for q, quantity in enumerate(QUANTITIES):
+            for j, joint in enumerate(JOINT_NAMES):
+                out[f"{prefix}{joint}.{quantity}"] = (
+                    a * len(QUANTITIES) * len(JOINT_NAMES) + q * len(JOINT_NAMES) + j
+                )
+    return out
+
+
+@dataclass(frozen=True, slots=True)
+class ObservationConfig:
+    """How the arms' readings become the policy's ``observation.state``.
+
+    state: the reading names, in the policy's order (see ``reading_names``). In the file it is a
+        preset for every arm ("positions": 7 per arm; "positions_velocities_efforts": 21 per arm,
+        the default), a mapping arm -> preset, or the list of names itself.
+    presets: per arm, the preset the state came from ("" when it was a list of names), for messages.
+    Cameras are mapped by name with their own crop/resize (``CameraConfig``). A robot has no
+    ``environment_state`` (privileged object state exists only in a simulator): a policy that
+    reads it is refused when the session opens.
+    """
+
+    state: tuple[str, ...]
+    presets: tuple[str, ...] = ()
+
+    @classmethod
+    def from_file(cls, raw: Any, arm_names: tuple[str, ...]) -> ObservationConfig:
+        if raw is None:
+            raw = {}
+        if not isinstance(raw, Mapping):
+            raise ConfigError(f"observation must be a mapping, got {type(raw).__name__}")
+        unknown = sorted(set(raw) - {"state"})
+        if unknown:
+            raise ConfigError(f"observation: unknown key(s) {', '.join(unknown)}; known: state")
+        spec = raw.get("state", DEFAULT_STATE_PRESET)
+        readings = reading_names(arm_names)
+        if isinstance(spec, str):
+            spec = dict.fromkeys(arm_names, spec)
+        if isinstance(spec, Mapping):
+            missing = [a for a in arm_names if a not in spec]
+            extra = sorted(set(spec) - set(arm_names))
+            if missing or extra:
+                raise ConfigError(
+                    f"observation.state needs a preset for each arm {list(arm_names)}"
+                    + (f"; missing {missing}" if missing else "")
+                    + (f"; not an arm: {extra}" if extra else "")
+                )
+            names: list[str] = []
+            presets = []
+            for arm in arm_names:
+                preset = spec[arm]
+                if preset not in STATE_PRESETS:
+                    raise ConfigError(
+                        f"observation.state for arm {arm!r}: {preset!r} is not one of {', '.join(STATE_PRESETS)}"
+                    )
+                presets.append(preset)
+                prefix = "" if len(arm_names) == 1 else f"{arm}_"
+                names += [f"{prefix}{j}.{q}" for q in STATE_PRESETS[preset] for j in JOINT_NAMES]
+            return cls(tuple(names), tuple(presets))
+        if isinstance(spec, list) and spec and all(isinstance(n, str) for n in spec):
+            bad = [n for n in spec if n not in readings]
+            if bad:
+                example = next(iter(readings))
+                raise ConfigError(
+                    f"observation.state: {bad} are not readings of these arms (e.g. {example!r}; "
+                    f"<joint1..joint6|gripper>.<pos|vel|effort>, prefixed <arm>_ with two arms)"
+                )
+            if len(set(spec)) != len(spec):
+                raise ConfigError("observation.state lists a reading twice")
+            return cls(tuple(spec))
+        raise ConfigError(
+            "observation.state must be a preset (positions, positions_velocities_efforts), "
+            "a mapping arm -> preset, or a non-empty list of reading names"
+        )
+
+    def describe(self, arm_names: tuple[str, ...]) -> str:
+        """e.g. "left: positions (7), right: positions (7)" or "14 named readings"."""
+        if self.presets:
+            return ", ".join(
+                f"{arm}: {preset} ({len(STATE_PRESETS[preset]) * len(JOINT_NAMES)})"
+                for arm, preset in zip(arm_names, self.presets, strict=True)
+            )
+        return f"{len(self.state)} named readings"
 
 
 @dataclass(frozen=True, slots=True)
@@ -170,6 +311,7 @@ class RobotConfig:
     control: ControlConfig = field(default_factory=ControlConfig)
     safeguard: SafeguardConfig = field(default_factory=SafeguardConfig)
     cameras: tuple[CameraConfig, ...] = ()
+    observation: ObservationConfig | None = None  # None: the default preset for every arm
 
     def __post_init__(self) -> None:
         if not self.robot_id:
@@ -186,6 +328,18 @@ class RobotConfig:
         cams = [c.name for c in self.cameras]
         if len(set(cams)) != len(cams):
             raise ConfigError(f"camera names must be unique, got {cams}")
+        if self.observation is None:
+            object.__setattr__(self, "observation", ObservationConfig.from_file(None, self.arm_names))
+
+    @property
+    def arm_names(self) -> tuple[str, ...]:
+        return tuple(a.name for a in self.arms)
+
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        """The names of the observation.state values the client sends, in order."""
+        assert self.observation is not None
+        return self.observation.state
 
 
 _T = TypeVar("_T")
@@ -217,11 +371,19 @@ def config_from_mapping(data: Any) -> RobotConfig:
     if not isinstance(cameras_raw, list):
         raise ConfigError("cameras must be a list")
     cameras = tuple(_build(CameraConfig, c, f"cameras[{i}]") for i, c in enumerate(cameras_raw))
+    observation = ObservationConfig.from_file(data.pop("observation", None), tuple(a.name for a in arms))
     control = _build(ControlConfig, data.pop("control", {}) or {}, "control")
     safeguard = _build(SafeguardConfig, data.pop("safeguard", {}) or {}, "safeguard")
     return _build(
         RobotConfig,
-        {**data, "arms": arms, "cameras": cameras, "control": control, "safeguard": safeguard},
+        {
+            **data,
+            "arms": arms,
+            "cameras": cameras,
+            "control": control,
+            "safeguard": safeguard,
+            "observation": observation,
+        },
         "top level",
     )
 

@@ -26,6 +26,7 @@ supervision that vouched for it went away.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import logging
 import threading
@@ -40,6 +41,7 @@ import numpy as np
 import numpy.typing as npt
 
 from clients.robot.config import ControlConfig
+from clients.robot.mapping import ObservationLayout
 from clients.robot.piper import ARM_ACTION_DIM, ArmCommand, ArmError, ArmFeedback, EmergencyStopped, PiperArm
 from rewind.observation import ImageArray, Observation
 
@@ -60,6 +62,8 @@ class Decision:
 
     action: (D,) float32, D = 7 x arms, for ACT (and, advisory only, for HOLD).
     trajectory: (N, D) float32, N >= 1, for RESPAWN.
+    chunk: (K, D) float32 and feature: (d,) float32 the policy returned this step, when the
+        client asked for them (recording) and the policy was queried; None otherwise.
     """
 
     kind: DecisionKind
@@ -68,6 +72,8 @@ class Decision:
     action: FloatArray | None = None
     trajectory: FloatArray | None = None
     reason: str = ""
+    chunk: FloatArray | None = None
+    feature: FloatArray | None = None
 
     def __post_init__(self) -> None:
         if self.kind is DecisionKind.ACT and self.action is None:
@@ -113,7 +119,8 @@ class HoldReason(enum.Enum):
 
 @dataclass(frozen=True, slots=True)
 class TickReport:
-    """What one tick did. ``commands`` are the per-arm targets actually sent (empty if none could be)."""
+    """What one tick did. ``commands`` are the per-arm targets actually sent (empty if none could be);
+    ``decision`` the one the tick received in time (None: none, or the tick sent no observation)."""
 
     tick: int
     step_index: int | None
@@ -122,6 +129,7 @@ class TickReport:
     detail: str = ""
     commands: tuple[ArmCommand, ...] = ()
     feedback: tuple[ArmFeedback, ...] = ()
+    decision: Decision | None = None
 
 
 @dataclass(slots=True)
@@ -145,6 +153,7 @@ class ControlLoop:
         session_epoch: int,
         config: ControlConfig,
         cameras: Sequence[Camera] = (),
+        layout: ObservationLayout | None = None,
         on_tick: Callable[[TickReport], None] | None = None,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
@@ -156,6 +165,9 @@ class ControlLoop:
         self._epoch = session_epoch
         self.config = config
         self._cameras = tuple(cameras)
+        # Without a checked layout: every reading of every arm, frames as the cameras give them.
+        self._layout = layout
+        self._decision: Decision | None = None  # the decision this tick received in time
         self._on_tick = on_tick
         self._clock = clock
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="decide")
@@ -189,6 +201,11 @@ class ControlLoop:
     def request_stop(self) -> None:
         """Ask ``run()`` to return after the current tick (the arms keep holding, enabled)."""
         self._stop.set()
+
+    @property
+    def emergency_stopped(self) -> bool:
+        """The e-stop was latched here, or an arm reports it."""
+        return self._estop.is_set() or any(a.emergency_stopped for a in self.arms)
 
     @property
     def next_step_index(self) -> int:
@@ -228,6 +245,7 @@ class ControlLoop:
     def tick(self) -> TickReport:
         self._tick += 1
         self.stats.ticks += 1
+        self._decision = None
         if self._estop.is_set() or any(a.emergency_stopped for a in self.arms):
             return self._report(TickReport(self._tick, None, Outcome.EMERGENCY_STOP, detail="latched"))
 
@@ -252,6 +270,7 @@ class ControlLoop:
         self._next_step += 1
         observation = self._observation(feedback, step)
         decision, reason, detail = self._await_decision(observation)
+        self._decision = decision
         if decision is None:
             assert reason is not None
             return self._hold(feedback, step, reason, detail)
@@ -273,10 +292,16 @@ class ControlLoop:
         return tuple(arm.feedback() for arm in self.arms)
 
     def _observation(self, feedback: Sequence[ArmFeedback], step: int) -> Observation:
-        state = np.concatenate([fb.state_vector() for fb in feedback]).astype(np.float32)
+        layout = self._layout
+        if layout is None:
+            state = np.concatenate([fb.state_vector() for fb in feedback]).astype(np.float32)
+        else:
+            state = layout.state(feedback)
         images: dict[str, ImageArray] = {}
         for cam in self._cameras:
             img = cam.latest()
+            if img is not None and layout is not None:
+                img = layout.image(cam.name, img)
             if img is not None:
                 images[cam.name] = img
         return Observation(state=state, images=images, timestamp_ns=time.monotonic_ns(), step_index=step)
@@ -400,6 +425,8 @@ class ControlLoop:
         return tuple(commands)
 
     def _report(self, report: TickReport) -> TickReport:
+        if self._decision is not None and report.step_index is not None:
+            report = dataclasses.replace(report, decision=self._decision)
         if self._on_tick is not None:
             self._on_tick(report)
         return report

@@ -8,6 +8,7 @@ layout before they become a ``Decision``; anything malformed raises and the loop
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
 
@@ -15,6 +16,8 @@ import grpc
 import numpy as np
 
 from clients.robot.control import Decision, DecisionKind
+from clients.robot.mapping import PolicyInputs
+from rewind.api.v1 import inference_service_pb2 as inf_pb2
 from rewind.api.v1 import safeguard_service_pb2 as sg
 from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
 from rewind.api.v1 import types_pb2
@@ -42,11 +45,30 @@ class SafeguardError(RuntimeError):
 
 @dataclass(frozen=True, slots=True)
 class Session:
+    """An open session; ``policy`` is what it steps (None: the safeguard did not say)."""
+
     session_id: str
     session_epoch: int
     policy_digest: str
     checkpoint_db: str
     calibration: str
+    policy: PolicyInputs | None = None
+
+
+def policy_inputs_from_proto(msg: inf_pb2.PolicyInfo) -> PolicyInputs:
+    obs = msg.observation_spec
+    return PolicyInputs(
+        policy_id=msg.policy_id,
+        digest=msg.digest,
+        state_names=tuple(obs.state_names),
+        action_names=tuple(msg.action_names),
+        environment_state_size=obs.environment_state_size,
+        cameras=tuple((c.name, c.height, c.width) for c in obs.cameras),
+        position_indices=tuple(obs.position_indices),
+        chunk_size=msg.chunk_size,
+        feature_dim=msg.feature_dim,
+        control_hz=msg.control_hz,
+    )
 
 
 def observation_to_proto(observation: Observation) -> types_pb2.Observation:
@@ -114,10 +136,19 @@ def decision_from_proto(msg: types_pb2.Decision, action_dim: int) -> Decision:
 class SafeguardClient:
     """One robot's session with the safeguard service; callable as the loop's ``Decider``."""
 
-    def __init__(self, channel: grpc.Channel, *, action_dim: int, token: str | None = None) -> None:
+    def __init__(
+        self,
+        channel: grpc.Channel,
+        *,
+        action_dim: int,
+        token: str | None = None,
+        include_prediction: bool = False,
+    ) -> None:
+        """include_prediction: ask every Step for the chunk and feature too (recording episodes)."""
         self._stub = sg_grpc.SafeguardServiceStub(channel)
         self._metadata = auth_metadata(token)
         self._action_dim = action_dim
+        self._include_prediction = include_prediction
         self.session: Session | None = None
 
     def open_session(
@@ -151,6 +182,7 @@ class SafeguardClient:
             policy_digest=resp.policy_digest,
             checkpoint_db=f"{resp.checkpoint_db.name}@{resp.checkpoint_db.version}",
             calibration=f"{resp.calibration.name}@{resp.calibration.version}",
+            policy=policy_inputs_from_proto(resp.policy) if resp.HasField("policy") else None,
         )
         log.info(
             "session %s (epoch %d): policy %s, checkpoint db %s, calibration %s",
@@ -170,12 +202,23 @@ class SafeguardClient:
             session_id=self.session.session_id,
             observation=observation_to_proto(observation),
             deadline_ms=budget_ms,
+            include_prediction=self._include_prediction,
         )
         try:
             resp = self._stub.Step(request, timeout=deadline_s, metadata=self._metadata)
         except grpc.RpcError as exc:
             raise SafeguardError(f"Step failed: {_describe(exc)}") from None
-        return decision_from_proto(resp.decision, self._action_dim)
+        decision = decision_from_proto(resp.decision, self._action_dim)
+        if self._include_prediction and resp.HasField("chunk") and resp.HasField("feature"):
+            policy = self.session.policy
+            k = policy.chunk_size if policy is not None else None
+            d = policy.feature_dim if policy is not None else None
+            chunk = decode_tensor(resp.chunk, name="chunk", dtype=np.float32, shape=(k, self._action_dim))
+            feature = decode_tensor(resp.feature, name="feature", dtype=np.float32, shape=(d,))
+            decision = dataclasses.replace(
+                decision, chunk=np.array(chunk, copy=True), feature=np.array(feature, copy=True)
+            )
+        return decision
 
     def close_session(self, timeout_s: float = 5.0) -> None:
         if self.session is None:

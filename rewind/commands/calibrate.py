@@ -3,7 +3,8 @@
     rewind calibrate --rollouts runs/pick_place/act/calib --policy models/pick_place/act \
         --alpha 0.001 --out models/pick_place/act/calibration
 
-Reads the records `rewind rollout --out` wrote (torch-free), keeps the successful episodes,
+Reads the records `rewind rollout --out` (or a client's ``--record``) wrote (torch-free), refuses
+unlabelled episodes (`rewind label`), keeps the successful episodes,
 replays their chunks through TIDE exactly as the online session computes it (normalized by the
 policy's action scale, aggregation as recorded) and writes one `Calibration` JSON per mode into
 ``--out``: ``pooled.json`` (per-step alpha, the paper) and ``episode_max.json`` (per-episode
@@ -82,7 +83,20 @@ def run(args: argparse.Namespace) -> int:
         aggregation=Aggregation.ENSEMBLE if mode is ExecutionMode.ENSEMBLE else Aggregation.QUEUE,
         n_execute=1 if mode is ExecutionMode.ENSEMBLE else n_execute,
     )
+    unlabelled = [r.meta.episode_index for r in records if not r.meta.labelled]
+    if unlabelled:
+        raise SystemExit(
+            f"{args.rollouts}: episode(s) {unlabelled} are not labelled; label each with "
+            f"`rewind label {args.rollouts} --episode N success|failure` first"
+        )
     ok = [r for r in records if r.meta.success]
+    gaps = [r.meta.episode_index for r in ok if mode is ExecutionMode.ENSEMBLE and not bool(r.queried.all())]
+    if gaps:
+        # A robot step whose decision missed its deadline has no chunk: its zeros would be scored.
+        Console(stderr=True).print(
+            f"left out successful episode(s) {gaps}: some steps have no policy prediction (missed deadlines)"
+        )
+        ok = [r for r in ok if r.meta.episode_index not in gaps]
     if not ok:
         raise SystemExit(f"{args.rollouts}: no successful rollouts to calibrate on")
     if args.detectors is not None:
@@ -120,7 +134,11 @@ def run(args: argparse.Namespace) -> int:
     series = [tide_series(r.chunks, tide) for r in track(ok, description="TIDE series")]
     args.out.mkdir(parents=True, exist_ok=True)
     console = Console()
-    summary: dict[str, object] = {"episodes": len(ok), "failed_excluded": len(records) - len(ok)}
+    summary: dict[str, object] = {
+        "episodes": len(ok),
+        "failed_excluded": len(records) - len(ok) - len(gaps),
+        "incomplete_excluded": len(gaps),
+    }
     for m in modes:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", InfiniteThresholdWarning)

@@ -16,6 +16,10 @@ Record format, one pair of files per episode in a rollout directory:
     episode_000007.json  {"format": "rewind-rollout", "format_version": 1, "episode_index",
         "task", "seed", "success", "policy_id", "policy_digest", "mode" ("ensemble" | "chunked"),
         "n_execute", "control_hz", "perturbation_step" (int or null), "steps"}
+
+``success`` is null in an episode recorded on a robot (or a sim client) that nobody has labelled
+yet (`rewind label`); such a record reads as ``labelled=False, success=False``, so a reader that
+only asks for successes never takes it for one.
 """
 
 from __future__ import annotations
@@ -62,6 +66,11 @@ class RolloutMeta:
     control_hz: float
     steps: int
     perturbation_step: int | None = None
+    labelled: bool = True  # False: success is unknown until someone labels the episode
+
+    def __post_init__(self) -> None:
+        if not self.labelled and self.success:
+            raise ValueError("an unlabelled episode cannot be a success")
 
     def to_json(self) -> dict[str, object]:
         return {
@@ -70,7 +79,7 @@ class RolloutMeta:
             "episode_index": self.episode_index,
             "task": self.task,
             "seed": self.seed,
-            "success": self.success,
+            "success": self.success if self.labelled else None,
             "policy_id": self.policy_id,
             "policy_digest": self.policy_digest,
             "mode": self.mode.value,
@@ -85,11 +94,15 @@ class RolloutMeta:
         if data.get("format") != FORMAT or data.get("format_version") != FORMAT_VERSION:
             raise ValueError(f"not a {FORMAT} v{FORMAT_VERSION} record")
         ps = data.get("perturbation_step")
+        success = data["success"]
+        if success is not None and not isinstance(success, bool):
+            raise ValueError(f"success must be true, false or null, got {success!r}")
         return cls(
             episode_index=int(data["episode_index"]),
             task=str(data["task"]),
             seed=int(data["seed"]),
-            success=bool(data["success"]),
+            success=bool(success),
+            labelled=success is not None,
             policy_id=str(data["policy_id"]),
             policy_digest=str(data["policy_digest"]),
             mode=ExecutionMode(data["mode"]),

@@ -22,6 +22,7 @@ from services.common.tensors import TensorError, decode_tensor, encode_tensor
 
 TOKEN = "robot-token"
 EPOCH = 7
+JOINTS = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "gripper")
 
 
 class ScriptedSafeguard(sg_grpc.SafeguardServiceServicer):
@@ -40,6 +41,18 @@ class ScriptedSafeguard(sg_grpc.SafeguardServiceServicer):
             self.metadata.append(dict(context.invocation_metadata()))
         resp = sg.OpenSessionResponse(session_id="s-1", policy_digest="abc", session_epoch=EPOCH)
         resp.checkpoint_db.name, resp.checkpoint_db.version = "cube", "f" * 64
+        # A bimanual policy on every reading of both arms (21 per arm), as the sim's handover task.
+        names = [
+            f"{arm}_{j}.{q}" for arm in ("left", "right") for q in ("pos", "vel", "effort") for j in JOINTS
+        ]
+        actions = [f"{arm}_{j}.pos" for arm in ("left", "right") for j in JOINTS]
+        resp.policy.policy_id, resp.policy.digest = "scripted", "abc"
+        resp.policy.action_names.extend(actions)
+        resp.policy.action_dim, resp.policy.chunk_size, resp.policy.feature_dim = 14, 4, 8
+        resp.policy.control_hz = 30.0
+        resp.policy.observation_spec.state_size = len(names)
+        resp.policy.observation_spec.state_names.extend(names)
+        resp.policy.observation_spec.position_indices.extend([*range(7), *range(21, 28)])
         return resp
 
     def Step(self, request, context):

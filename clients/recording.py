@@ -1,0 +1,141 @@
+"""Monitor-mode episodes recorded by a client, in the rollout-record format calibration reads.
+
+A client that runs its policy under a monitor-mode session sees, every step, what the plain
+policy does: the safeguard executes ACT's temporal ensemble and never intervenes. With
+``include_prediction`` each Step also returns the chunk and feature the decision came from, so
+the client can write the same record `rewind rollout` writes in sim (`rewind.policies.rollout`)
+and `rewind calibrate --rollouts DIR` reads it unchanged. A step whose decision did not arrive
+(a missed deadline, a lost link) has no prediction: it is recorded with ``queried`` False and
+calibration leaves such episodes out. Episodes are written unlabelled unless a label is known;
+`rewind label DIR` labels them later.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from rewind.policies.rollout import ExecutionMode, RolloutMeta, RolloutRecord, write_rollout
+
+F32 = npt.NDArray[np.float32]
+
+
+@dataclass(frozen=True, slots=True)
+class RecordedPolicy:
+    """What a record pins about the policy: K, D, d and its identity."""
+
+    policy_id: str
+    digest: str
+    chunk_size: int
+    action_dim: int
+    feature_dim: int
+    control_hz: float
+
+
+class EpisodeBuffer:
+    """The steps of one episode, appended in order, then written as one rollout record."""
+
+    def __init__(self, policy: RecordedPolicy) -> None:
+        self.policy = policy
+        self._chunks: list[F32] = []
+        self._features: list[F32] = []
+        self._actions: list[F32] = []
+        self._positions: list[F32] = []
+        self._phases: list[int] = []
+        self._queried: list[bool] = []
+
+    @property
+    def steps(self) -> int:
+        return len(self._actions)
+
+    @property
+    def missing_predictions(self) -> int:
+        return self._queried.count(False)
+
+    def add(
+        self,
+        *,
+        chunk: F32 | None,
+        feature: F32 | None,
+        action: F32,
+        position: F32,
+        phase: int = -1,
+    ) -> None:
+        """One step. chunk: (K, D) and feature: (d,) the policy returned (None: not queried);
+        action: (D,) executed; position: (D,) measured, in the action layout."""
+        p = self.policy
+        queried = chunk is not None and feature is not None
+        if chunk is not None and feature is not None:
+            if chunk.shape != (p.chunk_size, p.action_dim) or feature.shape != (p.feature_dim,):
+                raise ValueError(
+                    f"prediction of shape {chunk.shape}/{feature.shape}, the policy's is "
+                    f"({p.chunk_size}, {p.action_dim})/({p.feature_dim},)"
+                )
+            self._chunks.append(np.asarray(chunk, np.float32))
+            self._features.append(np.asarray(feature, np.float32))
+        else:
+            self._chunks.append(np.zeros((p.chunk_size, p.action_dim), np.float32))
+            last = self._features[-1] if self._features else np.zeros(p.feature_dim, np.float32)
+            self._features.append(last)
+        if action.shape != (p.action_dim,) or position.shape != (p.action_dim,):
+            raise ValueError(f"action and position must be ({p.action_dim},)")
+        self._actions.append(np.asarray(action, np.float32))
+        self._positions.append(np.asarray(position, np.float32))
+        self._phases.append(int(phase))
+        self._queried.append(queried)
+
+    def record(self, *, episode_index: int, task: str, seed: int, success: bool | None) -> RolloutRecord:
+        """The episode as a rollout record; ``success`` None leaves it unlabelled."""
+        p = self.policy
+        t = self.steps
+        meta = RolloutMeta(
+            episode_index=episode_index,
+            task=task,
+            seed=seed,
+            success=bool(success),
+            policy_id=p.policy_id,
+            policy_digest=p.digest,
+            mode=ExecutionMode.ENSEMBLE,
+            n_execute=1,
+            control_hz=p.control_hz,
+            steps=t,
+            labelled=success is not None,
+        )
+
+        def stack(rows: list[F32], shape: tuple[int, ...]) -> F32:
+            return np.stack(rows).astype(np.float32) if rows else np.zeros((0, *shape), np.float32)
+
+        return RolloutRecord(
+            meta=meta,
+            chunks=stack(self._chunks, (p.chunk_size, p.action_dim)),
+            features=stack(self._features, (p.feature_dim,)),
+            actions=stack(self._actions, (p.action_dim,)),
+            positions=stack(self._positions, (p.action_dim,)),
+            phases=np.asarray(self._phases, dtype=np.int64),
+            queried=np.asarray(self._queried, dtype=np.bool_),
+        )
+
+
+def next_episode_index(directory: Path) -> int:
+    """The first index after every episode already in ``directory`` (a new run appends)."""
+    indices = (
+        [
+            int(p.stem.split("_")[1])
+            for p in directory.glob("episode_*.npz")
+            if p.stem.split("_")[1].isdigit() and len(p.stem.split("_")[1]) == 6
+        ]
+        if directory.is_dir()
+        else []
+    )
+    return max(indices, default=-1) + 1
+
+
+def save_episode(
+    directory: Path, buffer: EpisodeBuffer, *, episode_index: int, task: str, seed: int, success: bool | None
+) -> RolloutRecord:
+    record = buffer.record(episode_index=episode_index, task=task, seed=seed, success=success)
+    write_rollout(directory, record)
+    return record
