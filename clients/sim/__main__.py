@@ -2,6 +2,11 @@
 
 Real-time pacing at the task's control rate by default (``--as-fast-as-possible`` for
 evaluation); a live status line per step; per-episode records and a summary under ``--out``.
+When the first session opens, the task's observation is checked against the policy the session
+steps (the cameras are rendered at the policy's size); a mismatch ends the run with one line and
+exit status 2. ``--record DIR`` (with ``--monitor``) writes each episode as a rollout record that
+``rewind calibrate`` reads, unlabelled (``rewind label``) unless ``--label-sim`` labels it with the
+sim's own success check.
 """
 
 from __future__ import annotations
@@ -13,14 +18,16 @@ import os
 import sys
 from pathlib import Path
 
+import grpc
 from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
+from clients.recording import EpisodeBuffer, RecordedPolicy, next_episode_index, save_episode
 from clients.sim.link import SafeguardLink, SessionRefs
-from clients.sim.runner import EpisodeRecord, RunOptions, run_episode
+from clients.sim.runner import EpisodeRecord, RunOptions, policy_mismatch, run_episode
 from rewind.api.v1 import types_pb2
-from rewind.sim import TASKS, make_env
+from rewind.sim import TASKS, TaskEnv, make_env
 
 _KIND_NAMES = {1: "act", 2: "RESPAWN", 3: "HOLD"}
 
@@ -48,6 +55,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--out", type=Path, default=None, help="directory for per-episode records and summary.json"
     )
+    p.add_argument("--max-steps", type=int, default=None, help="end each episode after this many steps")
+    p.add_argument(
+        "--record", type=Path, default=None, metavar="DIR", help="--monitor: record the episodes into DIR"
+    )
+    p.add_argument(
+        "--label-sim", action="store_true", help="--record: label each episode with the sim's success check"
+    )
     p.add_argument("--quiet", action="store_true")
     return p
 
@@ -72,12 +86,25 @@ def _status(record: EpisodeRecord, episode: int, total: int) -> Table:
     return t
 
 
+def _fail(message: str) -> int:
+    """One line on stderr (whatever --quiet says) and exit status 2."""
+    sys.stderr.write(message + "\n")
+    return 2
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     console = Console(stderr=True, quiet=args.quiet)
-    link = SafeguardLink(args.safeguard, token=os.environ.get(args.token_env) or None)
-    env = make_env(args.task, cameras=args.cameras, perturbation=args.perturbation)
+    if args.record is not None and not args.monitor:
+        return _fail("--record records the plain policy for calibration: add --monitor")
+    if args.label_sim and args.record is None:
+        return _fail("--label-sim labels recorded episodes: it needs --record DIR")
+    link = SafeguardLink(
+        args.safeguard,
+        token=os.environ.get(args.token_env) or None,
+        include_prediction=args.record is not None,
+    )
     refs = SessionRefs(
         robot_id=args.robot_id,
         policy_id=args.policy_id,
@@ -85,26 +112,72 @@ def main(argv: list[str] | None = None) -> int:
         calibration=args.calibration,
         guard=not args.monitor,
     )
-    options = RunOptions(realtime=not args.as_fast_as_possible, deadline_ms=args.deadline_ms)
+    options = RunOptions(
+        realtime=not args.as_fast_as_possible, deadline_ms=args.deadline_ms, max_steps=args.max_steps
+    )
     summaries = []
+    env: TaskEnv | None = None
     try:
+        try:
+            opened = link.open(refs)
+        except grpc.RpcError as err:
+            return _fail(f"OpenSession failed: {err.code().name}: {err.details()}")
+        if opened.policy is None:
+            link.close()
+            return _fail("the safeguard did not say which policy the session steps: cannot check the task")
+        policy = opened.policy
+        cams = policy.observation_spec.cameras
+        sizes = {(c.height, c.width) for c in cams}
+        if len(sizes) > 1:
+            link.close()
+            return _fail(
+                f"the policy reads cameras of different sizes {sorted(sizes)}; the sim renders one size"
+            )
+        image_size = sizes.pop() if sizes else (96, 128)
+        env = make_env(
+            args.task,
+            cameras=args.cameras or bool(cams),
+            image_size=image_size,
+            perturbation=args.perturbation,
+        )
+        problems = policy_mismatch(env.spec, policy)
+        if problems:
+            link.close()
+            return _fail(
+                f"task {args.task!r} does not match policy {policy.policy_id} ({policy.digest[:12]}): "
+                + "; ".join(problems)
+            )
+        recorded = RecordedPolicy(
+            policy_id=policy.policy_id, digest=policy.digest, chunk_size=policy.chunk_size,
+            action_dim=policy.action_dim, feature_dim=policy.feature_dim, control_hz=policy.control_hz,
+        )  # fmt: skip
+        first_index = next_episode_index(args.record) if args.record is not None else 0
         with Live(console=console, refresh_per_second=8, transient=True) as live:
             for ep in range(args.episodes):
                 seed = args.seed + ep
-                link.open(refs)
+                if ep > 0:
+                    link.open(refs)
 
                 def show(rec: EpisodeRecord, _d: types_pb2.Decision | None, ep: int = ep) -> None:
                     if rec.steps % 5 == 0:
                         live.update(_status(rec, ep, args.episodes))
 
+                buffer = EpisodeBuffer(recorded) if args.record is not None else None
                 try:
-                    record = run_episode(env, link, seed, guard=refs.guard, options=options, on_step=show)
+                    record = run_episode(
+                        env, link, seed, guard=refs.guard, options=options, on_step=show, recorder=buffer
+                    )
                 finally:
                     link.close()
                 summary = record.summary()
                 summaries.append(summary)
                 if args.out is not None:
                     record.save(args.out, f"episode_{seed:06d}")
+                if buffer is not None:
+                    save_episode(
+                        args.record, buffer, episode_index=first_index + ep, task=args.task, seed=seed,
+                        success=record.success if args.label_sim else None,
+                    )  # fmt: skip
                 console.print(
                     f"episode {ep + 1}/{args.episodes} seed={seed} success={record.success} "
                     f"steps={record.steps} alarms={record.alarms} respawns={record.respawns} holds={record.holds}"
@@ -113,7 +186,8 @@ def main(argv: list[str] | None = None) -> int:
         console.print("interrupted")
         return 130
     finally:
-        env.close()
+        if env is not None:
+            env.close()
         link.shutdown()
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)

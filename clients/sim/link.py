@@ -11,14 +11,19 @@ import logging
 from dataclasses import dataclass
 
 import grpc
+import numpy as np
+import numpy.typing as npt
 
+from rewind.api.v1 import inference_service_pb2 as inf_pb2
 from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
 from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
 from rewind.api.v1 import types_pb2
 from services.common.auth import auth_metadata
 from services.common.channel import sync_channel
+from services.common.tensors import TensorError, decode_tensor
 
 log = logging.getLogger(__name__)
+F32 = npt.NDArray[np.float32]
 
 
 @dataclass(frozen=True, slots=True)
@@ -34,23 +39,35 @@ class SessionRefs:
 
 @dataclass(frozen=True, slots=True)
 class OpenedSession:
+    """An open session; ``policy`` is what it steps (None: the safeguard did not say)."""
+
     session_id: str
     epoch: int
     policy_digest: str
     checkpoint_db_version: str
     calibration_version: str
+    policy: inf_pb2.PolicyInfo | None = None
 
 
 class SafeguardLink:
     """A blocking gRPC link to the safeguard service (one per robot)."""
 
-    def __init__(self, target: str, *, token: str | None = None, timeout_s: float = 10.0) -> None:
+    def __init__(
+        self,
+        target: str,
+        *,
+        token: str | None = None,
+        timeout_s: float = 10.0,
+        include_prediction: bool = False,
+    ) -> None:
+        """include_prediction: every Step also returns the chunk and feature (``prediction()``)."""
         self._channel = sync_channel(target)
         self._stub = sg_grpc.SafeguardServiceStub(self._channel)
         self._metadata = auth_metadata(token)
         self._timeout_s = timeout_s
         self._session: OpenedSession | None = None
-        self._request = sg_pb2.StepRequest()
+        self._request = sg_pb2.StepRequest(include_prediction=include_prediction)
+        self._response: sg_pb2.StepResponse | None = None
 
     def open(self, refs: SessionRefs) -> OpenedSession:
         mode = sg_pb2.SESSION_MODE_GUARD if refs.guard else sg_pb2.SESSION_MODE_MONITOR
@@ -71,6 +88,7 @@ class SafeguardLink:
             policy_digest=resp.policy_digest,
             checkpoint_db_version=resp.checkpoint_db.version,
             calibration_version=resp.calibration.version,
+            policy=resp.policy if resp.HasField("policy") else None,
         )
         return self._session
 
@@ -83,6 +101,7 @@ class SafeguardLink:
         req.session_id = session.session_id
         req.observation.CopyFrom(observation)
         req.deadline_ms = deadline_ms
+        self._response = None
         try:
             resp = self._stub.Step(req, metadata=self._metadata, timeout=deadline_ms / 1000.0)
         except grpc.RpcError as err:
@@ -95,7 +114,22 @@ class SafeguardLink:
                 decision.step_index, decision.session_epoch, observation.step_index, session.epoch,
             )  # fmt: skip
             return None
+        self._response = resp
         return decision
+
+    def prediction(self, chunk_size: int, action_dim: int, feature_dim: int) -> tuple[F32, F32] | None:
+        """The (K, D) chunk and (d,) feature of the last step's answer (with ``include_prediction``),
+        None when that step had none or they are malformed."""
+        resp = self._response
+        if resp is None or not (resp.HasField("chunk") and resp.HasField("feature")):
+            return None
+        try:
+            chunk = decode_tensor(resp.chunk, name="chunk", dtype=np.float32, shape=(chunk_size, action_dim))
+            feature = decode_tensor(resp.feature, name="feature", dtype=np.float32, shape=(feature_dim,))
+        except TensorError as err:
+            log.warning("malformed prediction: %s", err)
+            return None
+        return np.array(chunk), np.array(feature)
 
     def close(self) -> sg_pb2.SessionSummary | None:
         session, self._session = self._session, None

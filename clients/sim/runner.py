@@ -11,9 +11,11 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from clients.recording import EpisodeBuffer
 from clients.sim.link import SafeguardLink
+from rewind.api.v1 import inference_service_pb2 as inf_pb2
 from rewind.api.v1 import types_pb2
-from rewind.sim import TaskEnv
+from rewind.sim import TaskEnv, TaskSpec
 from services.common.convert import encode_observation
 from services.common.tensors import TensorError, decode_tensor
 
@@ -120,6 +122,38 @@ class RunOptions:
 StepCallback = Callable[[EpisodeRecord, types_pb2.Decision | None], None]
 
 
+def policy_mismatch(spec: TaskSpec, policy: inf_pb2.PolicyInfo) -> list[str]:
+    """How the sim task's observation and actions differ from what the policy reads and writes
+    (empty: none). The sim renders every camera at one size, chosen from the policy."""
+    obs = policy.observation_spec
+    problems = []
+    if tuple(obs.state_names) != tuple(spec.state_names):
+        problems.append(
+            f"the policy reads state {list(obs.state_names)[:4]}... ({obs.state_size} values), "
+            f"task {spec.task!r} gives {list(spec.state_names)[:4]}... ({len(spec.state_names)})"
+        )
+    if tuple(policy.action_names) != tuple(spec.action_names):
+        problems.append(
+            f"the policy writes {policy.action_dim} actions, task {spec.task!r} takes {spec.action_dim}"
+        )
+    if obs.environment_state_size and obs.environment_state_size != spec.env_state_dim:
+        problems.append(
+            f"the policy reads {obs.environment_state_size} environment_state values, "
+            f"task {spec.task!r} gives {spec.env_state_dim}"
+        )
+    wanted = {(c.name, c.height, c.width) for c in obs.cameras}
+    have = {(c.name, c.height, c.width) for c in spec.cameras}
+    if wanted - have:
+        problems.append(
+            f"the policy reads camera(s) {sorted(wanted - have)}, the sim renders {sorted(have) or 'none'}"
+        )
+    if abs(policy.control_hz - spec.control_hz) > 1e-6 * spec.control_hz:
+        problems.append(
+            f"the policy runs at {policy.control_hz:g} Hz, task {spec.task!r} at {spec.control_hz:g}"
+        )
+    return problems
+
+
 def run_episode(
     env: TaskEnv,
     link: SafeguardLink,
@@ -128,8 +162,12 @@ def run_episode(
     guard: bool,
     options: RunOptions,
     on_step: StepCallback | None = None,
+    recorder: EpisodeBuffer | None = None,
 ) -> EpisodeRecord:
-    """One episode: Step every tick and actuate the decision; HOLD (or no decision) stays put."""
+    """One episode: Step every tick and actuate the decision; HOLD (or no decision) stays put.
+
+    recorder: also record every step in the rollout-record format (the link must have been made
+    with ``include_prediction``)."""
     spec = env.spec
     period_s = 1.0 / spec.control_hz
     position_idx = np.asarray(spec.position_indices, dtype=np.intp)
@@ -147,7 +185,16 @@ def run_episode(
         t0 = time.perf_counter()
         decision = link.step(msg, options.deadline_ms)
         tick_ms = (time.perf_counter() - t0) * 1e3
-        action, kind = _execute(decision, obs.state[position_idx], dim)
+        position = obs.state[position_idx]
+        action, kind = _execute(decision, position, dim)
+        if recorder is not None:
+            rp = recorder.policy
+            pred = (
+                link.prediction(rp.chunk_size, rp.action_dim, rp.feature_dim)
+                if decision is not None
+                else None
+            )
+            chunk, feature = pred if pred is not None else (None, None)
         if decision is None:
             record.link_failures += 1
         record.kinds.append(kind)
@@ -165,6 +212,8 @@ def run_episode(
             record.respawns += 1
             record.respawn_steps.append(record.steps - 1)
         obs, _reward, terminated, truncated, info = env.step(action)
+        if recorder is not None:
+            recorder.add(chunk=chunk, feature=feature, action=action, position=position, phase=info.phase)
         record.phases.append(info.phase)
         record.success = info.success
         record.perturbed_at_step = info.perturbed_at_step

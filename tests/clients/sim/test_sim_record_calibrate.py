@@ -1,0 +1,132 @@
+"""End to end through the real services: the sim client records monitor-mode episodes, they are
+labelled, `rewind calibrate` and `rewind build-db` take them as they are, and the new calibration
+and checkpoint DB open a guarded session the sim client steps."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from stack_helpers import make_policy, running_services, stage_session_artifacts
+
+from clients.sim.__main__ import main as sim_main
+from rewind.cli import main as rewind_main
+from rewind.conformal import Calibration
+from rewind.policies.rollout import read_rollouts
+from rewind.policies.spec import read_spec
+from services.common.artifacts import ArtifactKind
+
+sim_env = pytest.importorskip("rewind.sim.env")
+STEPS = 40
+
+
+@pytest.fixture
+def sim_policy(tmp_path):
+    with sim_env.make_env("pick_place") as env:
+        spec = env.spec
+    mid = (spec.action_low + spec.action_high) / 2
+    path = make_policy(
+        tmp_path / "policy", state_names=spec.state_names, action_names=spec.action_names,
+        position_indices=spec.position_indices, environment_state_dim=spec.env_state_dim,
+        control_hz=float(spec.control_hz), action_mean=mid, policy_id="tiny/sim",
+    )  # fmt: skip
+    stage_session_artifacts(tmp_path / "artifacts", path)
+    return path
+
+
+def sim(target, *extra):
+    argv = ["--safeguard", target, "--token-env", "", "--task", "pick_place", "--as-fast-as-possible"]
+    argv += ["--deadline-ms", "2000", "--max-steps", str(STEPS), "--quiet", *extra]
+    return sim_main(argv)
+
+
+def test_recorded_monitor_episodes_label_calibrate_and_build_a_db(tmp_path, sim_policy):
+    runs, artifacts = tmp_path / "runs", tmp_path / "artifacts"
+    spec = read_spec(sim_policy)
+    with running_services(sim_policy, artifacts) as services:
+        rc = sim(services.safeguard, "--monitor", "--checkpoint-db", "db", "--calibration", "cal",
+                 "--episodes", "3", "--seed", "5000", "--record", str(runs))  # fmt: skip
+        assert rc == 0
+        records = list(read_rollouts(runs))
+        assert [r.meta.seed for r in records] == [5000, 5001, 5002]
+        assert all(not r.meta.labelled for r in records)
+        for r in records:
+            assert r.meta.steps == STEPS
+            assert r.meta.policy_digest == spec.digest
+            assert bool(r.queried.all())  # a 2 s deadline: every step answered
+            assert r.chunks.shape == (STEPS, spec.chunk_size, spec.action_size)
+
+        # The same seed rolled out by `rewind rollout` (the plain policy, no services): the record
+        # the client wrote through inference and the monitor session is the same record.
+        plain = tmp_path / "plain"
+        argv = ["rollout", "--task", "pick_place", "--policy", str(sim_policy), "--out", str(plain)]
+        assert rewind_main([*argv, "--episodes", "1", "--max-steps", str(STEPS), "--seed-start", "5000"]) == 0
+        (ref,) = read_rollouts(plain)
+        rec = records[0]
+        assert (ref.meta.mode, ref.meta.n_execute, ref.meta.control_hz) == (
+            rec.meta.mode,
+            rec.meta.n_execute,
+            rec.meta.control_hz,
+        )
+        for name in ("chunks", "features", "actions", "positions"):
+            np.testing.assert_allclose(getattr(rec, name), getattr(ref, name), atol=1e-4, err_msg=name)
+        np.testing.assert_array_equal(rec.phases, ref.phases)
+
+        cal_out = tmp_path / "calibration"
+        cal_args = ["calibrate", "--rollouts", str(runs), "--policy", str(sim_policy), "--trim", "5"]
+        cal_args += ["--alpha", "0.2", "--out", str(cal_out)]
+        with pytest.raises(SystemExit, match=r"episode\(s\) \[0, 1, 2\] are not labelled"):
+            rewind_main(cal_args)
+        assert rewind_main(["label", str(runs), "show"]) == 0
+        assert rewind_main(["label", str(runs), "success"]) == 0  # every unlabelled episode
+        assert rewind_main(["label", str(runs), "--episode", "1", "failure"]) == 0  # relabel one
+        with pytest.raises(SystemExit, match="no unlabelled episodes"):
+            rewind_main(["label", str(runs), "success"])
+        with pytest.raises(SystemExit, match=r"no episode \[7\]"):
+            rewind_main(["label", str(runs), "--episode", "7", "success"])
+        assert [r.meta.success for r in read_rollouts(runs)] == [True, False, True]
+
+        assert rewind_main(cal_args) == 0
+        pooled = Calibration.load(cal_out / "pooled.json")
+        assert pooled.policy_digest == spec.digest
+        assert pooled.n_scores == 2 * (STEPS - 10)
+        assert pooled.source_episodes == (0, 2)
+        summary = json.loads((cal_out / "summary.json").read_text())
+        assert (summary["episodes"], summary["failed_excluded"]) == (2, 1)
+
+        demos, db_out = tmp_path / "demos", tmp_path / "db"
+        argv = ["demos", "--task", "pick_place", "--episodes", "2", "--out", str(demos), "--no-cameras"]
+        assert rewind_main(argv) == 0
+        argv = ["build-db", "--dataset", str(demos), "--policy", str(sim_policy), "--out", str(db_out)]
+        assert rewind_main([*argv, "--threads", "1"]) == 0
+
+        # What was built serves a guarded session as it is.
+        new_cal = artifacts / ArtifactKind.CALIBRATION.value / "robot_cal"
+        new_cal.mkdir(parents=True)
+        shutil.copy(cal_out / "pooled.json", new_cal / "calibration.json")
+        shutil.copytree(db_out, artifacts / ArtifactKind.CHECKPOINT_DB.value / "robot_db")
+        out = tmp_path / "guarded"
+        rc = sim(services.safeguard, "--checkpoint-db", "robot_db", "--calibration", "robot_cal",
+                 "--seed", "5003", "--out", str(out))  # fmt: skip
+        assert rc == 0
+        (episode,) = json.loads((out / "summary.json").read_text())["episodes"]
+        assert episode["steps"] == STEPS
+        assert episode["link_failures"] == 0
+
+
+def test_a_task_the_policy_was_not_trained_on_is_refused_before_the_first_step(tmp_path, sim_policy, capsys):
+    with running_services(sim_policy, tmp_path / "artifacts") as services:
+        rc = sim(services.safeguard, "--task", "handover", "--monitor", "--checkpoint-db", "db",
+                 "--calibration", "cal", "--out", str(tmp_path / "out"))  # fmt: skip
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "task 'handover' does not match policy tiny/sim" in err
+    assert "the policy reads state ['joint1.pos'" in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_record_needs_monitor(tmp_path, capsys):
+    assert sim("127.0.0.1:1", "--record", str(tmp_path / "runs")) == 2
+    assert "add --monitor" in capsys.readouterr().err
