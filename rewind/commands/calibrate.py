@@ -11,6 +11,10 @@ policy's action scale, aggregation as recorded) and writes one `Calibration` JSO
 alpha) by default. Every calibration pins the policy digest; records from another policy are
 refused.
 
+``--placeholder`` (no ``--rollouts``) writes ``placeholder.json``: a calibration over no scores whose
+threshold is infinite, for the monitor-mode sessions that record a robot's first episodes
+(a session needs a calibration to open; this one never alarms).
+
 With ``--detectors progress,change`` (any of tide, progress, change) and ``--db`` (the
 checkpoint DB the session will track, e.g. the recovery DB), it writes ``detectors.json``
 instead: the product default's detector suite (`rewind.detectors`), each detector's threshold a
@@ -41,7 +45,7 @@ MODES = ("pooled", "episode_max", "time_varying")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--rollouts", required=True, type=Path, help="directory of rollout records")
+    parser.add_argument("--rollouts", type=Path, default=None, help="directory of rollout records")
     parser.add_argument("--policy", required=True, type=Path, help="policy checkpoint the rollouts came from")
     parser.add_argument("--alpha", type=float, default=0.001)
     parser.add_argument("--trim", type=int, default=30, help="frames dropped at both ends of each episode")
@@ -56,6 +60,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--db", type=Path, default=None, help="--detectors: the checkpoint DB the session tracks"
     )
     parser.add_argument("--alpha-total", type=float, default=0.05, help="--detectors: episode-level budget")
+    parser.add_argument(
+        "--placeholder",
+        action="store_true",
+        help="instead of --rollouts: write placeholder.json, a calibration that never alarms, for "
+        "the monitor-mode sessions that record a robot's first episodes",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -64,6 +74,12 @@ def run(args: argparse.Namespace) -> int:
     from rewind.policies.spec import read_spec
     from rewind.tide import Aggregation, TideSettings, tide_series
 
+    if args.placeholder:
+        if args.rollouts is not None:
+            raise SystemExit("--placeholder calibrates on nothing: leave out --rollouts")
+        return _placeholder(args)
+    if args.rollouts is None:
+        raise SystemExit("--rollouts DIR is required (or --placeholder)")
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     if not modes or any(m not in MODES for m in modes):
         raise SystemExit(f"--modes must be a comma-separated subset of {MODES}")
@@ -164,6 +180,25 @@ def run(args: argparse.Namespace) -> int:
             "n_scores": cal.n_scores,
         }
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return 0
+
+
+def _placeholder(args: argparse.Namespace) -> int:
+    """A pooled calibration over no scores: an infinite threshold (a monitor session records and
+    reports TIDE but never alarms), pinned to the policy like every calibration."""
+    from rewind.conformal import Calibration, CalibrationMode
+    from rewind.policies.spec import read_spec
+    from rewind.tide import TideSettings
+
+    spec = read_spec(args.policy)
+    cal = Calibration(
+        mode=CalibrationMode.POOLED, alpha=args.alpha, n_scores=0, threshold=math.inf, trim=args.trim,
+        tide=TideSettings(action_scale=spec.action_scale, step_decay=args.step_decay, ema=args.ema),
+        chunk_size=spec.chunk_size, policy_digest=spec.digest,
+    )  # fmt: skip
+    args.out.mkdir(parents=True, exist_ok=True)
+    cal.save(args.out / "placeholder.json")
+    Console().print(f"placeholder: no threshold (never alarms), policy {spec.digest[:12]}")
     return 0
 
 

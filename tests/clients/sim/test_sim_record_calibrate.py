@@ -42,11 +42,35 @@ def sim(target, *extra):
     return sim_main(argv)
 
 
-def test_recorded_monitor_episodes_label_calibrate_and_build_a_db(tmp_path, sim_policy):
-    runs, artifacts = tmp_path / "runs", tmp_path / "artifacts"
+def stage(artifacts, kind, name, source):
+    """Put a built artifact where the safeguard's local artifact directory expects it."""
+    target = artifacts / kind.value / name
+    target.mkdir(parents=True)
+    if source.is_dir():
+        shutil.copytree(source, target, dirs_exist_ok=True)
+    else:
+        shutil.copy(source, target / "calibration.json")
+
+
+def test_a_new_robot_records_labels_calibrates_and_is_guarded(tmp_path, sim_policy):
+    """The path for a policy with no calibration yet, each step one command."""
+    runs, artifacts = tmp_path / "runs", tmp_path / "served"
     spec = read_spec(sim_policy)
+
+    # 1. The checkpoint DB from the demonstrations, and a placeholder calibration that never
+    # alarms: what a monitor-mode session needs to open before there is anything to calibrate on.
+    demos, db_out, first = tmp_path / "demos", tmp_path / "db", tmp_path / "first"
+    argv = ["demos", "--task", "pick_place", "--episodes", "2", "--out", str(demos), "--no-cameras"]
+    assert rewind_main(argv) == 0
+    argv = ["build-db", "--dataset", str(demos), "--policy", str(sim_policy), "--out", str(db_out)]
+    assert rewind_main([*argv, "--threads", "1"]) == 0
+    assert rewind_main(["calibrate", "--policy", str(sim_policy), "--placeholder", "--out", str(first)]) == 0
+    stage(artifacts, ArtifactKind.CHECKPOINT_DB, "db", db_out)
+    stage(artifacts, ArtifactKind.CALIBRATION, "first", first / "placeholder.json")
+
     with running_services(sim_policy, artifacts) as services:
-        rc = sim(services.safeguard, "--monitor", "--checkpoint-db", "db", "--calibration", "cal",
+        # 2. Record monitor-mode episodes through inference and the safeguard.
+        rc = sim(services.safeguard, "--monitor", "--checkpoint-db", "db", "--calibration", "first",
                  "--episodes", "3", "--seed", "5000", "--record", str(runs))  # fmt: skip
         assert rc == 0
         records = list(read_rollouts(runs))
@@ -74,6 +98,7 @@ def test_recorded_monitor_episodes_label_calibrate_and_build_a_db(tmp_path, sim_
             np.testing.assert_allclose(getattr(rec, name), getattr(ref, name), atol=1e-4, err_msg=name)
         np.testing.assert_array_equal(rec.phases, ref.phases)
 
+        # 3. Label; calibrate refuses until every episode is labelled.
         cal_out = tmp_path / "calibration"
         cal_args = ["calibrate", "--rollouts", str(runs), "--policy", str(sim_policy), "--trim", "5"]
         cal_args += ["--alpha", "0.2", "--out", str(cal_out)]
@@ -88,27 +113,20 @@ def test_recorded_monitor_episodes_label_calibrate_and_build_a_db(tmp_path, sim_
             rewind_main(["label", str(runs), "--episode", "7", "success"])
         assert [r.meta.success for r in read_rollouts(runs)] == [True, False, True]
 
+        # 4. Calibrate on the successes, unchanged.
         assert rewind_main(cal_args) == 0
         pooled = Calibration.load(cal_out / "pooled.json")
         assert pooled.policy_digest == spec.digest
         assert pooled.n_scores == 2 * (STEPS - 10)
         assert pooled.source_episodes == (0, 2)
+        assert np.isfinite(pooled.threshold)
         summary = json.loads((cal_out / "summary.json").read_text())
         assert (summary["episodes"], summary["failed_excluded"]) == (2, 1)
 
-        demos, db_out = tmp_path / "demos", tmp_path / "db"
-        argv = ["demos", "--task", "pick_place", "--episodes", "2", "--out", str(demos), "--no-cameras"]
-        assert rewind_main(argv) == 0
-        argv = ["build-db", "--dataset", str(demos), "--policy", str(sim_policy), "--out", str(db_out)]
-        assert rewind_main([*argv, "--threads", "1"]) == 0
-
-        # What was built serves a guarded session as it is.
-        new_cal = artifacts / ArtifactKind.CALIBRATION.value / "robot_cal"
-        new_cal.mkdir(parents=True)
-        shutil.copy(cal_out / "pooled.json", new_cal / "calibration.json")
-        shutil.copytree(db_out, artifacts / ArtifactKind.CHECKPOINT_DB.value / "robot_db")
+        # 5. The calibration and the DB serve a guarded session as they are.
+        stage(artifacts, ArtifactKind.CALIBRATION, "robot", cal_out / "pooled.json")
         out = tmp_path / "guarded"
-        rc = sim(services.safeguard, "--checkpoint-db", "robot_db", "--calibration", "robot_cal",
+        rc = sim(services.safeguard, "--checkpoint-db", "db", "--calibration", "robot",
                  "--seed", "5003", "--out", str(out))  # fmt: skip
         assert rc == 0
         (episode,) = json.loads((out / "summary.json").read_text())["episodes"]
@@ -130,3 +148,14 @@ def test_a_task_the_policy_was_not_trained_on_is_refused_before_the_first_step(t
 def test_record_needs_monitor(tmp_path, capsys):
     assert sim("127.0.0.1:1", "--record", str(tmp_path / "runs")) == 2
     assert "add --monitor" in capsys.readouterr().err
+
+
+def test_calibrate_takes_rollouts_or_writes_a_placeholder(tmp_path, sim_policy):
+    base = ["calibrate", "--policy", str(sim_policy), "--out", str(tmp_path / "c")]
+    with pytest.raises(SystemExit, match="--rollouts DIR is required"):
+        rewind_main(base)
+    with pytest.raises(SystemExit, match="leave out --rollouts"):
+        rewind_main([*base, "--placeholder", "--rollouts", str(tmp_path)])
+    assert rewind_main([*base, "--placeholder"]) == 0
+    cal = Calibration.load(tmp_path / "c" / "placeholder.json")
+    assert (cal.n_scores, cal.threshold, cal.policy_digest) == (0, float("inf"), read_spec(sim_policy).digest)
