@@ -1,7 +1,7 @@
 """The thin gRPC adapter between the control loop and the safeguard service.
 
 ``SafeguardClient`` opens a session and is a ``Decider``: each call is one unary ``Step`` (unary
-so a load balancer can spread steps across replicas, FACTS §7) with the loop's deadline as both
+so a load balancer can spread steps across replicas) with the loop's deadline as both
 the server's budget and the call's gRPC timeout. Wire tensors are validated against the arm
 layout before they become a ``Decision``; anything malformed raises and the loop holds.
 """
