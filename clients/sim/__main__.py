@@ -12,6 +12,7 @@ sim's own success check.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import os
@@ -147,6 +148,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"task {args.task!r} does not match policy {policy.policy_id} ({policy.digest[:12]}): "
                 + "; ".join(problems)
             )
+        options = dataclasses.replace(options, cameras=tuple(c.name for c in cams))
         recorded = RecordedPolicy(
             policy_id=policy.policy_id, digest=policy.digest, chunk_size=policy.chunk_size,
             action_dim=policy.action_dim, feature_dim=policy.feature_dim, control_hz=policy.control_hz,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections.abc import Callable
@@ -114,9 +115,12 @@ def _detector_bits(names: str) -> int:
 
 @dataclass(frozen=True, slots=True)
 class RunOptions:
+    """cameras: the camera images to send (the policy's; the sim may render more), None: all."""
+
     realtime: bool = True
     deadline_ms: int = 30
     max_steps: int | None = None
+    cameras: tuple[str, ...] | None = None
 
 
 StepCallback = Callable[[EpisodeRecord, types_pb2.Decision | None], None]
@@ -181,6 +185,11 @@ def run_episode(
     next_tick = time.monotonic()
     done = False
     while not done and record.steps < max_steps:
+        if options.cameras is not None and set(obs.images) != set(options.cameras):
+            obs = dataclasses.replace(
+                obs, images={c: obs.images[c] for c in options.cameras if c in obs.images}
+            )
+        msg.Clear()  # encode_observation appends the images: a reused message starts empty
         encode_observation(obs, out=msg)
         t0 = time.perf_counter()
         decision = link.step(msg, options.deadline_ms)

@@ -137,3 +137,26 @@ def test_record_needs_monitor_mode(tmp_path):
         run(config, simulate=True, record=tmp_path / "runs")
     with pytest.raises(ConfigError, match="needs --record"):
         run(config, simulate=True, label_prompt=True)
+
+
+def test_a_camera_is_cropped_and_resized_to_what_the_policy_reads(tmp_path):
+    from rewind.observation import CameraSpec
+
+    policy = make_policy(
+        tmp_path / "policy_cam", state_names=arm_names(["pos"]), action_names=arm_names(["pos"]),
+        position_indices=range(7), cameras=[CameraSpec("top", 24, 32)], control_hz=HZ, action_mean=MID_POSE,
+    )  # fmt: skip
+    stage_session_artifacts(tmp_path / "artifacts", policy)
+    camera = {"name": "top", "width": 80, "height": 60, "crop": [6, 8, 48, 64], "resize": [24, 32]}
+    with running_services(policy, tmp_path / "artifacts") as services:
+        sg = {"target": services.safeguard, "token_env": "", "checkpoint_db": "db", "calibration": "cal"}
+        path = robot_file(tmp_path, services.safeguard, observation={"state": "positions"},
+                          cameras=[camera], safeguard={**sg, "mode": "monitor"})  # fmt: skip
+        config = config_from_mapping(json.loads(path.read_text()))
+        assert run(config, simulate=True, max_steps=10, record=tmp_path / "runs") == 0
+        (rec,) = read_rollouts(tmp_path / "runs")
+        assert rec.queried.any()  # the inference service took the 24x32 frames
+        # Without the resize the frames are 48x64: refused before the first tick.
+        path = robot_file(tmp_path, services.safeguard, observation={"state": "positions"},
+                          cameras=[{**camera, "resize": None}], safeguard={**sg, "mode": "monitor"})  # fmt: skip
+        assert main(["--config", str(path), "--simulate", "--max-steps", "10"]) == 2

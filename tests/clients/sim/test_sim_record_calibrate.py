@@ -159,3 +159,24 @@ def test_calibrate_takes_rollouts_or_writes_a_placeholder(tmp_path, sim_policy):
     assert rewind_main([*base, "--placeholder"]) == 0
     cal = Calibration.load(tmp_path / "c" / "placeholder.json")
     assert (cal.n_scores, cal.threshold, cal.policy_digest) == (0, float("inf"), read_spec(sim_policy).digest)
+
+
+def test_the_sim_renders_the_cameras_at_the_policys_size(tmp_path):
+    from rewind.observation import CameraSpec
+
+    with sim_env.make_env("pick_place") as env:
+        spec = env.spec
+    policy = make_policy(
+        tmp_path / "policy_cam", state_names=spec.state_names, action_names=spec.action_names,
+        position_indices=spec.position_indices, environment_state_dim=spec.env_state_dim,
+        cameras=[CameraSpec("scene", 36, 48)], control_hz=float(spec.control_hz),
+        action_mean=(spec.action_low + spec.action_high) / 2,
+    )  # fmt: skip
+    stage_session_artifacts(tmp_path / "artifacts", policy)
+    with running_services(policy, tmp_path / "artifacts") as services:
+        rc = sim(services.safeguard, "--monitor", "--checkpoint-db", "db", "--calibration", "cal",
+                 "--max-steps", "5", "--record", str(tmp_path / "runs"), "--label-sim")  # fmt: skip
+    assert rc == 0
+    (rec,) = read_rollouts(tmp_path / "runs")
+    assert rec.meta.labelled  # --label-sim: the sim's own success check
+    assert (rec.meta.steps, bool(rec.queried.all())) == (5, True)
