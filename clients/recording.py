@@ -7,7 +7,8 @@ the client can write the same record `rewind rollout` writes in sim (`rewind.pol
 and `rewind calibrate --rollouts DIR` reads it unchanged. A step whose decision did not arrive
 (a missed deadline, a lost link) has no prediction: it is recorded with ``queried`` False and
 calibration leaves such episodes out. Episodes are written unlabelled unless a label is known;
-`rewind label DIR` labels them later.
+`rewind label DIR` labels them later. `DatasetBuffer` keeps the same episode's observations for
+a LeRobot v3 dataset as well.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from rewind.data.episode import Episode
+from rewind.observation import Observation
 from rewind.policies.rollout import ExecutionMode, RolloutMeta, RolloutRecord, write_rollout
 
 F32 = npt.NDArray[np.float32]
@@ -139,3 +142,41 @@ def save_episode(
     record = buffer.record(episode_index=episode_index, task=task, seed=seed, success=success)
     write_rollout(directory, record)
     return record
+
+
+class DatasetBuffer:
+    """The frames of one episode for a LeRobot v3 dataset (`rewind.data.lerobot`): frame t holds
+    the observation sent at step t and the action executed from it (LeRobot's convention), the
+    phase the task was in when it was observed, and only the cameras the policy reads."""
+
+    def __init__(self) -> None:
+        self.states: list[F32] = []
+        self.environment_states: list[F32] = []
+        self.images: dict[str, list[npt.NDArray[np.uint8]]] = {}
+        self.actions: list[F32] = []
+        self.phases: list[int] = []
+
+    def add(self, observation: Observation, action: F32, phase: int) -> None:
+        self.states.append(np.asarray(observation.state, np.float32))
+        if observation.environment_state is not None:
+            self.environment_states.append(np.asarray(observation.environment_state, np.float32))
+        for name, frame in observation.images.items():
+            self.images.setdefault(name, []).append(frame)
+        self.actions.append(np.asarray(action, np.float32))
+        self.phases.append(int(phase))
+
+    def episode(self, *, index: int, task: str, fps: float, success: bool | None) -> Episode:
+        if not self.actions:
+            raise ValueError("an episode needs at least one frame")
+        env = self.environment_states
+        return Episode(
+            index=index,
+            task=task,
+            fps=fps,
+            states=np.stack(self.states),
+            actions=np.stack(self.actions),
+            environment_states=np.stack(env) if len(env) == len(self.actions) else None,
+            images={k: np.stack(v) for k, v in self.images.items()},
+            phases=np.asarray(self.phases, dtype=np.int64),
+            success=success,
+        )

@@ -17,18 +17,24 @@ import json
 import logging
 import os
 import sys
+from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import grpc
 from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from clients.recording import EpisodeBuffer, RecordedPolicy, next_episode_index, save_episode
+from clients.recording import DatasetBuffer, EpisodeBuffer, RecordedPolicy, next_episode_index, save_episode
 from clients.sim.link import SafeguardLink, SessionRefs
 from clients.sim.runner import EpisodeRecord, RunOptions, policy_mismatch, run_episode
+from rewind.api.v1 import inference_service_pb2 as inf_pb2
 from rewind.api.v1 import types_pb2
-from rewind.sim import TASKS, TaskEnv, make_env
+from rewind.sim import TASKS, TaskEnv, TaskSpec, make_env
+
+if TYPE_CHECKING:
+    from rewind.data.lerobot import LeRobotWriter
 
 _KIND_NAMES = {1: "act", 2: "RESPAWN", 3: "HOLD"}
 
@@ -63,6 +69,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--label-sim", action="store_true", help="--record: label each episode with the sim's success check"
     )
+    p.add_argument(
+        "--dataset",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="--monitor: also write the episodes as a LeRobot v3 dataset (a new directory)",
+    )
     p.add_argument("--quiet", action="store_true")
     return p
 
@@ -87,6 +100,19 @@ def _status(record: EpisodeRecord, episode: int, total: int) -> Table:
     return t
 
 
+def _dataset_writer(root: Path, spec: TaskSpec, cameras: Sequence[inf_pb2.CameraSpec]) -> LeRobotWriter:
+    """A LeRobot v3 writer for the episodes: the task's state and action names, the policy's cameras."""
+    from rewind.data.lerobot import DatasetFeatures, LeRobotWriter  # only with --dataset: pyarrow
+
+    features = DatasetFeatures(
+        state_names=spec.state_names,
+        action_names=spec.action_names,
+        env_state_names=spec.env_state_names,
+        cameras={c.name: (c.height, c.width) for c in cameras},
+    )
+    return LeRobotWriter(root, fps=spec.control_hz, robot_type=spec.robot_type, features=features)
+
+
 def _fail(message: str) -> int:
     """One line on stderr (whatever --quiet says) and exit status 2."""
     sys.stderr.write(message + "\n")
@@ -99,8 +125,12 @@ def main(argv: list[str] | None = None) -> int:
     console = Console(stderr=True, quiet=args.quiet)
     if args.record is not None and not args.monitor:
         return _fail("--record records the plain policy for calibration: add --monitor")
-    if args.label_sim and args.record is None:
-        return _fail("--label-sim labels recorded episodes: it needs --record DIR")
+    if args.dataset is not None and not args.monitor:
+        return _fail("--dataset records the plain policy: add --monitor")
+    if args.dataset is not None and args.dataset.exists() and any(args.dataset.iterdir()):
+        return _fail(f"--dataset {args.dataset} exists and is not empty: a dataset is written whole")
+    if args.label_sim and args.record is None and args.dataset is None:
+        return _fail("--label-sim labels recorded episodes: it needs --record DIR or --dataset DIR")
     link = SafeguardLink(
         args.safeguard,
         token=os.environ.get(args.token_env) or None,
@@ -118,6 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     summaries = []
     env: TaskEnv | None = None
+    writer: LeRobotWriter | None = None
     try:
         try:
             opened = link.open(refs)
@@ -165,12 +196,25 @@ def main(argv: list[str] | None = None) -> int:
                         live.update(_status(rec, ep, args.episodes))
 
                 buffer = EpisodeBuffer(recorded) if args.record is not None else None
+                frames = DatasetBuffer() if args.dataset is not None else None
                 try:
                     record = run_episode(
-                        env, link, seed, guard=refs.guard, options=options, on_step=show, recorder=buffer
-                    )
+                        env, link, seed, guard=refs.guard, options=options, on_step=show, recorder=buffer,
+                        dataset=frames,
+                    )  # fmt: skip
                 finally:
                     link.close()
+                label = record.success if args.label_sim else None
+                if frames is not None:
+                    if writer is None:
+                        writer = _dataset_writer(args.dataset, env.spec, cams)
+                    from rewind.data.lerobot import EpisodeMetadata
+
+                    writer.add_episode(
+                        frames.episode(index=ep, task=env.spec.description, fps=float(env.spec.control_hz),
+                                       success=label),
+                        EpisodeMetadata(seed=seed),
+                    )  # fmt: skip
                 summary = record.summary()
                 summaries.append(summary)
                 if args.out is not None:
@@ -178,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
                 if buffer is not None:
                     save_episode(
                         args.record, buffer, episode_index=first_index + ep, task=args.task, seed=seed,
-                        success=record.success if args.label_sim else None,
+                        success=label,
                     )  # fmt: skip
                 console.print(
                     f"episode {ep + 1}/{args.episodes} seed={seed} success={record.success} "
@@ -186,8 +230,13 @@ def main(argv: list[str] | None = None) -> int:
                 )
     except KeyboardInterrupt:
         console.print("interrupted")
+        if writer is not None:
+            writer.close()  # the episodes so far make a whole dataset
+            writer = None
         return 130
     finally:
+        if writer is not None:
+            writer.close()
         if env is not None:
             env.close()
         link.shutdown()

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from clients.recording import EpisodeBuffer
+from clients.recording import DatasetBuffer, EpisodeBuffer
 from clients.sim.link import SafeguardLink
 from rewind.api.v1 import inference_service_pb2 as inf_pb2
 from rewind.api.v1 import types_pb2
@@ -167,11 +167,12 @@ def run_episode(
     options: RunOptions,
     on_step: StepCallback | None = None,
     recorder: EpisodeBuffer | None = None,
+    dataset: DatasetBuffer | None = None,
 ) -> EpisodeRecord:
     """One episode: Step every tick and actuate the decision; HOLD (or no decision) stays put.
 
     recorder: also record every step in the rollout-record format (the link must have been made
-    with ``include_prediction``)."""
+    with ``include_prediction``); dataset: also keep the frames for a LeRobot dataset."""
     spec = env.spec
     period_s = 1.0 / spec.control_hz
     position_idx = np.asarray(spec.position_indices, dtype=np.intp)
@@ -180,6 +181,7 @@ def run_episode(
         seed=seed, guard=guard, perturbation=env.perturbation.name if env.perturbation else None
     )
     obs = env.reset(seed)
+    phase = env.phase
     msg = types_pb2.Observation()
     max_steps = options.max_steps or spec.max_steps
     next_tick = time.monotonic()
@@ -220,7 +222,10 @@ def run_episode(
         if decision is not None and decision.HasField("respawn"):
             record.respawns += 1
             record.respawn_steps.append(record.steps - 1)
+        if dataset is not None:
+            dataset.add(obs, action, phase)
         obs, _reward, terminated, truncated, info = env.step(action)
+        phase = info.phase
         if recorder is not None:
             recorder.add(chunk=chunk, feature=feature, action=action, position=position, phase=info.phase)
         record.phases.append(info.phase)

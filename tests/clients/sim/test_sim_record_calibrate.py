@@ -14,6 +14,7 @@ from stack_helpers import make_policy, running_services, stage_session_artifacts
 from clients.sim.__main__ import main as sim_main
 from rewind.cli import main as rewind_main
 from rewind.conformal import Calibration
+from rewind.data.lerobot import read_dataset
 from rewind.policies.rollout import read_rollouts
 from rewind.policies.spec import read_spec
 from services.common.artifacts import ArtifactKind
@@ -71,9 +72,19 @@ def test_a_new_robot_records_labels_calibrates_and_is_guarded(tmp_path, sim_poli
     with running_services(sim_policy, artifacts) as services:
         # 2. Record monitor-mode episodes through inference and the safeguard.
         rc = sim(services.safeguard, "--monitor", "--checkpoint-db", "db", "--calibration", "first",
-                 "--episodes", "3", "--seed", "5000", "--record", str(runs))  # fmt: skip
+                 "--episodes", "3", "--seed", "5000", "--record", str(runs),
+                 "--dataset", str(tmp_path / "dataset"))  # fmt: skip
         assert rc == 0
         records = list(read_rollouts(runs))
+        # The same episodes as a LeRobot v3 dataset: frame t is the observation sent at step t and
+        # the action executed from it.
+        ds = read_dataset(tmp_path / "dataset")
+        assert ds.num_episodes == 3
+        for i, r in enumerate(records):
+            e = ds.episode(i)
+            assert (e.length, e.success) == (STEPS, None)
+            np.testing.assert_array_equal(e.actions, r.actions)
+            np.testing.assert_array_equal(e.states[:, list(spec.position_indices)], r.positions)
         assert [r.meta.seed for r in records] == [5000, 5001, 5002]
         assert all(not r.meta.labelled for r in records)
         for r in records:
@@ -148,6 +159,12 @@ def test_a_task_the_policy_was_not_trained_on_is_refused_before_the_first_step(t
 def test_record_needs_monitor(tmp_path, capsys):
     assert sim("127.0.0.1:1", "--record", str(tmp_path / "runs")) == 2
     assert "add --monitor" in capsys.readouterr().err
+    assert sim("127.0.0.1:1", "--dataset", str(tmp_path / "ds")) == 2
+    assert "add --monitor" in capsys.readouterr().err
+    (tmp_path / "ds").mkdir()
+    (tmp_path / "ds" / "x").write_text("")
+    assert sim("127.0.0.1:1", "--monitor", "--dataset", str(tmp_path / "ds")) == 2
+    assert "exists and is not empty" in capsys.readouterr().err
 
 
 def test_calibrate_takes_rollouts_or_writes_a_placeholder(tmp_path, sim_policy):
@@ -175,8 +192,13 @@ def test_the_sim_renders_the_cameras_at_the_policys_size(tmp_path):
     stage_session_artifacts(tmp_path / "artifacts", policy)
     with running_services(policy, tmp_path / "artifacts") as services:
         rc = sim(services.safeguard, "--monitor", "--checkpoint-db", "db", "--calibration", "cal",
-                 "--max-steps", "5", "--record", str(tmp_path / "runs"), "--label-sim")  # fmt: skip
+                 "--max-steps", "5", "--record", str(tmp_path / "runs"), "--label-sim",
+                 "--dataset", str(tmp_path / "dataset"))  # fmt: skip
     assert rc == 0
     (rec,) = read_rollouts(tmp_path / "runs")
+    episode = read_dataset(tmp_path / "dataset").episode(0)
+    assert set(episode.images) == {"scene"}  # only what the policy reads, at its size
+    assert episode.images["scene"].shape == (5, 36, 48, 3)
+    assert episode.success is rec.meta.success
     assert rec.meta.labelled  # --label-sim: the sim's own success check
     assert (rec.meta.steps, bool(rec.queried.all())) == (5, True)
