@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
@@ -22,6 +23,9 @@ import numpy.typing as npt
 from rewind.data.episode import Episode
 from rewind.observation import Observation
 from rewind.policies.rollout import ExecutionMode, RolloutMeta, RolloutRecord, write_rollout
+
+if TYPE_CHECKING:
+    from rewind.data.lerobot import LeRobotWriter
 
 F32 = npt.NDArray[np.float32]
 
@@ -147,21 +151,30 @@ def save_episode(
 class DatasetBuffer:
     """The frames of one episode for a LeRobot v3 dataset (`rewind.data.lerobot`): frame t holds
     the observation sent at step t and the action executed from it (LeRobot's convention), the
-    phase the task was in when it was observed, and only the cameras the policy reads."""
+    phase the task was in when it was observed, and only the cameras the policy reads.
 
-    def __init__(self) -> None:
+    cameras: the camera names every frame must have; a step whose observation lacks one (a
+    stalled camera) is left out of the dataset (``skipped``), not stored with a hole.
+    """
+
+    def __init__(self, cameras: tuple[str, ...] = ()) -> None:
+        self.cameras = cameras
         self.states: list[F32] = []
         self.environment_states: list[F32] = []
-        self.images: dict[str, list[npt.NDArray[np.uint8]]] = {}
+        self.images: dict[str, list[npt.NDArray[np.uint8]]] = {c: [] for c in cameras}
         self.actions: list[F32] = []
         self.phases: list[int] = []
+        self.skipped = 0
 
     def add(self, observation: Observation, action: F32, phase: int) -> None:
+        if any(c not in observation.images for c in self.cameras):
+            self.skipped += 1
+            return
         self.states.append(np.asarray(observation.state, np.float32))
         if observation.environment_state is not None:
             self.environment_states.append(np.asarray(observation.environment_state, np.float32))
-        for name, frame in observation.images.items():
-            self.images.setdefault(name, []).append(frame)
+        for name in self.cameras:
+            self.images[name].append(observation.images[name])
         self.actions.append(np.asarray(action, np.float32))
         self.phases.append(int(phase))
 
@@ -180,3 +193,11 @@ class DatasetBuffer:
             phases=np.asarray(self.phases, dtype=np.int64),
             success=success,
         )
+
+
+def finish_dataset(writer: LeRobotWriter) -> None:
+    """Publish the episodes written so far (an interrupted run keeps them); none: drop the files."""
+    if writer.num_episodes > 0:
+        writer.close()
+    else:
+        writer.abort()

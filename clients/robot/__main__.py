@@ -25,20 +25,23 @@ import uuid
 from contextlib import ExitStack
 from pathlib import Path
 from types import FrameType
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
 import can
 
-from clients.recording import EpisodeBuffer, next_episode_index, save_episode
+from clients.recording import DatasetBuffer, EpisodeBuffer, finish_dataset, next_episode_index, save_episode
 from clients.robot.cameras import CameraError, OpenCVCamera, SimulatedCamera
 from clients.robot.config import ConfigError, RobotConfig, load_config
 from clients.robot.control import ControlLoop, Outcome, TickReport
-from clients.robot.mapping import MappingError, ObservationLayout, observation_layout
+from clients.robot.mapping import MappingError, ObservationLayout, PolicyInputs, observation_layout
 from clients.robot.piper import ARM_ACTION_DIM, ArmError, PiperArm, PiperBus
 from clients.robot.recording import LabelPrompt, TickRecorder, recorded_policy
 from clients.robot.safeguard import SafeguardClient, SafeguardError, Session
 from clients.robot.simulated import SimulatedPiper
 from services.common.channel import sync_channel
+
+if TYPE_CHECKING:
+    from rewind.data.lerobot import LeRobotWriter
 
 log = logging.getLogger("clients.robot")
 
@@ -55,6 +58,13 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     )
     parser.add_argument(
         "--record", type=Path, default=None, metavar="DIR", help="record monitor-mode episodes into DIR"
+    )
+    parser.add_argument(
+        "--dataset",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="--record: also write the episodes as a LeRobot v3 dataset (a new directory)",
     )
     parser.add_argument("--episodes", type=int, default=1, help="episodes to run (one session each)")
     parser.add_argument(
@@ -100,6 +110,7 @@ def run(
     record: Path | None = None,
     episodes: int = 1,
     label_prompt: bool = False,
+    dataset: Path | None = None,
     stdin: TextIO | None = None,
     prompt_out: TextIO | None = None,
 ) -> int:
@@ -112,6 +123,10 @@ def run(
         )
     if label_prompt and record is None:
         raise ConfigError("--label-prompt labels recorded episodes: it needs --record DIR")
+    if dataset is not None and record is None:
+        raise ConfigError("--dataset writes the recorded episodes as a dataset too: it needs --record DIR")
+    if dataset is not None and dataset.exists() and any(dataset.iterdir()):
+        raise ConfigError(f"--dataset {dataset} exists and is not empty: a dataset is written whole")
     if simulate:
         config = _simulated(config)
     prompt = LabelPrompt(stdin or sys.stdin, prompt_out or sys.stderr) if label_prompt else None
@@ -141,6 +156,7 @@ def run(
         stack.callback(client.close_session)
         first_index = next_episode_index(record) if record is not None else 0
         quit_requested = False
+        writer: LeRobotWriter | None = None
         for episode in range(episodes):
             session = client.open_session(
                 robot_id=config.robot_id,
@@ -163,7 +179,13 @@ def run(
             recorder = None
             if record is not None:
                 assert session.policy is not None
-                recorder = TickRecorder(EpisodeBuffer(recorded_policy(session.policy)), len(arms))
+                frames = None
+                if dataset is not None:
+                    frames = DatasetBuffer(tuple(name for name, _, _ in session.policy.cameras))
+                    if writer is None:
+                        writer = _dataset_writer(dataset, config, session.policy)
+                        stack.callback(finish_dataset, writer)
+                recorder = TickRecorder(EpisodeBuffer(recorded_policy(session.policy)), len(arms), frames)
 
             def on_tick(report: TickReport, recorder: TickRecorder | None = recorder) -> None:
                 _log_tick(report)
@@ -194,6 +216,18 @@ def run(
                     seed=index,
                     success=label,
                 )
+                if writer is not None and recorder.frames is not None and recorder.frames.actions:
+                    from rewind.data.lerobot import EpisodeMetadata
+
+                    writer.add_episode(
+                        recorder.frames.episode(
+                            index=writer.num_episodes,
+                            task=config.robot_id,
+                            fps=config.control.rate_hz,
+                            success=label,
+                        ),
+                        EpisodeMetadata(seed=index),
+                    )
                 missing = recorder.buffer.missing_predictions
                 log.info(
                     "episode %d: %d steps recorded (%s)%s",
@@ -206,6 +240,20 @@ def run(
             if loop.emergency_stopped or stopped or quit_requested:
                 break
     return 0
+
+
+def _dataset_writer(root: Path, config: RobotConfig, policy: PolicyInputs) -> LeRobotWriter:
+    """A LeRobot v3 writer: the mapped state names, the arms' joint targets, the policy's cameras."""
+    from rewind.data.lerobot import DatasetFeatures, LeRobotWriter  # only with --dataset: pyarrow
+
+    features = DatasetFeatures(
+        state_names=config.state_names,
+        action_names=policy.action_names,
+        cameras={name: (h, w) for name, h, w in policy.cameras},
+        with_phase=False,
+    )
+    robot_type = "piper" if len(config.arms) == 1 else "bimanual_piper"
+    return LeRobotWriter(root, fps=config.control.rate_hz, robot_type=robot_type, features=features)
 
 
 def _run_episode(loop: ControlLoop, max_steps: int | None, *, stop_all_on_int: bool) -> bool:
@@ -259,6 +307,7 @@ def main(argv: list[str] | None = None) -> int:
             record=args.record,
             episodes=args.episodes,
             label_prompt=args.label_prompt,
+            dataset=args.dataset,
         )
     except (ConfigError, ArmError, SafeguardError, CameraError, OSError) as exc:
         log.error("%s", exc)

@@ -120,7 +120,8 @@ class HoldReason(enum.Enum):
 @dataclass(frozen=True, slots=True)
 class TickReport:
     """What one tick did. ``commands`` are the per-arm targets actually sent (empty if none could be);
-    ``decision`` the one the tick received in time (None: none, or the tick sent no observation)."""
+    ``observation`` the one the tick sent and ``decision`` the one it received in time (None: none,
+    or the tick sent no observation)."""
 
     tick: int
     step_index: int | None
@@ -130,6 +131,7 @@ class TickReport:
     commands: tuple[ArmCommand, ...] = ()
     feedback: tuple[ArmFeedback, ...] = ()
     decision: Decision | None = None
+    observation: Observation | None = None
 
 
 @dataclass(slots=True)
@@ -168,6 +170,7 @@ class ControlLoop:
         # Without a checked layout: every reading of every arm, frames as the cameras give them.
         self._layout = layout
         self._decision: Decision | None = None  # the decision this tick received in time
+        self._sent: Observation | None = None  # the observation this tick sent
         self._on_tick = on_tick
         self._clock = clock
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="decide")
@@ -246,6 +249,7 @@ class ControlLoop:
         self._tick += 1
         self.stats.ticks += 1
         self._decision = None
+        self._sent = None
         if self._estop.is_set() or any(a.emergency_stopped for a in self.arms):
             return self._report(TickReport(self._tick, None, Outcome.EMERGENCY_STOP, detail="latched"))
 
@@ -269,6 +273,7 @@ class ControlLoop:
         step = self._next_step
         self._next_step += 1
         observation = self._observation(feedback, step)
+        self._sent = observation
         decision, reason, detail = self._await_decision(observation)
         self._decision = decision
         if decision is None:
@@ -425,8 +430,8 @@ class ControlLoop:
         return tuple(commands)
 
     def _report(self, report: TickReport) -> TickReport:
-        if self._decision is not None and report.step_index is not None:
-            report = dataclasses.replace(report, decision=self._decision)
+        if self._sent is not None and report.step_index is not None:
+            report = dataclasses.replace(report, decision=self._decision, observation=self._sent)
         if self._on_tick is not None:
             self._on_tick(report)
         return report

@@ -8,7 +8,7 @@ from typing import TextIO
 
 import numpy as np
 
-from clients.recording import EpisodeBuffer, RecordedPolicy
+from clients.recording import DatasetBuffer, EpisodeBuffer, RecordedPolicy
 from clients.robot.control import TickReport
 from clients.robot.mapping import PolicyInputs
 
@@ -37,8 +37,10 @@ class TickRecorder:
     safeguard's session and are not recorded.
     """
 
-    def __init__(self, buffer: EpisodeBuffer, n_arms: int) -> None:
+    def __init__(self, buffer: EpisodeBuffer, n_arms: int, frames: DatasetBuffer | None = None) -> None:
+        """frames: also keep each step's observation and action for a LeRobot dataset."""
         self.buffer = buffer
+        self.frames = frames
         self._n_arms = n_arms
         self.skipped = 0
 
@@ -57,6 +59,8 @@ class TickRecorder:
             action=action.astype(np.float32),
             position=position.astype(np.float32),
         )
+        if self.frames is not None and report.observation is not None:
+            self.frames.add(report.observation, action.astype(np.float32), -1)
 
 
 class LabelPrompt:

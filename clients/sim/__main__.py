@@ -26,7 +26,14 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from clients.recording import DatasetBuffer, EpisodeBuffer, RecordedPolicy, next_episode_index, save_episode
+from clients.recording import (
+    DatasetBuffer,
+    EpisodeBuffer,
+    RecordedPolicy,
+    finish_dataset,
+    next_episode_index,
+    save_episode,
+)
 from clients.sim.link import SafeguardLink, SessionRefs
 from clients.sim.runner import EpisodeRecord, RunOptions, policy_mismatch, run_episode
 from rewind.api.v1 import inference_service_pb2 as inf_pb2
@@ -196,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
                         live.update(_status(rec, ep, args.episodes))
 
                 buffer = EpisodeBuffer(recorded) if args.record is not None else None
-                frames = DatasetBuffer() if args.dataset is not None else None
+                frames = DatasetBuffer(tuple(c.name for c in cams)) if args.dataset is not None else None
                 try:
                     record = run_episode(
                         env, link, seed, guard=refs.guard, options=options, on_step=show, recorder=buffer,
@@ -230,13 +237,10 @@ def main(argv: list[str] | None = None) -> int:
                 )
     except KeyboardInterrupt:
         console.print("interrupted")
-        if writer is not None:
-            writer.close()  # the episodes so far make a whole dataset
-            writer = None
         return 130
     finally:
         if writer is not None:
-            writer.close()
+            finish_dataset(writer)  # the episodes so far make a whole dataset
         if env is not None:
             env.close()
         link.shutdown()

@@ -16,6 +16,7 @@ from clients.robot.__main__ import main, run
 from clients.robot.config import ConfigError, config_from_mapping
 from rewind.cli import main as rewind_main
 from rewind.conformal import Calibration
+from rewind.data.lerobot import read_dataset
 from rewind.policies.rollout import read_rollouts
 from rewind.policies.spec import read_spec
 
@@ -153,9 +154,19 @@ def test_a_camera_is_cropped_and_resized_to_what_the_policy_reads(tmp_path):
         path = robot_file(tmp_path, services.safeguard, observation={"state": "positions"},
                           cameras=[camera], safeguard={**sg, "mode": "monitor"})  # fmt: skip
         config = config_from_mapping(json.loads(path.read_text()))
-        assert run(config, simulate=True, max_steps=10, record=tmp_path / "runs") == 0
+        assert (
+            run(config, simulate=True, max_steps=10, record=tmp_path / "runs", dataset=tmp_path / "ds") == 0
+        )
         (rec,) = read_rollouts(tmp_path / "runs")
         assert rec.queried.any()  # the inference service took the 24x32 frames
+        # The same episode as a LeRobot v3 dataset: the observations sent, the actions executed.
+        ds = read_dataset(tmp_path / "ds")
+        assert ds.info.robot_type == "piper"
+        episode = ds.episode(0)
+        assert episode.success is None  # unlabelled, as the record
+        assert episode.images["top"].shape == (10, 24, 32, 3)
+        np.testing.assert_array_equal(episode.actions, rec.actions)
+        np.testing.assert_array_equal(episode.states, rec.positions)  # state: positions = the positions
         # Without the resize the frames are 48x64: refused before the first tick.
         path = robot_file(tmp_path, services.safeguard, observation={"state": "positions"},
                           cameras=[{**camera, "resize": None}], safeguard={**sg, "mode": "monitor"})  # fmt: skip
