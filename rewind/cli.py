@@ -17,6 +17,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("rewind.commands.demo", "run the end-to-end demo (what exists so far)"),
     "demos": ("rewind.commands.demos", "record scripted-expert demonstrations as a LeRobot v3.0 dataset"),
     "render-tasks": ("rewind.commands.render_tasks", "render a picture of each simulated task (docs/images)"),
+    "import-lerobot": (
+        "rewind.commands.import_lerobot",
+        "convert a LeRobot ACT pretrained_model/ into a Rewind policy checkpoint",
+    ),
     "train": ("rewind.commands.train", "train ACT (CVAE) or ACT-FM on a LeRobot dataset"),
     "rollout": ("rewind.commands.rollout", "roll a plain policy out in sim and record every step"),
     "calibrate": ("rewind.commands.calibrate", "calibrate TIDE thresholds from successful rollouts"),

@@ -27,7 +27,15 @@ __all__ = [
 
 
 def load_policy(path: str | Path, *, device: str | torch.device = "cpu") -> ChunkPolicy:
-    """Load a verified checkpoint directory as a `ChunkPolicy` (raises CheckpointError)."""
+    """Load a verified checkpoint directory as a `ChunkPolicy` (raises CheckpointError).
+
+    Rewind's own ACT checkpoints and ACTs imported from LeRobot (`rewind import-lerobot`) alike;
+    a LeRobot ``pretrained_model/`` directory itself is refused with a pointer to the importer.
+    """
+    from rewind.policies.lerobot_act import LeRobotACTPolicy, is_imported_checkpoint
+
+    if is_imported_checkpoint(path):
+        return LeRobotACTPolicy.load(path, device=device)
     from rewind.policies.act_policy import ACTPolicy
 
     return ACTPolicy.load(path, device=device)

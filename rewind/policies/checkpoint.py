@@ -23,6 +23,7 @@ from rewind.policies.configuration_act import ACTConfig
 from rewind.policies.modeling_act import ACTModel
 from rewind.policies.normalization import Normalization
 from rewind.policies.spec import (
+    ARCHITECTURE_KEY,
     CONFIG_FILE,
     FORMAT,
     FORMAT_VERSION,
@@ -178,6 +179,10 @@ def load_checkpoint(path: str | Path, *, device: str | torch.device = "cpu") -> 
     Raises CheckpointError on a missing, malformed or tampered checkpoint.
     """
     files = read_checkpoint_files(path)
+    if ARCHITECTURE_KEY in files.config:
+        raise CheckpointError(
+            f"{path}: a {files.config[ARCHITECTURE_KEY]} checkpoint, not Rewind's ACT (load it with load_policy)"
+        )
     try:
         cfg = ACTConfig.from_json(files.config["policy"])
         norm = Normalization.from_json(files.config["normalization"])

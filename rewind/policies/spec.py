@@ -46,6 +46,10 @@ _CONFIG_KEYS = {
     "position_indices",
     "control_hz",
 }
+# Present only in checkpoints of another network layout (absent = Rewind's own ACT, so the digests
+# of every checkpoint written before it existed are unchanged).
+ARCHITECTURE_KEY = "architecture"
+ARCHITECTURES = ("lerobot_act",)
 
 
 class CheckpointError(ValueError):
@@ -95,6 +99,11 @@ def read_checkpoint_files(path: str | Path) -> CheckpointFiles:
     root = Path(path)
     if not root.is_dir():
         raise CheckpointError(f"{root}: not a checkpoint directory")
+    if is_lerobot_pretrained_model(root):
+        raise CheckpointError(
+            f"{root} is a LeRobot pretrained_model directory, not a Rewind policy: "
+            f"convert it once with `rewind import-lerobot {root} --out DIR` and use DIR"
+        )
     config = _read_json(root / CONFIG_FILE)
     manifest = _read_json(root / MANIFEST_FILE)
     try:
@@ -106,8 +115,13 @@ def read_checkpoint_files(path: str | Path) -> CheckpointFiles:
             f"{root}: not a {FORMAT} v{FORMAT_VERSION} checkpoint "
             f"(format={config.get('format')!r}, version={config.get('format_version')!r})"
         )
-    if set(config) != _CONFIG_KEYS:
-        raise CheckpointError(f"{root}: config.json keys {sorted(config)} != {sorted(_CONFIG_KEYS)}")
+    keys = set(config) - {ARCHITECTURE_KEY}
+    if keys != _CONFIG_KEYS:
+        raise CheckpointError(f"{root}: config.json keys {sorted(keys)} != {sorted(_CONFIG_KEYS)}")
+    if ARCHITECTURE_KEY in config and config[ARCHITECTURE_KEY] not in ARCHITECTURES:
+        raise CheckpointError(
+            f"{root}: unknown architecture {config[ARCHITECTURE_KEY]!r} (known: {list(ARCHITECTURES)})"
+        )
     digest = compute_digest(config, weights)
     if manifest.get("digest") != digest:
         raise CheckpointError(
@@ -129,9 +143,6 @@ def _spec_from_config(config: dict[str, object], policy_id: str, digest: str) ->
     norm = config["normalization"]
     if not isinstance(policy, dict) or not isinstance(norm, dict):
         raise ValueError("policy and normalization must be objects")
-    action_norm = norm["action"]
-    if not isinstance(action_norm, dict):
-        raise ValueError("normalization.action must be an object")
     state_names = tuple(str(n) for n in _list(config["state_names"]))
     action_names = tuple(str(n) for n in _list(config["action_names"]))
     if len(state_names) != policy["state_dim"] or len(action_names) != policy["action_dim"]:
@@ -156,8 +167,31 @@ def _spec_from_config(config: dict[str, object], policy_id: str, digest: str) ->
         control_hz=float(hz),
         digest=digest,
         position_indices=tuple(_int(i) for i in _list(config["position_indices"])),
-        action_scale=np.asarray(action_norm["std"], dtype=np.float32),
+        action_scale=_action_scale(config, norm, len(action_names)),
     )
+
+
+def _action_scale(config: dict[str, object], norm: dict[str, object], action_dim: int) -> np.ndarray:
+    """(D,) float32 per-dimension spread of the action, TIDE's normalizer."""
+    if config.get(ARCHITECTURE_KEY) == "lerobot_act":
+        from rewind.policies.lerobot_format import FeatureNorm
+
+        return FeatureNorm.from_json(norm["action"]).scale(action_dim)
+    action_norm = norm["action"]
+    if not isinstance(action_norm, dict):
+        raise ValueError("normalization.action must be an object")
+    return np.asarray(action_norm["std"], dtype=np.float32)
+
+
+def is_lerobot_pretrained_model(root: Path) -> bool:
+    """A LeRobot ``pretrained_model/`` directory: config.json with a policy ``type``, no manifest."""
+    if (root / MANIFEST_FILE).exists() or not (root / CONFIG_FILE).is_file():
+        return False
+    try:
+        data = json.loads((root / CONFIG_FILE).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    return isinstance(data, dict) and "type" in data and "format" not in data
 
 
 def _int(value: object) -> int:

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import asyncio
+import sys
 
+from rewind.policies.spec import CheckpointError
 from services.common.logging import configure_logging
 from services.inference.server import create_server
 from services.inference.settings import InferenceSettings
@@ -23,7 +25,11 @@ async def _serve(settings: InferenceSettings) -> None:
 def main() -> None:
     settings = InferenceSettings()
     configure_logging(settings.log_level, json_format=settings.log_json)
-    asyncio.run(_serve(settings))
+    try:
+        asyncio.run(_serve(settings))
+    except CheckpointError as exc:
+        # A policy path that is not a loadable checkpoint is an operator's input error: one line.
+        sys.exit(f"inference: cannot load policy: {exc}")
 
 
 if __name__ == "__main__":
