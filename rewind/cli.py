@@ -49,7 +49,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     selected = next((a for a in argv if not a.startswith("-")), None)
     args = build_parser(selected if selected in COMMANDS else None).parse_args(argv)
-    return int(args._module.run(args))
+    from rewind.policies.spec import CheckpointError
+
+    try:
+        return int(args._module.run(args))
+    except CheckpointError as exc:
+        # A policy directory that does not load is the user's input: say which and why, in one line.
+        raise SystemExit(f"rewind {args.command}: {exc}") from None
 
 
 if __name__ == "__main__":

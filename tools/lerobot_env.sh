@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Builds a side virtual environment with LeRobot, used only to make the golden LeRobot fixtures
+# Builds a side virtual environment with LeRobot (and its dataset extra), used only to make the golden LeRobot fixtures
 # under tests/artifacts/lerobot/ (tools/make_lerobot_fixtures.py). LeRobot is never a runtime or
 # test dependency of Rewind: it needs Python >= 3.12 and its own torch, so it lives apart from .venv.
 #
@@ -9,7 +9,7 @@
 # LEROBOT_PYTHON picks the interpreter (default: pyenv's 3.12.1), LEROBOT_VENV the folder.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-LEROBOT_PIN="${LEROBOT_PIN:-lerobot==0.6.1}"
+LEROBOT_PIN="${LEROBOT_PIN:-lerobot[dataset]==0.6.1}"
 VENV="${LEROBOT_VENV:-.lerobot-venv}"
 PY="${LEROBOT_PYTHON:-}"
 if [ -z "$PY" ]; then

@@ -275,12 +275,59 @@ def main() -> int:
         "--unseen", action="store_true", help="the configurations the tests were not written for"
     )
     parser.add_argument("--seed", type=int, default=1234)
+    parser.add_argument(
+        "--dataset-out",
+        type=Path,
+        default=None,
+        help="also write the LeRobot-written dataset with renamed actions",
+    )
     args = parser.parse_args()
     torch.set_num_threads(2)
+    if args.dataset_out is not None:
+        build_dataset(args.dataset_out, args.seed)
     cases = UNSEEN if args.unseen else CASES
     for i, (name, spec) in enumerate(cases.items()):
         build_case(name, spec, args.out, args.seed + i)
     return 0
+
+
+def build_dataset(root: Path, seed: int) -> None:
+    """A tiny LeRobot v3 dataset written by LeRobot itself whose action names differ from its state
+    names (``joint_i`` targets, ``joint_i.pos`` readings), as a Piper recorded through LeRobot has."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    rng = np.random.default_rng(seed)
+    state_names = [f"joint_{i}.pos" for i in range(1, 7)] + ["gripper.pos"]
+    action_names = [f"joint_{i}" for i in range(1, 7)] + ["gripper"]
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (7,), "names": state_names},
+        "observation.environment_state": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
+        "action": {"dtype": "float32", "shape": (7,), "names": action_names},
+    }
+    shutil.rmtree(root, ignore_errors=True)
+    ds = LeRobotDataset.create(
+        repo_id="rewind/piper_names",
+        fps=30,
+        features=features,
+        root=root,
+        robot_type="piper",
+        use_videos=False,
+    )
+    for _ in range(2):
+        for t in range(40):
+            pos = np.sin(np.linspace(0, 1, 7) + t / 20).astype(np.float32)
+            ds.add_frame(
+                {
+                    "observation.state": pos,
+                    "observation.environment_state": rng.normal(0, 0.1, 3).astype(np.float32),
+                    "action": (pos + 0.01).astype(np.float32),
+                    "task": "pick the cube",
+                }
+            )
+        ds.save_episode()
+    ds.finalize()
+    size = sum(f.stat().st_size for f in root.rglob("*") if f.is_file())
+    print(f"dataset {root.name}: {size / 1024:.0f} KiB")  # noqa: T201 - a tool
 
 
 if __name__ == "__main__":

@@ -16,10 +16,16 @@ the policy digest. The annotations used are written next to it (``annotations.js
 from __future__ import annotations
 
 import argparse
+from collections.abc import Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from rich.console import Console
 from rich.progress import track
+
+if TYPE_CHECKING:
+    from rewind.data.lerobot import FeatureInfo
+    from rewind.policies.base import PolicySpec
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -64,6 +70,7 @@ def run(args: argparse.Namespace) -> int:
     policy = load_policy(args.policy)
     spec = policy.spec
     ds = read_dataset(args.dataset)
+    _check_names(args.dataset, ds.info.features, spec)
     episodes = [ds.episode(i) for i in range(ds.num_episodes)]
     console = Console()
     if args.keyframes == "manual":
@@ -131,3 +138,19 @@ def run(args: argparse.Namespace) -> int:
         f"({ann.source} keyframes), policy {spec.digest[:12]} -> {args.out}"
     )
     return 0
+
+
+def _check_names(dataset: Path, features: Mapping[str, FeatureInfo], spec: PolicySpec) -> None:
+    """The demonstrations must be in the policy's layout: same widths and, where named, same names."""
+    for key, want in (("observation.state", spec.state_names), ("action", spec.action_names)):
+        feat = features.get(key)
+        if feat is None:
+            raise SystemExit(f"--dataset {dataset} has no {key}")
+        width = int(feat.shape[0]) if feat.shape else 0
+        if width != len(want):
+            raise SystemExit(f"--dataset {dataset}: {key} has {width} values, the policy reads {len(want)}")
+        if feat.names is not None and tuple(feat.names) != want:
+            raise SystemExit(
+                f"--dataset {dataset}: {key} names {list(feat.names)} are not the policy's {list(want)} "
+                "(a dataset of another robot layout; for an imported LeRobot policy, import it with --dataset)"
+            )

@@ -21,6 +21,28 @@ def _image_size(text: str) -> tuple[int, int]:
     return h, w
 
 
+def _video_codec(choice: str | None, *, cameras: bool, image_size: tuple[int, int]) -> str | None:
+    """The codec for ``--video`` (None without it); one-line errors before anything is recorded."""
+    if choice is None:
+        return None
+    if not cameras:
+        raise SystemExit("--video records the cameras: drop --no-cameras")
+    if image_size[0] % 2 or image_size[1] % 2:
+        raise SystemExit(f"--video needs an even --image-size (yuv420p), got {image_size[0]}x{image_size[1]}")
+    try:
+        import av
+    except ImportError:
+        raise SystemExit("--video needs PyAV: pip install 'av>=12' (or the rewind-il[sim] extra)") from None
+    candidates = ("libx264", "mpeg4") if choice == "auto" else (choice,)
+    for name in candidates:
+        try:
+            av.codec.Codec(name, "w")
+        except Exception:  # PyAV raises several types for an unknown codec
+            continue
+        return name
+    raise SystemExit(f"--video: codec {choice!r} is not available in this PyAV build")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from rewind.sim.env import TASKS
 
@@ -37,6 +59,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--keep-failures", action="store_true", help="also store episodes the expert failed (success=False)"
     )
     parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
+    parser.add_argument(
+        "--video",
+        nargs="?",
+        const="auto",
+        default=None,
+        metavar="CODEC",
+        help="store cameras as mp4 video features (lossy, as LeRobot records) instead of PNG frames; "
+        "CODEC e.g. libx264, mpeg4, libsvtav1 (default: libx264 where PyAV has it, else mpeg4)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -47,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if args.episodes <= 0:
         raise SystemExit("--episodes must be positive")
+    codec = _video_codec(args.video, cameras=args.cameras, image_size=args.image_size)
     env = make_env(
         args.task, cameras=args.cameras, image_size=args.image_size, perturbation=args.perturbation
     )
@@ -68,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
                 robot_type=spec.robot_type,
                 features=features,
                 overwrite=args.overwrite,
+                video_codec=codec,
             ) as writer,
             Progress(
                 TextColumn(f"[bold]{args.task}"),

@@ -44,6 +44,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="read privileged object state (default: on without cameras, off with cameras)",
     )
+    parser.add_argument(
+        "--action-names-map",
+        default=None,
+        help="where each action's joint sits in observation.state when names differ: "
+        "'ACTION=STATE,...' (the rest by name) or 'positional' (action i = state i)",
+    )
     parser.add_argument("--backbone", choices=("small_cnn", "resnet18"), default="small_cnn")
     parser.add_argument("--steps", type=int, default=20_000)
     parser.add_argument("--batch-size", type=int, default=8)
@@ -80,11 +86,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from rewind.policies.base import PolicyKind
     from rewind.policies.configuration_act import ACTConfig, Backbone
-    from rewind.policies.datasets import load_training_data
+    from rewind.policies.datasets import load_training_data, parse_action_names_map
     from rewind.policies.training import TrainConfig, train_policy
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    data = load_training_data(args.dataset, cameras=args.cameras, task=args.task)
+    try:
+        data = load_training_data(
+            args.dataset,
+            cameras=args.cameras,
+            task=args.task,
+            action_names_map=parse_action_names_map(args.action_names_map),
+        )
+    except (ValueError, OSError) as exc:
+        raise SystemExit(f"rewind train: {exc}") from None
     use_env = args.environment_state if args.environment_state is not None else not data.cameras
     if use_env and data.environment_state_dim == 0:
         raise SystemExit(f"{args.dataset} has no observation.environment_state")

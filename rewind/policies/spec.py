@@ -9,6 +9,11 @@ A policy checkpoint is a directory:
     model.safetensors  the nn.Module state dict (float32 or float16 floats); no pickle
     manifest.json      {"policy_id": str, "digest": sha-256 hex, "provenance": {...}}
 
+config.json may also say ``"architecture": "lerobot_act"``: an ACT imported from LeRobot
+(`rewind.policies.lerobot_import`), whose ``policy`` and ``normalization`` follow
+`rewind.policies.lerobot_format` and whose weights keep LeRobot's parameter names. Without the
+key the checkpoint is Rewind's own ACT (`rewind.policies.configuration_act`).
+
 The digest identifies the policy everywhere (checkpoint DBs and calibrations pin it):
 
     digest = sha256( canonical_json(config.json) || b"\\n" || bytes(model.safetensors) )

@@ -222,3 +222,19 @@ def test_bad_sources_get_one_clear_error_and_write_nothing(tmp_path: Path) -> No
     with pytest.raises(LeRobotImportError, match=r"before 0\.4"):
         import_lerobot(src, out)
     assert not out.exists()
+
+
+def test_commands_given_a_lerobot_directory_say_so_in_one_line(tmp_path: Path) -> None:
+    src = materialize(FIXTURES / "state_env", tmp_path)
+    argv = [
+        "build-db",
+        "--dataset",
+        str(tmp_path / "none"),
+        "--policy",
+        str(src),
+        "--out",
+        str(tmp_path / "db"),
+    ]
+    with pytest.raises(SystemExit, match=r"^rewind build-db: .*rewind import-lerobot") as err:
+        main(argv)
+    assert "\n" not in str(err.value)
