@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "rollout": ("rewind.commands.rollout", "roll a plain policy out in sim and record every step"),
     "calibrate": ("rewind.commands.calibrate", "calibrate TIDE thresholds from successful rollouts"),
     "build-db": ("rewind.commands.build_db", "build a checkpoint DB from demonstrations through a policy"),
+    "push": ("rewind.commands.push", "upload a calibration or a checkpoint DB to the admin service"),
     "eval": (
         "rewind.commands.eval",
         "reproduce the paper's tables in sim (detection, success, ablations, timing, report)",

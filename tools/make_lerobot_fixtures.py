@@ -15,7 +15,8 @@ token except the first (the latent). Outputs go to ``reference.safetensors`` + `
 A raw image is (H, W, 3) uint8 handed to LeRobot as LeRobot's robots and datasets do: channel
 first, float32 in [0, 1].
 
-The committed cases (the default) cover: state + environment_state, a LeRobot layer-count and
+The committed cases (the default) cover: state + environment_state (LeRobot's default
+normalization, which leaves environment_state unnormalized), a LeRobot layer-count and
 norm variant (3 encoder and 3 decoder layers, all of which LeRobot runs; pre-norm, so the encoder
 ends in a LayerNorm; GELU; a VAE encoder of another depth; MIN_MAX normalization; chunk 100),
 no VAE at all, and one and two cameras with the ResNet18 backbone (chunk 30). ``--unseen`` makes
@@ -144,19 +145,20 @@ def _stats(rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
 def build_case(name: str, spec: dict[str, object], out: Path, seed: int) -> None:
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
-    cams: dict[str, tuple[int, int]] = spec["cameras"]  # type: ignore[assignment]
-    inputs = {"observation.state": PolicyFeature(type=FeatureType.STATE, shape=(int(spec["state"]),))}  # type: ignore[call-overload]
+    cams: dict[str, tuple[int, int]] = spec["cameras"]
+    inputs = {"observation.state": PolicyFeature(type=FeatureType.STATE, shape=(int(spec["state"]),))}
     if spec["env"]:
         inputs["observation.environment_state"] = PolicyFeature(
             type=FeatureType.ENV, shape=(int(spec["env"]),)
-        )  # type: ignore[call-overload]
+        )
     for cam, (h, w) in cams.items():
         inputs[f"observation.images.{cam}"] = PolicyFeature(type=FeatureType.VISUAL, shape=(3, h, w))
-    outputs = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(int(spec["action"]),))}  # type: ignore[call-overload]
-    norm = {"VISUAL": "MEAN_STD", "STATE": "MEAN_STD", "ENV": "MEAN_STD", "ACTION": "MEAN_STD"}
-    norm.update(spec.get("norm", {}))  # type: ignore[arg-type]
-    chunk = int(spec["chunk"])  # type: ignore[call-overload]
-    kwargs = {**TINY, **spec.get("act", {})}  # type: ignore[dict-item]
+    outputs = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(int(spec["action"]),))}
+    # LeRobot's ACT default maps VISUAL, STATE and ACTION to MEAN_STD and leaves ENV out, so
+    # environment_state goes in unnormalized although its statistics are saved; cases may override.
+    overrides: dict[str, str] = spec.get("norm", {})
+    chunk = int(spec["chunk"])
+    kwargs = {**TINY, **spec.get("act", {})}
     cfg = ACTConfig(
         input_features=inputs,
         output_features=outputs,
@@ -165,9 +167,14 @@ def build_case(name: str, spec: dict[str, object], out: Path, seed: int) -> None
         n_action_steps=chunk,
         vision_backbone="resnet18",
         pretrained_backbone_weights=None,
-        normalization_mapping={k: NormalizationMode(v) for k, v in norm.items()},
         **kwargs,
     )
+    if overrides:
+        cfg.normalization_mapping = {
+            **cfg.normalization_mapping,
+            **{k: NormalizationMode(v) for k, v in overrides.items()},
+        }
+    norm = {k: v.value for k, v in cfg.normalization_mapping.items()}
     policy = ACTPolicy(cfg)
     with torch.no_grad():
         for pname, p in list(policy.named_parameters()) + list(policy.named_buffers()):
@@ -178,11 +185,11 @@ def build_case(name: str, spec: dict[str, object], out: Path, seed: int) -> None
             elif "norm" in pname and pname.endswith("weight"):
                 p.copy_(1 + 0.1 * torch.randn_like(p))
     stats: dict[str, dict[str, np.ndarray]] = {
-        "observation.state": _stats(rng, int(spec["state"])),  # type: ignore[call-overload]
-        "action": _stats(rng, int(spec["action"])),  # type: ignore[call-overload]
+        "observation.state": _stats(rng, int(spec["state"])),
+        "action": _stats(rng, int(spec["action"])),
     }
     if spec["env"]:
-        stats["observation.environment_state"] = _stats(rng, int(spec["env"]))  # type: ignore[call-overload]
+        stats["observation.environment_state"] = _stats(rng, int(spec["env"]))
     for cam in cams:
         m = rng.uniform(0.3, 0.6, 3).astype(np.float32).reshape(3, 1, 1)
         s = rng.uniform(0.15, 0.3, 3).astype(np.float32).reshape(3, 1, 1)
@@ -205,11 +212,11 @@ def build_case(name: str, spec: dict[str, object], out: Path, seed: int) -> None
     raw_state = (
         stats["observation.state"]["mean"]
         + stats["observation.state"]["std"] * rng.normal(0, 1, (N_OBS, int(spec["state"])))
-    ).astype(np.float32)  # type: ignore[call-overload]
+    ).astype(np.float32)
     raw_env = None
     if spec["env"]:
         st = stats["observation.environment_state"]
-        raw_env = (st["mean"] + st["std"] * rng.normal(0, 1, (N_OBS, int(spec["env"])))).astype(np.float32)  # type: ignore[call-overload]
+        raw_env = (st["mean"] + st["std"] * rng.normal(0, 1, (N_OBS, int(spec["env"])))).astype(np.float32)
     raw_images = {cam: rng.integers(0, 256, (N_OBS, h, w, 3), dtype=np.uint8) for cam, (h, w) in cams.items()}
 
     captured: list[torch.Tensor] = []
@@ -248,14 +255,14 @@ def build_case(name: str, spec: dict[str, object], out: Path, seed: int) -> None
         tensors[f"image.{cam}"] = imgs
     save_file(tensors, str(case_dir / "reference.safetensors"))
     recipe = compact(pretrained, seed) if cams else None
-    state_names = [f"joint{i}.pos" for i in range(int(spec["state"]))]  # type: ignore[call-overload]
+    state_names = [f"joint{i}.pos" for i in range(int(spec["state"]))]
     meta = {
         "case": name,
         "seed": seed,
         "lerobot_version": lerobot.__version__,
         "torch_version": torch.__version__,
         "state_names": state_names,
-        "action_names": state_names[: int(spec["action"])],  # type: ignore[call-overload]
+        "action_names": state_names[: int(spec["action"])],
         "cameras": {cam: list(hw) for cam, hw in cams.items()},
         "chunk_size": chunk,
         "normalization": norm,

@@ -11,6 +11,11 @@ to and tracks progress on; `rewind.keyframes.recovery_slots`), ``manual`` (an an
 feature at each slot frame is the policy's encoder feature (the same one the safeguard matches
 online); templates are chosen per slot by the paper's KDE rule (`rewind.templates`). The DB pins
 the policy digest. The annotations used are written next to it (``annotations.json``).
+
+``--out <artifacts>/checkpoint-dbs/<name>`` (``checkpoint_db.json`` + ``checkpoint_db.safetensors``)
+is then, as it is, the checkpoint DB ``<name>`` of a safeguard whose
+``REWIND_SAFEGUARD_ARTIFACTS_DIR`` is ``<artifacts>``, and what
+``rewind push checkpoint-db <name> <dir>`` uploads to the admin.
 """
 
 from __future__ import annotations

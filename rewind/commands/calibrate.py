@@ -7,13 +7,18 @@ Reads the records `rewind rollout --out` wrote (torch-free), keeps the successfu
 replays their chunks through TIDE exactly as the online session computes it (normalized by the
 policy's action scale, aggregation as recorded) and writes one `Calibration` JSON per mode into
 ``--out``: ``pooled.json`` (per-step alpha, the paper) and ``episode_max.json`` (per-episode
-alpha) by default. Every calibration pins the policy digest; records from another policy are
-refused.
+alpha) by default, plus ``calibration.json``, a copy of the first mode's. Every calibration pins
+the policy digest; records from another policy are refused.
+
+``--out <artifacts>/calibrations/<name>`` is then, as it is, the calibration ``<name>`` of a
+safeguard whose ``REWIND_SAFEGUARD_ARTIFACTS_DIR`` is ``<artifacts>`` (it reads
+``calibration.json``), and what ``rewind push calibration <name> <dir>`` uploads to the admin.
 
 With ``--detectors progress,change`` (any of tide, progress, change) and ``--db`` (the
 checkpoint DB the session will track, e.g. the recovery DB), it writes ``detectors.json``
-instead: the product default's detector suite (`rewind.detectors`), each detector's threshold a
-split-conformal bound on the successes' per-episode maxima, ``--alpha-total`` split evenly.
+instead (and as ``calibration.json``): the product default's detector suite
+(`rewind.detectors`), each detector's threshold a split-conformal bound on the successes'
+per-episode maxima, ``--alpha-total`` split evenly.
 """
 
 from __future__ import annotations
@@ -37,6 +42,8 @@ if TYPE_CHECKING:
     from rewind.tide import TideSettings
 
 MODES = ("pooled", "episode_max", "time_varying")
+# The file name the safeguard's artifacts directory and the admin take a calibration version as.
+ARTIFACT_FILE = "calibration.json"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -47,7 +54,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--modes", default="pooled,episode_max", help=f"comma-separated, from {MODES}")
     parser.add_argument("--ema", type=float, default=0.0, help="TIDE smoothing (calibrate what you alarm on)")
     parser.add_argument("--step-decay", type=float, default=None)
-    parser.add_argument("--out", required=True, type=Path, help="directory for <mode>.json")
+    parser.add_argument(
+        "--out",
+        required=True,
+        type=Path,
+        help="directory for <mode>.json and calibration.json (e.g. artifacts/calibrations/NAME)",
+    )
     parser.add_argument(
         "--detectors", default=None, help="write detectors.json for these (tide,progress,change)"
     )
@@ -110,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
             raise SystemExit(str(exc)) from None
         args.out.mkdir(parents=True, exist_ok=True)
         cal.save(args.out / "detectors.json")
+        cal.save(args.out / ARTIFACT_FILE)
         assert cal.detectors is not None
         for e in cal.detectors.entries:
             Console().print(
@@ -135,6 +148,8 @@ def run(args: argparse.Namespace) -> int:
                 source_episodes=[r.meta.episode_index for r in ok],
             )
         cal.save(args.out / f"{m}.json")
+        if m == modes[0]:
+            cal.save(args.out / ARTIFACT_FILE)
         note = (
             " (no finite threshold: too few scores for this alpha)"
             if caught or not math.isfinite(cal.threshold)

@@ -25,6 +25,7 @@ from rewind.cli import main
 from rewind.observation import Observation
 from rewind.policies import CheckpointError, load_policy, read_spec
 from rewind.policies.lerobot_act import LeRobotACTPolicy
+from rewind.policies.lerobot_format import NormMode
 from rewind.policies.lerobot_import import LeRobotImportError, Names, import_lerobot
 from services.common.channel import aio_channel
 from services.common.convert import encode_observation
@@ -114,6 +115,12 @@ def test_the_imported_spec_describes_the_lerobot_policy(tmp_path: Path) -> None:
 def test_import_is_deterministic_and_the_digest_pins_the_weights(tmp_path: Path) -> None:
     case = FIXTURES / "state_env"
     a = _import(case, tmp_path / "a")
+    policy = load_policy(a)
+    assert isinstance(policy, LeRobotACTPolicy)
+    # LeRobot's default ACT map leaves environment_state unnormalized although its stats are saved.
+    assert policy.normalization.environment_state is not None
+    assert policy.normalization.environment_state.mode is NormMode.IDENTITY
+    assert policy.normalization.state.mode is NormMode.MEAN_STD
     b = _import(case, tmp_path / "b")
     assert read_spec(a).digest == read_spec(b).digest
     weights = bytearray((a / "model.safetensors").read_bytes())

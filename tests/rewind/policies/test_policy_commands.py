@@ -76,6 +76,8 @@ def test_rollout_then_calibrate(tmp_path: Path, tiny_sim_policy: Path) -> None:
     per_episode = Calibration.load(out / "episode_max.json")
     assert per_episode.n_scores == 2
     assert not np.isfinite(per_episode.threshold)  # 2 scores cannot support alpha 0.1
+    # The directory is a calibration as the safeguard's artifacts directory and the admin take it.
+    assert (out / "calibration.json").read_bytes() == (out / "pooled.json").read_bytes()
 
 
 def test_rollout_replaces_the_records_of_a_longer_earlier_run(tmp_path: Path, tiny_sim_policy: Path) -> None:
