@@ -32,10 +32,14 @@ KINDS = {
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("kind", choices=sorted(KINDS))
     parser.add_argument("name", help="artifact name the safeguard is asked for (e.g. --calibration NAME)")
-    parser.add_argument("path", type=Path, help="directory with the kind's files (a calibration: or its JSON)")
+    parser.add_argument(
+        "path", type=Path, help="directory with the kind's files (a calibration: or its JSON)"
+    )
     parser.add_argument("--admin", required=True, help="admin service URL, e.g. http://127.0.0.1:8000")
     parser.add_argument("--alias", default=None, help="move this alias (e.g. production) to the new version")
-    parser.add_argument("--token-file", type=Path, default=None, help="bearer token file (else $REWIND_TOKEN)")
+    parser.add_argument(
+        "--token-file", type=Path, default=None, help="bearer token file (else $REWIND_TOKEN)"
+    )
     parser.add_argument("--timeout", type=float, default=30.0, help="seconds")
 
 

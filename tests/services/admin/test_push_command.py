@@ -58,7 +58,9 @@ def test_push_uploads_both_kinds_and_moves_the_alias(
     assert len(_versions(admin, "calibrations", "pick")) == 1
 
     db_dir = artifacts / "checkpoint-dbs" / "pick"
-    assert main(["push", "checkpoint-db", "pick", str(db_dir), "--admin", admin.url, "--alias", "staging"]) == 0
+    assert (
+        main(["push", "checkpoint-db", "pick", str(db_dir), "--admin", admin.url, "--alias", "staging"]) == 0
+    )
     files = {f: (db_dir / f).read_bytes() for f in ("checkpoint_db.json", "checkpoint_db.safetensors")}
     info = httpx.get(f"{admin.url}/v1/checkpoint-dbs/pick/versions/staging").json()
     assert info["version"] == artifact_digest(files)
