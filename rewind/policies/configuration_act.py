@@ -1,6 +1,7 @@
 """Hyperparameters of ACT (CVAE) and ACT with a flow-matching head.
 
-The defaults are sized for training on a 2-core CPU (FACTS §3): d_model 128, 4 encoder layers,
+The defaults are sized for training on a 2-core CPU (one state-only training step ~40 ms there,
+a ResNet18 one ~0.7 s): d_model 128, 4 encoder layers,
 chunk 50. The GPU-scale settings of the ACT paper and its reference implementations are
 `ACTConfig.gpu_reference()`: d_model 512, 8 heads, FFN 3200, 4 encoder layers, chunk 100,
 ResNet18 backbone, lr 1e-5, batch 8 (see `TrainConfig`).
@@ -47,7 +48,7 @@ class ACTConfig:
     n_heads: int = 8
     dim_feedforward: int = 512
     n_encoder_layers: int = 4
-    n_decoder_layers: int = 1  # the reference code effectively uses one decoder layer (FACTS §2)
+    n_decoder_layers: int = 1  # the original ACT code effectively uses one decoder layer (LeRobot's default)
     dropout: float = 0.1
     # CVAE
     latent_dim: int = 32

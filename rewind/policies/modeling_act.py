@@ -4,7 +4,11 @@ Encoder tokens, in order: [latent (CVAE only), state, environment state (optiona
 tokens]. The 1-D tokens get learned position embeddings; image tokens (backbone feature map ->
 1x1 conv -> flattened per camera) get fixed 2-D sinusoidal ones. Position embeddings are added
 to queries and keys of every attention layer, never to values (DETR). The decoder is DETR-style:
-K learned queries cross-attend to the encoder output; one decoder layer by default (FACTS §2).
+K learned queries cross-attend to the encoder output; one decoder layer by default (the original
+ACT code builds seven but, through a bug, runs only the first; LeRobot's ACT defaults to one).
+
+This is Rewind's own layout (its parameter names are not LeRobot's): a LeRobot-trained ACT is
+converted by `rewind import-lerobot` and runs as `rewind.policies.lerobot_act`.
 
 CVAE head (ACT_CVAE): at training a transformer over [cls, state, a_1..a_K] gives the mean and
 log-variance of the latent; at inference the latent is zero. Loss = masked L1 + kl_weight * KL.
