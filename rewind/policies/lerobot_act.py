@@ -237,13 +237,14 @@ class _ACT(nn.Module):
         self.encoder_1d_feature_pos_embed = nn.Embedding(2 + (1 if cfg.environment_state_dim else 0), d)
         self.decoder_pos_embed = nn.Embedding(cfg.chunk_size, d)
         self.action_head = nn.Linear(d, cfg.action_dim)
-        self._pos_2d: dict[tuple[int, int], Tensor] = {}
+        # Fixed per feature-map size (LeRobot recomputes it every call); made once per device.
+        self._pos_2d: dict[tuple[int, int, str], Tensor] = {}
 
     def _camera_pos(self, h: int, w: int, device: torch.device) -> Tensor:
-        key = (h, w)
+        key = (h, w, str(device))
         if key not in self._pos_2d:
-            self._pos_2d[key] = sinusoidal_2d(h, w, self.cfg.d_model // 2)
-        return self._pos_2d[key].to(device)
+            self._pos_2d[key] = sinusoidal_2d(h, w, self.cfg.d_model // 2).to(device)
+        return self._pos_2d[key]
 
     def forward(self, state: Tensor, env: Tensor | None, images: Sequence[Tensor]) -> tuple[Tensor, Tensor]:
         """Normalized state (B, S), env (B, E) | None, images [(B, 3, H_c, W_c)] normalized floats ->
