@@ -21,7 +21,8 @@ norm variant (3 encoder and 3 decoder layers, all of which LeRobot runs; pre-nor
 ends in a LayerNorm; GELU; a VAE encoder of another depth; MIN_MAX normalization; chunk 100),
 no VAE at all, and one and two cameras with the ResNet18 backbone (chunk 30). ``--unseen`` makes
 configurations the tests were not written against (two cameras of different sizes with
-environment state at chunk 100, QUANTILES statistics, a wider transformer), for
+environment state at chunk 100, QUANTILES statistics, a wider transformer, LeRobot's default
+size with two cameras of 240x320 and 120x160; about 200 MB, never committed), for
 ``REWIND_LEROBOT_FIXTURES=<dir> pytest tests/rewind/policies/test_lerobot_import.py``.
 """
 
@@ -114,6 +115,15 @@ UNSEEN: dict[str, dict[str, object]] = {
         },
         "norm": {"STATE": "QUANTILES", "ACTION": "QUANTILE10", "ENV": "MIN_MAX"},
     },
+    # LeRobot's default ACT size (dim 512, FFN 3200, 4 + 1 layers, 4 VAE layers, chunk 100), two arms.
+    "unseen_default_size_bimanual": {
+        "state": 14,
+        "action": 14,
+        "env": 0,
+        "cameras": {"cam_high": (240, 320), "cam_left_wrist": (120, 160)},
+        "chunk": 100,
+        "full_size": True,
+    },
     "unseen_camera_min_max_chunk100": {
         "state": 6,
         "action": 6,
@@ -158,7 +168,7 @@ def build_case(name: str, spec: dict[str, object], out: Path, seed: int) -> None
     # environment_state goes in unnormalized although its statistics are saved; cases may override.
     overrides: dict[str, str] = spec.get("norm", {})
     chunk = int(spec["chunk"])
-    kwargs = {**TINY, **spec.get("act", {})}
+    kwargs = {**({} if spec.get("full_size") else TINY), **spec.get("act", {})}
     cfg = ACTConfig(
         input_features=inputs,
         output_features=outputs,
