@@ -465,6 +465,12 @@ class SafeguardSession:
         return not isinstance(self._agg, ActionQueue) or self._agg.needs_chunk
 
     @property
+    def ladder_rung(self) -> int:
+        """The recovery ladder's rung of the latest respawn target (0: the latest valid
+        checkpoint; each alarm soon after a respawn goes one lower). 0 off the ladder."""
+        return self._rung
+
+    @property
     def wants_feature(self) -> bool:
         """Whether the next ``step`` uses a feature even without a chunk (tracking during a
         respawn trajectory): a caller that can should query the policy then too."""

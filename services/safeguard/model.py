@@ -36,6 +36,8 @@ class SessionMeta:
     """What a session pinned when it was opened; never changes afterwards.
 
     overrides: (key, value) pairs applied to the safeguard configuration, in request order.
+    slot_names: the checkpoint DB's slot names, in the order of the trace's similarities (so a
+        view can label them without fetching the DB); () in records written before they were kept.
     """
 
     session_id: str
@@ -47,6 +49,15 @@ class SessionMeta:
     mode: SessionMode
     overrides: tuple[tuple[str, OverrideValue], ...]
     created_unix_ms: int
+    slot_names: tuple[str, ...] = ()
+
+    @property
+    def control_hz(self) -> float:
+        """The control rate the session was opened with (30 Hz unless pinned by an override)."""
+        for key, value in self.overrides:
+            if key == "control_hz" and not isinstance(value, str | bool):
+                return float(value)
+        return 30.0
 
     def to_json(self) -> str:
         return json.dumps(
@@ -61,6 +72,7 @@ class SessionMeta:
                 # Tagged so that a bool or an int never comes back as a float.
                 "overrides": [[k, type(v).__name__, v] for k, v in self.overrides],
                 "created_unix_ms": self.created_unix_ms,
+                "slot_names": list(self.slot_names),
             },
             separators=(",", ":"),
             allow_nan=False,
@@ -84,6 +96,7 @@ class SessionMeta:
                 mode=SessionMode(int(d["mode"])),
                 overrides=tuple(overrides),
                 created_unix_ms=int(d["created_unix_ms"]),
+                slot_names=tuple(str(n) for n in d.get("slot_names", ())),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"malformed session metadata: {exc!r}") from exc
@@ -130,6 +143,14 @@ class TraceEntry:
     """One decision as the sessions view plots it.
 
     similarities: (S,) slot similarities; tide and threshold may be NaN / +inf (JSON: null / "inf").
+    progress_s, change: the progress clock (s since the last slot progress) and the sudden-change
+        score this step (NaN when undefined).
+    respawn_slot: the target slot of a respawn that starts this step (-1: the start pose; -2: no
+        respawn starts); respawn_slot_name its name; respawn_steps the trajectory's length in
+        control steps; rung the recovery ladder's rung it was taken from (0: the latest valid
+        checkpoint, each failed recovery one lower).
+    event: ``EventKind`` value when this step is an operator event (alarm, respawn, fallback,
+        hold), else "".
     """
 
     step_index: int
@@ -141,6 +162,13 @@ class TraceEntry:
     unix_ms: int
     reason: str = ""
     detector: str = ""  # which detectors fired ("" when none)
+    progress_s: float = math.nan
+    change: float = math.nan
+    respawn_slot: int = -2
+    respawn_slot_name: str = ""
+    respawn_steps: int = 0
+    rung: int = 0
+    event: str = ""
 
     def to_json(self) -> str:
         return json.dumps(
@@ -154,6 +182,13 @@ class TraceEntry:
                 self.unix_ms,
                 self.reason,
                 self.detector,
+                _num(self.progress_s),
+                _num(self.change),
+                self.respawn_slot,
+                self.respawn_slot_name,
+                self.respawn_steps,
+                self.rung,
+                self.event,
             ],
             separators=(",", ":"),
             allow_nan=False,
@@ -164,6 +199,10 @@ class TraceEntry:
         fields = json.loads(text)
         step, kind, tide, threshold, failing, sims, unix_ms, reason = fields[:8]
         detector = fields[8] if len(fields) > 8 else ""  # entries written before the detector suite
+        # Entries written before the operator view stop at the detector.
+        progress_s, change, slot, slot_name, steps, rung, event = (
+            fields[9:16] if len(fields) >= 16 else (None, None, -2, "", 0, 0, "")
+        )
         return cls(
             int(step),
             TraceKind(int(kind)),
@@ -174,6 +213,13 @@ class TraceEntry:
             int(unix_ms),
             str(reason),
             str(detector),
+            _unnum(progress_s),
+            _unnum(change),
+            int(slot),
+            str(slot_name),
+            int(steps),
+            int(rung),
+            str(event),
         )
 
 
@@ -207,3 +253,97 @@ class StoredSession:
     summary: SessionSummary
     last_step: int
     updated_unix_ms: int
+
+
+class EventKind(enum.StrEnum):
+    """Steps an operator wants to see: one structured log line each, kept with the history.
+
+    alarm: a detector fired and the answer was to keep acting (monitor mode, the post-respawn
+        cooldown, or no slot has peaked with no_peak_policy=act).
+    respawn: a respawn trajectory starts (target slot, ladder rung, trajectory length).
+    fallback: the safeguard answered with less than its normal plan: a respawn to the start pose
+        although the configured target is a checkpoint (the ladder ran out of valid slots), or a
+        trajectory row served without a feature because inference failed mid-trajectory.
+    hold: the first step of a hold (a run of HOLD decisions with one reason is one event).
+    """
+
+    ALARM = "alarm"
+    RESPAWN = "respawn"
+    FALLBACK = "fallback"
+    HOLD = "hold"
+
+
+class Label(enum.StrEnum):
+    """An operator's verdict on a completed episode (calibration from the fleet uses successes)."""
+
+    SUCCESS = "success"
+    FAILURE = "failure"
+
+
+def event_fields(entry: TraceEntry, session_id: str) -> dict[str, object]:
+    """The structured fields of an event step, as logged and as the history lists them
+    (non-finite numbers as null / "inf", so the dict is strict JSON)."""
+    return {
+        "event": entry.event,
+        "session_id": session_id,
+        "step": entry.step_index,
+        "unix_ms": entry.unix_ms,
+        "decision": entry.kind.name,
+        "detector": entry.detector,
+        "tide": _num(entry.tide),
+        "threshold": _num(entry.threshold),
+        "progress_s": _num(entry.progress_s),
+        "change_score": _num(entry.change),
+        "target_slot": entry.respawn_slot if entry.respawn_slot > -2 else None,
+        "target_slot_name": entry.respawn_slot_name or None,
+        "trajectory_steps": entry.respawn_steps or None,
+        "rung": entry.rung if entry.respawn_slot > -2 else None,
+        "reason": entry.reason,
+    }
+
+
+@dataclass(frozen=True, slots=True)
+class HistoryRecord:
+    """A completed session as the history keeps it: what it pinned, its final summary, when it
+    closed, and the operator's label (None: not labelled yet). The trace is read separately."""
+
+    meta: SessionMeta
+    summary: SessionSummary
+    epoch: int
+    last_step: int
+    closed_unix_ms: int
+    label: Label | None = None
+    labelled_unix_ms: int = 0
+
+    @property
+    def outcome(self) -> str:
+        """The label, or "unlabelled"."""
+        return "unlabelled" if self.label is None else self.label.value
+
+
+@dataclass(frozen=True, slots=True)
+class HistoryQuery:
+    """A history filter; every criterion is optional and all given ones must hold.
+
+    calibration: matches the pinned calibration's name or its sha-256 version. outcome: a
+    `Label` value or "unlabelled". since/until: closing time bounds in unix ms (inclusive).
+    """
+
+    robot_id: str | None = None
+    policy_id: str | None = None
+    calibration: str | None = None
+    outcome: str | None = None
+    since_unix_ms: int | None = None
+    until_unix_ms: int | None = None
+    limit: int = 100
+
+    def matches(self, rec: HistoryRecord) -> bool:
+        m = rec.meta
+        return (
+            (self.robot_id is None or m.robot_id == self.robot_id)
+            and (self.policy_id is None or m.policy_id == self.policy_id)
+            and (self.calibration is None or self.calibration in (m.calibration.name, m.calibration.version))
+            and (self.outcome is None or rec.outcome == self.outcome)
+            and (self.since_unix_ms is None or rec.closed_unix_ms >= self.since_unix_ms)
+            and (self.until_unix_ms is None or rec.closed_unix_ms <= self.until_unix_ms)
+        )

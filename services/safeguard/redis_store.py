@@ -7,6 +7,11 @@ Layout (both keys share the ``{session_id}`` hash tag, so one script touches one
     <prefix>:s:{<id>}:trace  list of TraceEntry JSON, capped
     <prefix>:sessions        sorted set id -> created ms (listing only; members whose hash
                              expired are dropped when listed)
+    <prefix>:h:{<id>}        hash of a completed session: meta, epoch, the summary fields,
+                             last_step, closed_ms, label, labelled_ms (no state)
+    <prefix>:h:{<id>}:trace  its trace (the live list, renamed on close)
+    <prefix>:history         sorted set id -> closed ms; retention trims it (count, age) and the
+                             history keys expire after the age limit
 
 A commit is one EVALSHA round trip: check ``version``, write the step, bump ``version``, refresh
 both TTLs. Redis replication is asynchronous, so a failover can lose acknowledged writes; the
@@ -27,13 +32,22 @@ from redis.exceptions import ConnectionError as RedisConnectionError
 from redis.exceptions import RedisError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 
-from services.safeguard.model import SessionMeta, SessionSummary, StoredSession, TraceEntry
+from services.safeguard.model import (
+    HistoryQuery,
+    HistoryRecord,
+    Label,
+    SessionMeta,
+    SessionSummary,
+    StoredSession,
+    TraceEntry,
+)
 from services.safeguard.store import (
     Commit,
     SessionNotFound,
     SessionStore,
     StoreUnavailable,
     VersionConflict,
+    check_retention,
     now_unix_ms,
 )
 
@@ -69,6 +83,43 @@ redis.call('PEXPIRE', KEYS[1], ARGV[1])
 return -1
 """
 
+# KEYS: live hash, live trace, history hash, history trace. ARGV: closed ms, keep ('1'/'0'),
+# history ttl ms ('0': none). Returns the live fields (as HMGET _FIELDS + _FIELDS_TAIL) or nil.
+_ARCHIVE = """
+local v = redis.call('HMGET', KEYS[1], 'meta', 'version', 'epoch', 'steps', 'alarms', 'respawns',
+  'holds', 'max_tide', 'last_step', 'updated_ms')
+if not v[1] or not v[2] then return false end
+redis.call('DEL', KEYS[1])
+if ARGV[2] ~= '1' then
+  redis.call('DEL', KEYS[2])
+  return v
+end
+redis.call('DEL', KEYS[3], KEYS[4])
+redis.call('HSET', KEYS[3], 'meta', v[1], 'epoch', v[3] or '1', 'steps', v[4] or '0', 'alarms', v[5] or '0',
+  'respawns', v[6] or '0', 'holds', v[7] or '0', 'max_tide', v[8] or '0', 'last_step', v[9] or '-1',
+  'closed_ms', ARGV[1], 'label', '', 'labelled_ms', 0)
+if redis.call('EXISTS', KEYS[2]) == 1 then redis.call('RENAME', KEYS[2], KEYS[4]) end
+if tonumber(ARGV[3]) > 0 then
+  redis.call('PEXPIRE', KEYS[3], ARGV[3])
+  redis.call('PEXPIRE', KEYS[4], ARGV[3])
+else
+  redis.call('PERSIST', KEYS[4])
+end
+return v
+"""
+
+# KEYS: history hash. ARGV: label ('' clears), labelled ms. 0: no such session.
+_LABEL = """
+if redis.call('EXISTS', KEYS[1]) == 0 then return 0 end
+redis.call('HSET', KEYS[1], 'label', ARGV[1], 'labelled_ms', ARGV[2])
+return 1
+"""
+
+_HISTORY_FIELDS = (
+    b"meta", b"epoch", b"steps", b"alarms", b"respawns", b"holds", b"max_tide", b"last_step",
+    b"closed_ms", b"label", b"labelled_ms",
+)  # fmt: skip
+
 _FIELDS = (b"meta", b"version", b"epoch", b"steps", b"alarms", b"respawns", b"holds", b"max_tide")
 _FIELDS_TAIL = (b"last_step", b"updated_ms")
 
@@ -86,9 +137,15 @@ class RedisSessionStore(SessionStore):
         trace_length: int,
         timeout_s: float = 0.25,
         prefix: str = "rewind",
+        history_max_sessions: int = 1000,
+        history_max_age_s: float | None = None,
     ) -> None:
         if ttl_s <= 0 or trace_length < 1 or timeout_s <= 0:
             raise ValueError("ttl_s and timeout_s must be > 0, trace_length >= 1")
+        check_retention(history_max_sessions, history_max_age_s)
+        self._history_max = history_max_sessions
+        self._history_age_ms = 0 if history_max_age_s is None else int(history_max_age_s * 1000)
+        self._history_index = f"{prefix}:history"
         self._client: aioredis.Redis = aioredis.Redis.from_url(
             url,
             socket_timeout=timeout_s,
@@ -102,9 +159,15 @@ class RedisSessionStore(SessionStore):
         self._index = f"{prefix}:sessions"
         self._commit = self._client.register_script(_COMMIT)
         self._create = self._client.register_script(_CREATE)
+        self._archive = self._client.register_script(_ARCHIVE)
+        self._label = self._client.register_script(_LABEL)
 
     def _keys(self, session_id: str) -> tuple[str, str]:
         h = f"{self._prefix}:s:{{{session_id}}}"
+        return h, f"{h}:trace"
+
+    def _history_keys(self, session_id: str) -> tuple[str, str]:
+        h = f"{self._prefix}:h:{{{session_id}}}"
         return h, f"{h}:trace"
 
     async def _call(self, coro: Any) -> Any:
@@ -223,6 +286,116 @@ class RedisSessionStore(SessionStore):
         if not exists:
             raise SessionNotFound(session_id)
         return [TraceEntry.from_json(x) for x in items]
+
+    async def archive(self, session_id: str) -> StoredSession:
+        h, t = self._keys(session_id)
+        hh, ht = self._history_keys(session_id)
+        now = now_unix_ms()
+        keep = self._history_max > 0
+        values = await self._call(
+            self._archive(keys=[h, t, hh, ht], args=[now, "1" if keep else "0", self._history_age_ms])
+        )
+        await self._call(self._client.zrem(self._index, session_id))
+        if not values:
+            raise SessionNotFound(session_id)
+        if keep:
+            await self._call(self._client.zadd(self._history_index, {session_id: now}))
+            await self._prune_history(now)
+        return self._record(list(values), b"")
+
+    async def _prune_history(self, now_ms: int) -> None:
+        drop: list[bytes] = []
+        if self._history_age_ms:
+            drop += await self._call(
+                self._client.zrangebyscore(self._history_index, "-inf", f"({now_ms - self._history_age_ms}")
+            )
+        excess = (
+            int(await self._call(self._client.zcard(self._history_index))) - len(drop) - self._history_max
+        )
+        if excess > 0:
+            oldest = await self._call(self._client.zrange(self._history_index, 0, excess + len(drop) - 1))
+            drop += [sid for sid in oldest if sid not in drop]
+        if not drop:
+            return
+        async with self._client.pipeline(transaction=False) as pipe:
+            for sid in drop:
+                pipe.delete(*self._history_keys(sid.decode()))
+            pipe.zrem(self._history_index, *drop)
+            await self._call(pipe.execute())
+
+    @staticmethod
+    def _history_record(values: list[bytes | None]) -> HistoryRecord:
+        meta, epoch, steps, alarms, respawns, holds, max_tide, last_step, closed, label, labelled = values
+        if meta is None or closed is None:
+            raise StoreUnavailable("history hash without meta/closed_ms: not written by this store")
+        return HistoryRecord(
+            meta=SessionMeta.from_json(meta),
+            summary=SessionSummary(
+                steps=int(steps or 0),
+                alarms=int(alarms or 0),
+                respawns=int(respawns or 0),
+                holds=int(holds or 0),
+                max_tide=float(max_tide or 0.0),
+            ),
+            epoch=int(epoch or 1),
+            last_step=int(last_step if last_step is not None else -1),
+            closed_unix_ms=int(closed),
+            label=Label(label.decode()) if label else None,
+            labelled_unix_ms=int(labelled or 0),
+        )
+
+    async def list_history(self, query: HistoryQuery) -> list[HistoryRecord]:
+        if self._history_age_ms:
+            await self._prune_history(now_unix_ms())
+        hi = "+inf" if query.until_unix_ms is None else query.until_unix_ms
+        lo = "-inf" if query.since_unix_ms is None else query.since_unix_ms
+        ids = await self._call(self._client.zrevrangebyscore(self._history_index, hi, lo))
+        out: list[HistoryRecord] = []
+        gone: list[bytes] = []
+        for start in range(0, len(ids), 200):
+            batch = ids[start : start + 200]
+            async with self._client.pipeline(transaction=False) as pipe:
+                for sid in batch:
+                    pipe.hmget(self._history_keys(sid.decode())[0], list(_HISTORY_FIELDS))
+                rows = await self._call(pipe.execute())
+            for sid, values in zip(batch, rows, strict=True):
+                if values[0] is None:
+                    gone.append(sid)
+                    continue
+                rec = self._history_record(values)
+                if query.matches(rec):
+                    out.append(rec)
+                    if len(out) >= query.limit:
+                        break
+            if len(out) >= query.limit:
+                break
+        if gone:
+            await self._call(self._client.zrem(self._history_index, *gone))
+        return out
+
+    async def history(self, session_id: str) -> HistoryRecord:
+        hh, _ = self._history_keys(session_id)
+        values = await self._call(self._client.hmget(hh, list(_HISTORY_FIELDS)))
+        if values[0] is None:
+            raise SessionNotFound(session_id)
+        return self._history_record(values)
+
+    async def history_trace(self, session_id: str, limit: int = 100_000) -> list[TraceEntry]:
+        hh, ht = self._history_keys(session_id)
+        async with self._client.pipeline(transaction=False) as pipe:
+            pipe.exists(hh)
+            pipe.lrange(ht, -max(limit, 1), -1)
+            exists, items = await self._call(pipe.execute())
+        if not exists:
+            raise SessionNotFound(session_id)
+        return [TraceEntry.from_json(x) for x in items]
+
+    async def set_label(self, session_id: str, label: Label | None) -> HistoryRecord:
+        hh, _ = self._history_keys(session_id)
+        args: list[str | int] = ["", 0] if label is None else [label.value, now_unix_ms()]
+        if not int(await self._call(self._label(keys=[hh], args=args))):
+            raise SessionNotFound(session_id)
+        return await self.history(session_id)
 
     async def ping(self) -> None:
         await self._call(self._client.ping())

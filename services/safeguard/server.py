@@ -23,13 +23,20 @@ SERVICE_NAME = sg_pb2.DESCRIPTOR.services_by_name["SafeguardService"].full_name
 
 def create_store(settings: SafeguardSettings) -> SessionStore:
     if settings.state_url == "memory://":
-        return MemorySessionStore(ttl_s=settings.session_ttl_s, trace_length=settings.trace_length)
+        return MemorySessionStore(
+            ttl_s=settings.session_ttl_s,
+            trace_length=settings.trace_length,
+            history_max_sessions=settings.history_max_sessions,
+            history_max_age_s=settings.history_max_age_s,
+        )
     return RedisSessionStore(
         settings.state_url,
         ttl_s=settings.session_ttl_s,
         trace_length=settings.trace_length,
         timeout_s=settings.store_timeout_s,
         prefix=settings.redis_prefix,
+        history_max_sessions=settings.history_max_sessions,
+        history_max_age_s=settings.history_max_age_s,
     )
 
 

@@ -28,7 +28,7 @@ import numpy.typing as npt
 from rewind.api.v1 import types_pb2
 from rewind.conformal import Calibration
 from rewind.policies.base import PolicySpec
-from rewind.safeguard import Decision, DecisionKind, SafeguardConfig, SafeguardSession
+from rewind.safeguard import Decision, DecisionKind, RespawnTarget, SafeguardConfig, SafeguardSession
 from rewind.templates import CheckpointDB
 from services.common.artifacts import ArtifactKind
 from services.common.convert import ConversionError, decode_state
@@ -40,6 +40,7 @@ from services.safeguard.artifacts import (
 )
 from services.safeguard.inference_client import InferenceClient, InferenceError, InferenceFailure
 from services.safeguard.model import (
+    EventKind,
     OverrideValue,
     SessionMeta,
     SessionMode,
@@ -47,6 +48,7 @@ from services.safeguard.model import (
     StoredSession,
     TraceEntry,
     TraceKind,
+    event_fields,
 )
 from services.safeguard.store import (
     Commit,
@@ -113,6 +115,7 @@ class _Live:
         "artifacts",
         "core",
         "epoch",
+        "last_hold",
         "last_step",
         "meta",
         "position_idx",
@@ -134,6 +137,8 @@ class _Live:
         self.position_idx: npt.NDArray[np.intp] | None = None
         # Set when a commit could not be confirmed: the core may be ahead of the store.
         self.stale = False
+        # The reason of the hold in progress (None: not holding), so a hold is one event.
+        self.last_hold: str | None = None
 
     def refresh(self, core: SafeguardSession, rec: StoredSession) -> None:
         self.core = core
@@ -209,6 +214,7 @@ class SessionManager:
             mode=req.mode,
             overrides=overrides,
             created_unix_ms=now_unix_ms(),
+            slot_names=tuple(db.slot_names),
         )
         artifacts = self._artifacts(meta, db, cal)
         core = self._new_core(meta, artifacts)
@@ -285,7 +291,7 @@ class SessionManager:
 
     async def close(self, session_id: str) -> SessionSummary:
         try:
-            rec = await self._store(self.store.delete(session_id))
+            rec = await self._store(self.store.archive(session_id))
         except SessionNotFound:
             raise SessionError(ErrorKind.NOT_FOUND, f"no session {session_id!r}") from None
         self._live.pop(session_id, None)
@@ -407,7 +413,10 @@ class SessionManager:
                     if not needs_chunk:
                         # Mid-trajectory the feature only feeds the tracker: the planned row
                         # does not depend on it, so the trajectory goes on without it.
-                        return await self._advance(live, None, None, position, step_index, t0, inference_ms)
+                        return await self._advance(
+                            live, None, None, position, step_index, t0, inference_ms,
+                            fallback=f"trajectory row without a feature: {exc}",
+                        )  # fmt: skip
                     return await self._service_hold(live, position, step_index, str(exc), t0, inference_ms)
                 if pred.policy_digest != live.meta.policy_digest:
                     return await self._service_hold(
@@ -481,6 +490,8 @@ class SessionManager:
         step_index: int,
         t0: float,
         inference_ms: float,
+        *,
+        fallback: str = "",
     ) -> StepResult:
         monitor = live.meta.mode is SessionMode.MONITOR
         sims = self._monitor_sims(live, feature) if monitor else None
@@ -502,16 +513,8 @@ class SessionManager:
             hold=decision.kind is DecisionKind.HOLD,
             tide=decision.tide,
         )
-        if decision.detector and (decision.respawn is not None or decision.kind is DecisionKind.HOLD):
-            log.info(
-                "failure flagged",
-                extra={
-                    "session_id": live.meta.session_id, "step": step_index, "detector": decision.detector,
-                    "decision": decision.kind.name, "reason": decision.reason,
-                },
-            )  # fmt: skip
         state = live.core.to_bytes() if self.store.holds_state else None
-        hold = await self._commit(live, state, summary, step_index, decision, position)
+        hold = await self._commit(live, state, summary, step_index, decision, position, fallback)
         if hold is not None:
             decision = hold
         return self._result(live, decision, t0, inference_ms)
@@ -546,9 +549,11 @@ class SessionManager:
         step_index: int,
         decision: Decision,
         position: F32,
+        fallback: str = "",
     ) -> Decision | None:
         """Commit one step; on failure returns the HOLD to answer instead (None: committed)."""
         sid = live.meta.session_id
+        plan = decision.respawn
         trace = TraceEntry(
             step_index=step_index,
             kind=_kind(decision.kind),
@@ -557,8 +562,15 @@ class SessionManager:
             failing=decision.failing,
             similarities=tuple(float(s) for s in decision.similarities),
             unix_ms=now_unix_ms(),
-            reason=decision.reason,
+            reason=decision.reason if not fallback else f"{decision.reason}; {fallback}".lstrip("; "),
             detector=decision.detector,
+            progress_s=decision.progress_s,
+            change=decision.change,
+            respawn_slot=-2 if plan is None else plan.slot_index,
+            respawn_slot_name="" if plan is None else plan.slot_name,
+            respawn_steps=0 if plan is None else int(plan.trajectory.shape[0]),
+            rung=live.core.ladder_rung if plan is not None else 0,
+            event=self._event(live, decision, fallback),
         )
         commit = Commit(live.version, live.epoch, state, summary, step_index, trace)
         try:
@@ -573,7 +585,40 @@ class SessionManager:
             return await self._on_conflict(live, conflict, position)
         live.summary = summary
         live.last_step = step_index
+        live.last_hold = decision.reason if decision.kind is DecisionKind.HOLD else None
+        if trace.event:
+            self._log_event(live, trace)
         return None
+
+    @staticmethod
+    def _event(live: _Live, decision: Decision, fallback: str) -> str:
+        """Which `EventKind` this step is ("" for none); see `EventKind` for the definitions."""
+        plan = decision.respawn
+        if plan is not None:
+            to_start = (
+                plan.slot_index == -1 and live.artifacts.config.respawn_target is not RespawnTarget.START
+            )
+            return EventKind.FALLBACK.value if to_start else EventKind.RESPAWN.value
+        if decision.kind is DecisionKind.HOLD:
+            return EventKind.HOLD.value if live.last_hold != decision.reason else ""
+        if fallback:
+            return EventKind.FALLBACK.value
+        return EventKind.ALARM.value if decision.failing else ""
+
+    @staticmethod
+    def _log_event(live: _Live, entry: TraceEntry) -> None:
+        """One structured line per event: the session, step, detector, scores, the thresholds
+        they met (TIDE's in force this step; the suite's calibrated ones, before stage scales),
+        and the respawn target."""
+        fields = event_fields(entry, live.meta.session_id)
+        thresholds: dict[str, float | str | None] = {"tide": fields["threshold"]}  # type: ignore[dict-item]
+        suite = live.artifacts.calibration.detectors
+        if suite is not None:
+            for e in suite.entries:
+                thresholds[e.detector.value] = e.threshold if math.isfinite(e.threshold) else "inf"
+        fields["thresholds"] = thresholds
+        fields["robot_id"] = live.meta.robot_id
+        log.info("safeguard %s", entry.event, extra=fields)
 
     async def _on_conflict(self, live: _Live, conflict: VersionConflict, position: F32) -> Decision:
         sid = live.meta.session_id

@@ -22,13 +22,20 @@ class SafeguardSettings(GrpcServiceSettings):
         and ``<dir>/calibrations/<name>/calibration.json``, one version per name, which is also
         its ``production`` alias.
     cache_dir: where fetched artifacts are kept by digest (None: memory only).
+    trace_length: decisions kept per session, live and in the history (18 000: ten minutes at
+        30 Hz, the full trace of any ordinary episode; a longer one keeps its last ten minutes).
+    history_max_sessions / history_max_age_s: a closed session stays in the history, with its
+        trace and label, until it is one of more than ``history_max_sessions`` (the oldest go
+        first) or older than ``history_max_age_s`` (None: no age limit). 0 sessions: no history.
     """
 
     model_config = SettingsConfigDict(env_prefix="REWIND_SAFEGUARD_", extra="ignore")
 
     state_url: str = "memory://"
     session_ttl_s: float = Field(default=600.0, gt=0)
-    trace_length: int = Field(default=900, ge=1)
+    trace_length: int = Field(default=18_000, ge=1)
+    history_max_sessions: int = Field(default=200, ge=0)
+    history_max_age_s: float | None = Field(default=7 * 24 * 3600.0, gt=0)
     # A store that does not answer within this makes the step a HOLD (it must fit a 33 ms tick).
     store_timeout_s: float = Field(default=0.25, gt=0)
     redis_prefix: str = "rewind"

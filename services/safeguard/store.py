@@ -6,6 +6,10 @@ another writer got there first, or when the store lost writes and went back in t
 tells the two apart (found > expected: another replica advanced; found < expected or gone: lost
 or stale state) and never acts on state it cannot vouch for. Abandoned sessions expire (TTL).
 
+Closing a session moves it to the history (`archive`): its record and full trace stay readable,
+an operator can label it, and retention drops the oldest beyond a count and those older than an
+age. The live session is gone from the live listing in the same operation.
+
 `services.safeguard.redis_store.RedisSessionStore` implements the same contract over Redis.
 """
 
@@ -13,10 +17,19 @@ from __future__ import annotations
 
 import abc
 import collections
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
-from services.safeguard.model import SessionMeta, SessionSummary, StoredSession, TraceEntry
+from services.safeguard.model import (
+    HistoryQuery,
+    HistoryRecord,
+    Label,
+    SessionMeta,
+    SessionSummary,
+    StoredSession,
+    TraceEntry,
+)
 
 
 class StoreError(Exception):
@@ -92,6 +105,27 @@ class SessionStore(abc.ABC):
         """The last ``limit`` decisions, oldest first; raises `SessionNotFound`."""
 
     @abc.abstractmethod
+    async def archive(self, session_id: str) -> StoredSession:
+        """Close a session into the history (record and trace kept, state dropped), returning its
+        last record; raises `SessionNotFound`. With history retention 0 it is simply deleted."""
+
+    @abc.abstractmethod
+    async def list_history(self, query: HistoryQuery) -> list[HistoryRecord]:
+        """Completed sessions matching ``query``, most recently closed first."""
+
+    @abc.abstractmethod
+    async def history(self, session_id: str) -> HistoryRecord:
+        """A completed session; raises `SessionNotFound`."""
+
+    @abc.abstractmethod
+    async def history_trace(self, session_id: str, limit: int = 100_000) -> list[TraceEntry]:
+        """A completed session's trace (its last ``limit`` steps), oldest first; raises `SessionNotFound`."""
+
+    @abc.abstractmethod
+    async def set_label(self, session_id: str, label: Label | None) -> HistoryRecord:
+        """Label a completed session (None clears the label); raises `SessionNotFound`."""
+
+    @abc.abstractmethod
     async def ping(self) -> None:
         """Raises `StoreUnavailable` when the store cannot serve."""
 
@@ -133,12 +167,24 @@ class MemorySessionStore(SessionStore):
 
     holds_state = False
 
-    def __init__(self, *, ttl_s: float, trace_length: int) -> None:
+    def __init__(
+        self,
+        *,
+        ttl_s: float,
+        trace_length: int,
+        history_max_sessions: int = 1000,
+        history_max_age_s: float | None = None,
+    ) -> None:
         if ttl_s <= 0 or trace_length < 1:
             raise ValueError("ttl_s must be > 0 and trace_length >= 1")
+        check_retention(history_max_sessions, history_max_age_s)
         self._ttl_s = ttl_s
         self._trace_length = trace_length
         self._entries: dict[str, _Entry] = {}
+        self._history_max = history_max_sessions
+        self._history_age_ms = None if history_max_age_s is None else int(history_max_age_s * 1000)
+        # Insertion order is closing order: the oldest first.
+        self._history: dict[str, tuple[HistoryRecord, list[TraceEntry]]] = {}
 
     def _live(self, session_id: str) -> _Entry:
         entry = self._entries.get(session_id)
@@ -208,5 +254,58 @@ class MemorySessionStore(SessionStore):
         entries = self._live(session_id).trace
         return list(entries)[-limit:] if limit < len(entries) else list(entries)
 
+    def _prune_history(self) -> None:
+        if self._history_age_ms is not None:
+            horizon = now_unix_ms() - self._history_age_ms
+            for sid in [sid for sid, (rec, _) in self._history.items() if rec.closed_unix_ms < horizon]:
+                del self._history[sid]
+        while len(self._history) > self._history_max:
+            del self._history[next(iter(self._history))]
+
+    async def archive(self, session_id: str) -> StoredSession:
+        entry = self._live(session_id)
+        del self._entries[session_id]
+        rec = entry.record(with_state=False)
+        if self._history_max > 0:
+            done = HistoryRecord(rec.meta, rec.summary, rec.epoch, rec.last_step, now_unix_ms())
+            self._history[session_id] = (done, list(entry.trace))
+            self._prune_history()
+        return rec
+
+    def _done(self, session_id: str) -> tuple[HistoryRecord, list[TraceEntry]]:
+        self._prune_history()
+        found = self._history.get(session_id)
+        if found is None:
+            raise SessionNotFound(session_id)
+        return found
+
+    async def list_history(self, query: HistoryQuery) -> list[HistoryRecord]:
+        self._prune_history()
+        out: list[HistoryRecord] = []
+        for rec, _ in reversed(self._history.values()):
+            if query.matches(rec):
+                out.append(rec)
+                if len(out) >= query.limit:
+                    break
+        return out
+
+    async def history(self, session_id: str) -> HistoryRecord:
+        return self._done(session_id)[0]
+
+    async def history_trace(self, session_id: str, limit: int = 100_000) -> list[TraceEntry]:
+        trace = self._done(session_id)[1]
+        return trace[-limit:] if limit < len(trace) else list(trace)
+
+    async def set_label(self, session_id: str, label: Label | None) -> HistoryRecord:
+        rec, trace = self._done(session_id)
+        rec = dataclasses.replace(rec, label=label, labelled_unix_ms=now_unix_ms() if label else 0)
+        self._history[session_id] = (rec, trace)
+        return rec
+
     async def ping(self) -> None:
         return None
+
+
+def check_retention(max_sessions: int, max_age_s: float | None) -> None:
+    if max_sessions < 0 or (max_age_s is not None and not max_age_s > 0):
+        raise ValueError("history_max_sessions must be >= 0 and history_max_age_s > 0 (or None)")
