@@ -149,6 +149,9 @@ class Calibration:
     policy_digest: content digest of the policy the scores came from.
     source_episodes: indices of the calibration episodes.
     detectors: the detector suite it alarms on (None: TIDE alone at ``threshold``, as before).
+    scores: the scores ``threshold`` was taken over (pooled: per-step TIDE; episode_max: the
+        per-episode maxima; time_varying: the per-episode band exceedances), so a reader can see
+        the distribution behind the bound; () in files written before they were kept.
     band_mean, band_scale: (L,) float64 mu_t and sigma_t (time_varying only, else None);
         steps beyond L use the last entry.
     """
@@ -165,9 +168,13 @@ class Calibration:
     band_mean: F64 | None = None
     band_scale: F64 | None = None
     detectors: DetectorSet | None = None
+    scores: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "mode", CalibrationMode(self.mode))
+        object.__setattr__(self, "scores", tuple(float(x) for x in self.scores))
+        if not all(math.isfinite(x) for x in self.scores):
+            raise ValueError("calibration scores must be finite")
         object.__setattr__(self, "source_episodes", tuple(int(e) for e in self.source_episodes))
         if not (0.0 < self.alpha < 1.0):
             raise ValueError(f"alpha must be in (0, 1), got {self.alpha}")
@@ -243,6 +250,8 @@ class Calibration:
         }
         if self.detectors is not None:
             doc["detectors"] = self.detectors.to_dict()
+        if self.scores:
+            doc["scores"] = list(self.scores)
         return json.dumps(doc, indent=1, allow_nan=False)
 
     @classmethod
@@ -257,10 +266,11 @@ class Calibration:
             "format", "mode", "alpha", "n_scores", "threshold", "trim", "chunk_size",
             "policy_digest", "source_episodes", "statistic", "band_mean", "band_scale",
         }  # fmt: skip
-        # "detectors" (the detector suite) is optional: files written before it still load.
-        if set(doc) - {"detectors"} != expected:
+        # "detectors" (the detector suite) and "scores" are optional: older files still load.
+        optional = {"detectors", "scores"}
+        if set(doc) - optional != expected:
             raise ValueError(
-                f"calibration keys differ from the format: {sorted((set(doc) - {'detectors'}) ^ expected)}"
+                f"calibration keys differ from the format: {sorted((set(doc) - optional) ^ expected)}"
             )
         st = doc["statistic"]
         if not isinstance(st, dict):
@@ -288,6 +298,7 @@ class Calibration:
                 band_mean=None if bm is None else np.asarray([_decode_float(x) for x in bm]),
                 band_scale=None if bs is None else np.asarray([_decode_float(x) for x in bs]),
                 detectors=DetectorSet.from_dict(doc["detectors"]) if "detectors" in doc else None,
+                scores=tuple(float(x) for x in doc.get("scores", ())),
             )
         except (KeyError, TypeError) as exc:
             raise ValueError(f"malformed calibration: {exc!r}") from exc
@@ -349,12 +360,12 @@ def calibrate(
         raise ValueError(f"{len(source_episodes)} source episode ids for {len(arrays)} series")
 
     def make(
-        n: int, threshold: float, band_mean: F64 | None = None, band_scale: F64 | None = None
+        scores: F64, threshold: float, band_mean: F64 | None = None, band_scale: F64 | None = None
     ) -> Calibration:
         return Calibration(
             mode=mode,
             alpha=alpha,
-            n_scores=n,
+            n_scores=int(scores.size),
             threshold=threshold,
             trim=trim,
             tide=tide,
@@ -363,14 +374,15 @@ def calibrate(
             source_episodes=tuple(source_episodes),
             band_mean=band_mean,
             band_scale=band_scale,
+            scores=tuple(scores.tolist()),
         )
 
     if mode is CalibrationMode.POOLED:
         scores = pooled_scores(arrays, trim)
-        return make(scores.size, conformal_threshold(scores, alpha))
+        return make(scores, conformal_threshold(scores, alpha))
     if mode is CalibrationMode.EPISODE_MAX:
         scores = episode_max_scores(arrays, trim)
-        return make(scores.size, conformal_threshold(scores, alpha))
+        return make(scores, conformal_threshold(scores, alpha))
     if len(arrays) < 2:
         raise ValueError("time_varying calibration needs at least 2 episodes (fit and calibration splits)")
     if not 0.0 < fit_fraction < 1.0:
@@ -398,4 +410,4 @@ def calibrate(
     idx = np.maximum.accumulate(idx)
     first = int(np.argmax(defined))
     idx = np.where(idx < 0, first, idx)
-    return make(len(exceed), h, mean[idx], scale[idx])
+    return make(np.asarray(exceed, dtype=np.float64), h, mean[idx], scale[idx])

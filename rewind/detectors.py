@@ -52,6 +52,7 @@ class DetectorThreshold:
 
     alpha: its share of the episode-level budget. n_scores: calibration episodes behind it.
     alpha_effective: 1/(n+1) when n episodes could not support alpha (the largest score is used).
+    scores: the per-episode maxima the bound was taken over (() where not recorded).
     """
 
     detector: Detector
@@ -59,9 +60,13 @@ class DetectorThreshold:
     alpha: float
     n_scores: int
     alpha_effective: float
+    scores: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "detector", Detector(self.detector))
+        object.__setattr__(self, "scores", tuple(float(x) for x in self.scores))
+        if not all(math.isfinite(x) for x in self.scores):
+            raise ValueError(f"{self.detector.value}: scores must be finite")
         if math.isnan(self.threshold):
             raise ValueError(f"{self.detector.value}: threshold must not be NaN")
         if not 0.0 < self.alpha < 1.0 or not 0.0 < self.alpha_effective < 1.0:
@@ -152,6 +157,7 @@ class DetectorSet:
                     "alpha": e.alpha,
                     "n_scores": e.n_scores,
                     "alpha_effective": e.alpha_effective,
+                    **({"scores": list(e.scores)} if e.scores else {}),
                 }
                 for e in self.entries
             ],
@@ -174,6 +180,7 @@ class DetectorSet:
                         alpha=float(e["alpha"]),
                         n_scores=int(e["n_scores"]),
                         alpha_effective=float(e["alpha_effective"]),
+                        scores=tuple(float(x) for x in e.get("scores", ())),
                     )
                 )
             return cls(
@@ -517,7 +524,7 @@ def fit_threshold(detector: Detector, maxima: npt.ArrayLike, alpha: float) -> De
     if m.size < 1 or not np.isfinite(m).all():
         raise ValueError(f"{detector.value}: need finite per-episode maxima from at least one episode")
     q, eff = conformal_threshold_or_max(m, alpha)
-    return DetectorThreshold(detector, q, alpha, m.size, eff)
+    return DetectorThreshold(detector, q, alpha, m.size, eff, tuple(m.tolist()))
 
 
 def first_alarm_step(

@@ -12,7 +12,14 @@ from services.common.logging import configure_logging
 def main() -> None:
     settings = AdminSettings()
     configure_logging(settings.log_level, json_format=settings.log_json)
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_config=None)
+    # Live views hold server-sent-event streams open: a stop waits for them only briefly.
+    uvicorn.run(
+        create_app(settings),
+        host=settings.host,
+        port=settings.port,
+        log_config=None,
+        timeout_graceful_shutdown=5,
+    )
 
 
 if __name__ == "__main__":

@@ -1,5 +1,6 @@
 """The admin HTTP API (FastAPI): artifact versions and aliases, server-side checkpoint-DB builds
-as background jobs, the sessions view, health, metrics.
+as background jobs, the operator's view (live sessions, history, artifact pages:
+`services.admin.views`), health, metrics, and its API docs served from local assets.
 
 Thin: requests are parsed here, `publish` validates and stores, `BuildRunner` builds, the session
 store is read.
@@ -17,8 +18,10 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 from fastapi import Depends, FastAPI, File, Form, HTTPException, Request, Response, UploadFile
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, PlainTextResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from starlette.concurrency import run_in_threadpool
 
@@ -26,15 +29,16 @@ from rewind.templates import TemplateMode
 from services.admin.builds import BuildRejected, BuildRunner, BuildSpec, resolve_under_roots
 from services.admin.catalog import Catalog, Conflict, NotFound, publish
 from services.admin.jobs import LOST, JobStatus, JobStore
-from services.admin.metrics import Metrics
+from services.admin.metrics import CONTENT_TYPE, Metrics
 from services.admin.settings import AdminSettings
+from services.admin.views import create_views
 from services.common.artifacts import NAME_RE, VERSION_RE, ArtifactInvalid, ArtifactKind
-from services.safeguard.model import StoredSession, TraceEntry
+from services.safeguard.model import HistoryQuery, StoredSession, TraceEntry
 from services.safeguard.redis_store import RedisSessionStore
 from services.safeguard.store import SessionNotFound, SessionStore, StoreUnavailable
 
 log = logging.getLogger(__name__)
-_VIEW = Path(__file__).with_name("sessions.html")
+_STATIC = Path(__file__).with_name("static")
 # Module level so FastAPI can resolve the annotation (postponed annotations cannot see closures).
 _BEARER = HTTPBearer(auto_error=False, description="Bearer token (REWIND_ADMIN_AUTH_TOKEN)")
 Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_BEARER)]
@@ -161,7 +165,10 @@ def create_app(settings: AdminSettings, *, session_store: SessionStore | None = 
         version="1",
         description="Checkpoint DBs and calibrations as immutable sha-256 versions with aliases; sessions view.",
         lifespan=lifespan,
+        docs_url=None,  # served below from the vendored assets: /docs works offline
+        redoc_url=None,
     )
+    app.mount("/static", StaticFiles(directory=_STATIC), name="static")
 
     def _authorized(creds: HTTPAuthorizationCredentials | None) -> None:
         if token is None:
@@ -265,9 +272,41 @@ def create_app(settings: AdminSettings, *, session_store: SessionStore | None = 
                 gauges["rewind_sessions_live"] = ("Live safeguard sessions.", len(sessions))
                 for k, v in total.items():
                     gauges[f"rewind_session_{k}"] = (f"Sum of {k} over live sessions.", v)
+                done = await s.list_history(HistoryQuery(limit=100_000))
+                gauges["rewind_sessions_history"] = ("Completed sessions kept in the history.", len(done))
+                gauges["rewind_sessions_history_labelled"] = (
+                    "Completed sessions with a label.",
+                    sum(r.label is not None for r in done),
+                )
             except StoreUnavailable:
                 gauges["rewind_session_store_up"] = ("Whether the session store answered.", 0)
-        return PlainTextResponse(metrics.render(gauges), media_type="text/plain; version=0.0.4")
+        return PlainTextResponse(metrics.render(gauges), media_type=CONTENT_TYPE)
+
+    @app.get("/docs", include_in_schema=False)
+    def docs() -> HTMLResponse:
+        return get_swagger_ui_html(
+            openapi_url=app.openapi_url or "/openapi.json",
+            title=f"{app.title} - API",
+            swagger_js_url="/static/swagger-ui/swagger-ui-bundle.js",
+            swagger_css_url="/static/swagger-ui/swagger-ui.css",
+            swagger_favicon_url="/static/swagger-ui/favicon-32x32.png",
+        )
+
+    @app.get("/redoc", include_in_schema=False)
+    def redoc() -> HTMLResponse:
+        return get_redoc_html(
+            openapi_url=app.openapi_url or "/openapi.json",
+            title=f"{app.title} - ReDoc",
+            redoc_js_url="/static/redoc/redoc.standalone.js",
+            redoc_favicon_url="/static/swagger-ui/favicon-32x32.png",
+            with_google_fonts=False,
+        )
+
+    # History, the live stream, artifact details and the pages (before /v1/sessions/{id} and
+    # /v1/{kind}, which would match /v1/sessions/history and /v1/sessions/stream).
+    app.include_router(
+        create_views(store=store, catalog=catalog, session_json=_session_json, read=Read, write=Write)
+    )
 
     # --- sessions view (before /v1/{kind}, which would match /v1/sessions) ------------------------------------------------------------------------
     @app.get("/v1/sessions", tags=["sessions"], dependencies=[Read])
@@ -409,9 +448,5 @@ def create_app(settings: AdminSettings, *, session_store: SessionStore | None = 
     def delete_alias(request: Request, kind: ArtifactKind, name: str, alias: str) -> Response:
         catalog(request).delete_alias(kind, name, alias)
         return Response(status_code=204)
-
-    @app.get("/", response_class=HTMLResponse, include_in_schema=False)
-    def view() -> HTMLResponse:
-        return HTMLResponse(_VIEW.read_text(encoding="utf-8"))
 
     return app

@@ -38,6 +38,9 @@ class SessionMeta:
     overrides: (key, value) pairs applied to the safeguard configuration, in request order.
     slot_names: the checkpoint DB's slot names, in the order of the trace's similarities (so a
         view can label them without fetching the DB); () in records written before they were kept.
+    detectors: (name, threshold) of each detector the calibration alarms on (TIDE alone:
+        ``(("tide", q),)``), so a view can draw each score against its bound; thresholds of a
+        suite with per-stage scales are in units of the stage's scale.
     """
 
     session_id: str
@@ -50,6 +53,7 @@ class SessionMeta:
     overrides: tuple[tuple[str, OverrideValue], ...]
     created_unix_ms: int
     slot_names: tuple[str, ...] = ()
+    detectors: tuple[tuple[str, float], ...] = ()
 
     @property
     def control_hz(self) -> float:
@@ -73,6 +77,7 @@ class SessionMeta:
                 "overrides": [[k, type(v).__name__, v] for k, v in self.overrides],
                 "created_unix_ms": self.created_unix_ms,
                 "slot_names": list(self.slot_names),
+                "detectors": [[name, _num(thr)] for name, thr in self.detectors],
             },
             separators=(",", ":"),
             allow_nan=False,
@@ -97,6 +102,7 @@ class SessionMeta:
                 overrides=tuple(overrides),
                 created_unix_ms=int(d["created_unix_ms"]),
                 slot_names=tuple(str(n) for n in d.get("slot_names", ())),
+                detectors=tuple((str(n), _unnum(t)) for n, t in d.get("detectors", ())),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"malformed session metadata: {exc!r}") from exc

@@ -215,6 +215,9 @@ class SessionManager:
             overrides=overrides,
             created_unix_ms=now_unix_ms(),
             slot_names=tuple(db.slot_names),
+            detectors=tuple((e.detector.value, e.threshold) for e in cal.detectors.entries)
+            if cal.detectors is not None
+            else (("tide", cal.threshold),),
         )
         artifacts = self._artifacts(meta, db, cal)
         core = self._new_core(meta, artifacts)

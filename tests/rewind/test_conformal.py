@@ -172,3 +172,23 @@ def test_calibration_validation() -> None:
     q = TideSettings(np.ones(2, np.float32), aggregation=Aggregation.QUEUE, n_execute=10)
     with pytest.raises(ValueError, match="n_execute"):
         Calibration("pooled", 0.1, 1, 1.0, 0, q, 10, "p")
+
+
+def test_calibration_keeps_its_scores_and_older_files_load():
+    import json as _json
+
+    from rewind.conformal import Calibration as _Cal
+    from rewind.conformal import calibrate as _calibrate
+    from rewind.tide import TideSettings as _Tide
+
+    series = [np.linspace(0, 1, 50) * (1 + 0.1 * e) for e in range(9)]
+    cal = _calibrate(series, tide=_Tide(action_scale=np.ones(2, np.float32)), chunk_size=4, policy_digest="d",
+                     alpha=0.2, trim=5, mode="episode_max")  # fmt: skip
+    assert len(cal.scores) == cal.n_scores == 9
+    assert cal.threshold in cal.scores
+    assert _Cal.from_json(cal.to_json()) == cal
+    doc = _json.loads(cal.to_json())
+    del doc["scores"]
+    older = _Cal.from_json(_json.dumps(doc))
+    assert older.scores == ()
+    assert older.threshold == cal.threshold

@@ -200,7 +200,7 @@ async def test_safeguard_fetches_pinned_versions_from_the_admin(admin, tmp_path,
             assert (await c.get("/v1/sessions/nope")).status_code == 404
             page = await c.get("/")
             assert page.status_code == 200
-            assert "<canvas" in page.text
+            assert 'id="tide-plot"' in page.text
             assert "rewind_session_steps 20" in (await c.get("/metrics")).text
     finally:
         view.stop()

@@ -5,6 +5,7 @@ and the full trace, filters, labels, retention by count and by age; and the safe
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import logging
 import math
@@ -246,3 +247,26 @@ async def test_safeguard_logs_one_event_per_respawn_and_keeps_it_in_the_history(
         assert logged["thresholds"]["tide"] == pytest.approx(r.threshold)
     finally:
         await server.stop(0)
+
+
+def test_records_written_before_the_operator_view_still_load():
+    old = TraceEntry.from_json('[4,2,0.3,0.25,true,[0.5,0.1],1234,"why","tide"]')
+    assert (old.step_index, old.kind, old.detector, old.event, old.respawn_slot) == (
+        4,
+        TraceKind.RESPAWN,
+        "tide",
+        "",
+        -2,
+    )
+    assert math.isnan(old.progress_s)
+    new = TraceEntry.from_json(old.to_json())
+    assert new.to_json() == old.to_json()
+    m = meta("m" * 32)
+    doc = json.loads(m.to_json())
+    del doc["slot_names"], doc["detectors"]
+    back = SessionMeta.from_json(json.dumps(doc))
+    assert back.slot_names == ()
+    assert back.detectors == ()
+    assert back.control_hz == 20.0
+    with_inf = SessionMeta.from_json(dataclasses.replace(m, detectors=(("tide", math.inf),)).to_json())
+    assert with_inf.detectors == (("tide", math.inf),)
