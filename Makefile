@@ -9,8 +9,9 @@ STAMP := $(VENV)/.setup-stamp
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 # Debian packages: Mesa for headless MuJoCo, Redis for the session store and its tests,
-# docker-compose (v1) to validate the compose file without a Docker engine.
-APT_PACKAGES := libosmesa6 libegl1 libgl1 libglx-mesa0 libegl-mesa0 redis-server docker-compose
+# docker-compose (v1) to validate the compose file without a Docker engine, Chromium and its
+# WebDriver for the admin pages' browser test (the test never downloads a browser).
+APT_PACKAGES := libosmesa6 libegl1 libgl1 libglx-mesa0 libegl-mesa0 redis-server docker-compose chromium chromium-driver
 TORCH_PIN := torch==2.13.0
 
 .PHONY: help setup lint typecheck proto proto-check test test-fast demo bench artifacts evidence clean
