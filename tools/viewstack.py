@@ -196,6 +196,7 @@ def headless_chromium(exits: ExitStack, *, width: int = 1280, height: int = 1000
         f"--user-data-dir={profile}", f"--window-size={width},{height}",
     ):  # fmt: skip
         opts.add_argument(arg)
+    opts.set_capability("goog:loggingPrefs", {"browser": "SEVERE"})  # JavaScript errors, failed loads
     os.environ.setdefault("SE_OFFLINE", "true")  # Selenium Manager must not look anything up
     driver = webdriver.Chrome(options=opts, service=Service(executable_path=str(CHROMEDRIVER)))
     exits.callback(driver.quit)

@@ -265,12 +265,12 @@ class EventKind(enum.StrEnum):
     """Steps an operator wants to see: one structured log line each, kept with the history.
 
     alarm: a detector fired and the answer was to keep acting (monitor mode, the post-respawn
-        cooldown, or no slot has peaked with no_peak_policy=act).
+        cooldown, or no slot has peaked with no_peak_policy=act); a run of flagged steps is one.
     respawn: a respawn trajectory starts (target slot, ladder rung, trajectory length).
     fallback: the safeguard answered with less than its normal plan: a respawn to the start pose
         although the configured target is a checkpoint (the ladder ran out of valid slots), or a
         trajectory row served without a feature because inference failed mid-trajectory.
-    hold: the first step of a hold (a run of HOLD decisions with one reason is one event).
+    hold: the first step of a hold (a run of HOLD decisions is one event, with the reason it began with).
     """
 
     ALARM = "alarm"

@@ -115,6 +115,7 @@ class _Live:
         "artifacts",
         "core",
         "epoch",
+        "last_failing",
         "last_hold",
         "last_step",
         "meta",
@@ -137,8 +138,10 @@ class _Live:
         self.position_idx: npt.NDArray[np.intp] | None = None
         # Set when a commit could not be confirmed: the core may be ahead of the store.
         self.stale = False
-        # The reason of the hold in progress (None: not holding), so a hold is one event.
+        # The reason the hold in progress began with (None: not holding): a hold is one event.
         self.last_hold: str | None = None
+        # Whether the last committed step was flagged: a run of flagged steps is one alarm event.
+        self.last_failing = False
 
     def refresh(self, core: SafeguardSession, rec: StoredSession) -> None:
         self.core = core
@@ -588,7 +591,11 @@ class SessionManager:
             return await self._on_conflict(live, conflict, position)
         live.summary = summary
         live.last_step = step_index
-        live.last_hold = decision.reason if decision.kind is DecisionKind.HOLD else None
+        live.last_failing = decision.failing
+        if decision.kind is not DecisionKind.HOLD:
+            live.last_hold = None
+        elif live.last_hold is None:
+            live.last_hold = decision.reason
         if trace.event:
             self._log_event(live, trace)
         return None
@@ -603,10 +610,10 @@ class SessionManager:
             )
             return EventKind.FALLBACK.value if to_start else EventKind.RESPAWN.value
         if decision.kind is DecisionKind.HOLD:
-            return EventKind.HOLD.value if live.last_hold != decision.reason else ""
+            return EventKind.HOLD.value if live.last_hold is None else ""
         if fallback:
             return EventKind.FALLBACK.value
-        return EventKind.ALARM.value if decision.failing else ""
+        return EventKind.ALARM.value if decision.failing and not live.last_failing else ""
 
     @staticmethod
     def _log_event(live: _Live, entry: TraceEntry) -> None:

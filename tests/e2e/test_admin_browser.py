@@ -32,11 +32,15 @@ def view(tmp_path_factory):
 
 
 def wait_for(driver, what, predicate, timeout_s=WAIT_S):
-    from selenium.common.exceptions import TimeoutException
+    from selenium.common.exceptions import StaleElementReferenceException, TimeoutException
     from selenium.webdriver.support.ui import WebDriverWait
 
+    # The live list is redrawn on every message: an element read mid-redraw is retried.
+    wait = WebDriverWait(
+        driver, timeout_s, poll_frequency=0.2, ignored_exceptions=(StaleElementReferenceException,)
+    )
     try:
-        return WebDriverWait(driver, timeout_s, poll_frequency=0.2).until(lambda d: predicate(d))
+        return wait.until(lambda d: predicate(d))
     except TimeoutException:
         raise AssertionError(f"the page never showed {what}") from None
 
@@ -62,12 +66,14 @@ def test_live_view_follows_a_disturbed_episode_into_the_history(view):
     )
     client = stack.run_client(root / "run", robot_id="browser-arm")
     try:
-        row = wait_for(
+        sid, text = wait_for(
             driver, "the session in the live list",
-            lambda d: d.find_elements("css selector", "#live-sessions tbody tr[data-session-id]"),
+            lambda d: d.execute_script(
+                "const r = document.querySelector('#live-sessions tbody tr[data-session-id]');"
+                "return r ? [r.dataset.sessionId, r.textContent] : null"
+            ),
         )  # fmt: skip
-        sid = row[0].get_attribute("data-session-id")
-        assert "browser-arm" in row[0].text
+        assert "browser-arm" in text
         first = wait_for(driver, "the first points of the plot", lambda d: points(d) or None)
         wait_for(driver, "the plot gaining points", lambda d: points(d) > first)
         # The knock is detected, and the respawn drawn with its target and trajectory length.
@@ -112,6 +118,14 @@ def test_live_view_follows_a_disturbed_episode_into_the_history(view):
     )
     assert points(driver) == summary["steps"]
     assert markers(driver, "#tide-plot g.marker.respawn")[0]["step"] == respawns[0]["step"]
+    # An operator labels the episode (the admin here takes writes without a token).
+    driver.find_element("id", "mark-success").click()
+    wait_for(driver, "the label", lambda d: d.find_element("id", "label").text == "success")
+    driver.get(stack.admin_url + "/history?outcome=success")
+    wait_for(driver, "the labelled session under its outcome",
+             lambda d: d.find_elements("css selector", f'#history tr[data-session-id="{sid}"]'))  # fmt: skip
+    errors = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
+    assert errors == [], errors
 
     # /docs renders with the vendored Swagger UI: every resource came from the admin itself.
     driver.get(stack.admin_url + "/docs")

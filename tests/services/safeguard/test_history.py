@@ -270,3 +270,51 @@ def test_records_written_before_the_operator_view_still_load():
     assert back.control_hz == 20.0
     with_inf = SessionMeta.from_json(dataclasses.replace(m, detectors=(("tide", math.inf),)).to_json())
     assert with_inf.detectors == (("tide", math.inf),)
+
+
+@pytest.mark.parametrize(
+    ("mode", "overrides", "jump_at", "expected"),
+    [
+        # monitor: a run of flagged steps is one alarm, the answer stays ACT
+        (2, (), 45, [("alarm", "ACT", "")]),
+        # no slot has peaked at step 3 and the policy is to hold: one hold event for the whole hold
+        (1, (("respawn_target", "latest_peaked"), ("no_peak_policy", "hold")), 3, [("hold", "HOLD", "")]),
+        # the ladder has no valid checkpoint yet: the start pose is its fallback
+        (1, (("respawn_target", "ladder"),), 3, [("fallback", "RESPAWN", "start")]),
+    ],
+)
+async def test_alarm_hold_and_fallback_events(mode, overrides, jump_at, expected, tmp_path, caplog):
+    setup = local_setup(tmp_path / "artifacts", DIGEST, chunk_size=8, action_dim=4, feature_dim=12)
+    server = create_server(SafeguardSettings(port=0, artifacts_dir=setup.root))
+    await server.start()
+    caplog.set_level(logging.INFO, logger="services.safeguard.sessions")
+    try:
+        async with aio_channel(server.address) as ch:
+            stub = sg_grpc.SafeguardServiceStub(ch)
+            opened = await stub.OpenSession(
+                sg_pb2.OpenSessionRequest(
+                    robot_id="arm", checkpoint_db="db", calibration="cal", mode=mode,
+                    config_overrides=[sg_pb2.ConfigOverride(key=k, string_value=v) for k, v in overrides],
+                )
+            )  # fmt: skip
+            sid = opened.session_id
+            for t, (c, f, p) in enumerate(episode(setup, 80, jump_at=jump_at)):
+                await stub.Evaluate(
+                    sg_pb2.EvaluateRequest(
+                        session_id=sid, step_index=t, chunk=encode_tensor(c), feature=encode_tensor(f),
+                        proprio=encode_tensor(p),
+                    )
+                )  # fmt: skip
+            await stub.CloseSession(sg_pb2.CloseSessionRequest(session_id=sid))
+        trace = await server.manager.store.history_trace(sid)
+        events = [e for e in trace if e.event]
+        assert [(e.event, e.kind.name, e.respawn_slot_name) for e in events] == expected
+        assert events[0].step_index >= jump_at
+        assert events[0].detector == "tide"
+        assert sum(e.failing for e in trace) >= 1
+        if expected[0][0] == "hold":
+            assert sum(e.kind.name == "HOLD" for e in trace) > 1  # held for many steps, one event
+        logged = [r for r in caplog.records if r.getMessage().startswith("safeguard ")]
+        assert [r.getMessage() for r in logged] == [f"safeguard {e.event}" for e in events]
+    finally:
+        await server.stop(0)

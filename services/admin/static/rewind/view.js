@@ -31,6 +31,20 @@ const Rewind = (() => {
     return r.status === 204 ? null : r.json();
   }
 
+  // A link that downloads with the bearer token when one is given (a plain link cannot send it).
+  function authLink(a, url, filename) {
+    a.href = url;
+    a.onclick = async ev => {
+      if (!token()) return;
+      ev.preventDefault();
+      const r = await fetch(url, { headers: headers() });
+      if (!r.ok) { alert(url + ": HTTP " + r.status); return; }
+      const obj = URL.createObjectURL(await r.blob()), tmp = document.createElement("a");
+      tmp.href = obj; tmp.download = filename; tmp.click();
+      setTimeout(() => URL.revokeObjectURL(obj), 10000);
+    };
+  }
+
   // Server-sent events over fetch (EventSource cannot send the Authorization header). Calls
   // handlers[event](data) per message until the stream ends or `signal` aborts.
   async function stream(url, handlers, signal) {
@@ -254,5 +268,5 @@ const Rewind = (() => {
 
   function when(ms) { return ms ? new Date(ms).toLocaleString() : "–"; }
 
-  return { getJSON, send, stream, num, fmt, h, plot, sessionPlots, concatTrace, eventsTable, eventsFromTrace, when, COLORS };
+  return { getJSON, send, stream, authLink, num, fmt, h, plot, sessionPlots, concatTrace, eventsTable, eventsFromTrace, when, COLORS };
 })();
