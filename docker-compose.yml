@@ -70,6 +70,8 @@ services:
       REWIND_ADMIN_PORT: "8000"
       REWIND_ADMIN_AUTH_TOKEN: ${REWIND_TOKEN:?set REWIND_TOKEN}
       REWIND_ADMIN_DATA_DIR: /data
+      # The safeguard's Redis: the operator's view (live sessions, history, labels) reads it.
+      REWIND_ADMIN_STATE_URL: redis://redis:6379/0
     volumes:
       - admin-data:/data
     ports:

@@ -48,6 +48,12 @@ spec:
                 configMapKeyRef:
                   name: rewind-config
                   key: REWIND_ADMIN_DATA_DIR
+            # The safeguard's Redis: the operator's view (live sessions, history, labels) reads it.
+            - name: REWIND_ADMIN_STATE_URL
+              valueFrom:
+                configMapKeyRef:
+                  name: rewind-config
+                  key: REWIND_SAFEGUARD_STATE_URL
           readinessProbe:
             httpGet:
               path: /healthz

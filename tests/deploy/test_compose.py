@@ -144,3 +144,8 @@ def test_only_the_inference_image_has_torch(compose):
         assert "torch" not in installs, name
         assert "policy" not in installs, name
         assert "find_spec('torch')" in text, f"{name}: the image should assert that torch is absent"
+
+
+def test_admin_reads_the_safeguards_redis_for_the_operators_view():
+    services = yaml.safe_load(COMPOSE.read_text())["services"]
+    assert services["admin"]["environment"]["REWIND_ADMIN_STATE_URL"] == "redis://redis:6379/0"
