@@ -163,7 +163,10 @@ def create_app(settings: AdminSettings, *, session_store: SessionStore | None = 
     app = FastAPI(
         title="Rewind admin",
         version="1",
-        description="Checkpoint DBs and calibrations as immutable sha-256 versions with aliases; sessions view.",
+        description=(
+            "Checkpoint DBs and calibrations as immutable sha-256 versions with aliases; the operator's view: "
+            "live sessions (server-sent events), the history of completed sessions, labels, artifact details."
+        ),
         lifespan=lifespan,
         docs_url=None,  # served below from the vendored assets: /docs works offline
         redoc_url=None,
