@@ -375,7 +375,7 @@ async def test_metrics_endpoint_counts_steps_decisions_and_respawns(setup):
     assert f'rewind_safeguard_decisions_total{{kind="respawn"}} {n_respawn_rows}' in text
     assert "rewind_safeguard_respawns_total 1" in text
     assert f"rewind_safeguard_alarms_total {sum(r.failing for r in ref)}" in text
-    assert "rewind_safeguard_inference_seconds_count" not in text  # Evaluate runs no inference
+    assert "rewind_safeguard_inference_seconds_count 0.0" in text  # Evaluate runs no inference
 
 
 async def test_paper_preset_respawns_to_the_latest_peaked_slot(safeguard, setup):
