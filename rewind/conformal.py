@@ -6,7 +6,7 @@ Three modes, all computed from TIDE series of successful held-out rollouts (``ti
   each episode, pooled; bounds the per-STEP false-alarm rate by alpha.
 - ``episode_max``: one score per episode, its maximum over the trimmed steps; bounds the
   per-EPISODE false-alarm rate by alpha (900 steps at a per-step alpha of 0.001 would alarm on
-  about 60% of successful episodes, FACTS §1).
+  about 60% of successful episodes if exceedances were independent: 1 - 0.999**900 = 0.59).
 - ``time_varying``: FAIL-Detect's band ``mu_t + h * sigma_t`` (mean curve and max-deviation
   shape fitted on one split, width h conformal on the other).
 

@@ -32,7 +32,8 @@ log = logging.getLogger(__name__)
 FloatArray = npt.NDArray[np.float32]
 Clock = Callable[[], float]
 
-# Joint limits [rad] (FACTS §6, same as the sim arm's MJCF ranges) and gripper opening [m].
+# Joint limits [rad] (the vendor SDK's table in piper_sdk ``piper_param/piper_param_manager.py``, the
+# same as the sim arm's MJCF ranges) and gripper opening [m].
 JOINT_LOWER_RAD = np.array([-2.618, 0.0, -2.967, -1.745, -1.22, -2.094], dtype=np.float64)
 JOINT_UPPER_RAD = np.array([2.618, 3.14, 0.0, 1.745, 1.22, 2.094], dtype=np.float64)
 GRIPPER_MIN_M = 0.0

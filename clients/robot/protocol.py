@@ -1,4 +1,8 @@
-"""AgileX Piper CAN frames: pure encode/decode, no bus and no threads (FACTS §6).
+"""AgileX Piper CAN frames: pure encode/decode, no bus and no threads.
+
+The layouts are the vendor SDK's (github.com/agilexrobotics/piper_sdk: the message classes in
+``piper_sdk/piper_msgs/msg_v2/transmit`` and ``feedback``, the parser in
+``piper_sdk/protocol/protocol_v2/piper_protocol_v2.py``).
 
 Every frame is an 11-bit standard ID with 8 data bytes; multi-byte fields are big-endian. Angles
 travel in 0.001°, gripper stroke in 0.001 mm (1 µm), speeds in 0.001 rad/s, currents in 0.001 A,

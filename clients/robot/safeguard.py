@@ -1,7 +1,8 @@
 """The thin gRPC adapter between the control loop and the safeguard service.
 
 ``SafeguardClient`` opens a session and is a ``Decider``: each call is one unary ``Step`` (unary
-so a load balancer can spread steps across replicas, FACTS §7) with the loop's deadline as both
+so a load balancer can spread steps across replicas: gRPC balances per call, and a stream stays
+on the backend it started on, see grpc/grpc ``doc/load-balancing.md``) with the loop's deadline as both
 the server's budget and the call's gRPC timeout. Wire tensors are validated against the arm
 layout before they become a ``Decision``; anything malformed raises and the loop holds.
 """

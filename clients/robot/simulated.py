@@ -1,6 +1,6 @@
 """A simulated Piper on a python-can bus: for tests and for dry runs without hardware.
 
-It speaks the same frames as the real arm (FACTS §6): publishes status, joint, gripper and
+It speaks the same frames as the real arm (as piper_sdk ``piper_msgs/msg_v2`` defines them): publishes status, joint, gripper and
 motor feedback at ``feedback_hz``; tracks commanded joint and gripper targets with a rate limit
 (rated speed x the commanded speed percent) once its motors are enabled and CAN control was
 selected; honours motor enable (0x471) and emergency stop / resume (0x150); and records every

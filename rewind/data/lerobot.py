@@ -1,6 +1,7 @@
 """LeRobot dataset format v3.0: a streaming writer and a reader into typed ``Episode``s.
 
-Layout (as lerobot 0.6.x writes it, FACTS §4)::
+Layout (as lerobot 0.6.x writes it: the v3.0 path templates ``DEFAULT_DATA_PATH``,
+``DEFAULT_VIDEO_PATH`` and ``DEFAULT_EPISODES_PATH`` in LeRobot's ``src/lerobot/datasets/utils.py``)::
 
     meta/info.json  meta/stats.json  meta/tasks.parquet
     meta/episodes/chunk-000/file-000.parquet     one row per episode

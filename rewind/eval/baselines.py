@@ -1,4 +1,4 @@
-"""Embedding-based failure detectors the paper compares TIDE against (FACTS §5).
+"""Embedding-based failure detectors the paper compares TIDE against (Section V-A, "Baselines for failure detection").
 
 Each detector is fitted on policy encoder features of nominal data (the training
 demonstrations) and scores every step of a rollout; thresholds come from the same conformal

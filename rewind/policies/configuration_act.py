@@ -1,7 +1,8 @@
 """Hyperparameters of ACT (CVAE) and ACT with a flow-matching head.
 
-The defaults are sized for training on a 2-core CPU (FACTS §3): d_model 128, 4 encoder layers,
-chunk 50. The GPU-scale settings of the ACT paper and its reference implementations are
+The defaults are sized for training on a 2-core CPU: d_model 128, 4 encoder layers, chunk 50
+(a state-only training step at batch 8 took about 42 ms on 2 torch threads where we measured it,
+a ResNet18 one about 0.7 s; inference latencies are in ``benchmarks/policy_bench.py``). The GPU-scale settings of the ACT paper and its reference implementations are
 `ACTConfig.gpu_reference()`: d_model 512, 8 heads, FFN 3200, 4 encoder layers, chunk 100,
 ResNet18 backbone, lr 1e-5, batch 8 (see `TrainConfig`).
 """
@@ -47,7 +48,9 @@ class ACTConfig:
     n_heads: int = 8
     dim_feedforward: int = 512
     n_encoder_layers: int = 4
-    n_decoder_layers: int = 1  # the reference code effectively uses one decoder layer (FACTS §2)
+    # The original ACT code runs only its first decoder layer (noted in LeRobot's
+    # policies/act/configuration_act.py; tonyzhaozh/act issue 25), so one layer is the faithful default.
+    n_decoder_layers: int = 1
     dropout: float = 0.1
     # CVAE
     latent_dim: int = 32

@@ -4,7 +4,9 @@ Encoder tokens, in order: [latent (CVAE only), state, environment state (optiona
 tokens]. The 1-D tokens get learned position embeddings; image tokens (backbone feature map ->
 1x1 conv -> flattened per camera) get fixed 2-D sinusoidal ones. Position embeddings are added
 to queries and keys of every attention layer, never to values (DETR). The decoder is DETR-style:
-K learned queries cross-attend to the encoder output; one decoder layer by default (FACTS §2).
+K learned queries cross-attend to the encoder output; one decoder layer by default, because the
+original ACT code only ever runs its first one (noted in LeRobot's ``policies/act/configuration_act.py``,
+see tonyzhaozh/act issue 25).
 
 CVAE head (ACT_CVAE): at training a transformer over [cls, state, a_1..a_K] gives the mean and
 log-variance of the latent; at inference the latent is zero. Loss = masked L1 + kl_weight * KL.

@@ -2,7 +2,8 @@
 
 Each link body's frame is the DH frame of that joint, so MuJoCo's ``qpos`` for joint *i* is the
 angle the real arm reports for joint *i* (the DH angle minus the vendor's offset), and a joint
-vector recorded in sim means the same pose on the robot (FACTS §6).
+vector recorded in sim means the same pose on the robot (DH table and offsets from the vendor SDK,
+piper_sdk ``kinematics/piper_fk.py``, ``C_PiperForwardKinematics``).
 """
 
 from __future__ import annotations

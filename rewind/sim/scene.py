@@ -63,7 +63,8 @@ def build_scene_xml(
     te = [arm_tendon_equality_xml(a.names) for a in arms]
     tendons = "\n".join(t for t, _ in te)
     equalities = "\n".join(e for _, e in te)
-    # Shadows off: with llvmpipe the shadow map costs 60-90 ms a frame (FACTS §3).
+    # Shadows off: with llvmpipe (software GL) the default shadow map cost 60-90 ms a frame where we
+    # measured it, against about 2 ms for a 96x128 frame without (benchmarks/sim_bench.py).
     return f"""
 <mujoco model="{model_name}">
   <compiler angle="radian" autolimits="true"/>

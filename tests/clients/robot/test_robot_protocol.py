@@ -1,4 +1,5 @@
-"""Piper CAN frames: exact bytes, big-endian, 0.001° / 0.001 mm units, signed values (FACTS §6)."""
+"""Piper CAN frames: exact bytes, big-endian, 0.001° / 0.001 mm units, signed values (as the vendor
+SDK piper_sdk ``piper_msgs/msg_v2/transmit`` and ``feedback`` define them)."""
 
 import math
 
