@@ -3,7 +3,9 @@
 Ctrl-C / SIGTERM: the arms hold where they are (motors stay enabled, so nothing falls), the
 session is closed and the program exits. SIGUSR1: emergency stop (0x150) on every arm.
 ``--simulate`` swaps each CAN channel for a simulated Piper on python-can's virtual bus, for a
-dry run of the whole chain without hardware.
+dry run of the whole chain without hardware. ``--resume-estop`` leaves an emergency stop, which
+cuts the arm's motor power for a moment: only for an arm at rest, after the operator confirms it
+is supported (``clients.robot.resume``, docs/robot.md).
 """
 
 from __future__ import annotations
@@ -23,6 +25,13 @@ from clients.robot.cameras import CameraError, OpenCVCamera
 from clients.robot.config import ConfigError, RobotConfig, load_config
 from clients.robot.control import ControlLoop, Outcome, TickReport
 from clients.robot.piper import ARM_ACTION_DIM, ArmError, PiperArm, PiperBus
+from clients.robot.resume import (
+    Confirm,
+    RestCriteria,
+    confirm_on_terminal,
+    confirmed_by_flag,
+    resume_from_emergency_stop,
+)
 from clients.robot.safeguard import SafeguardClient, SafeguardError
 from clients.robot.simulated import SimulatedPiper
 from services.common.channel import sync_channel
@@ -38,7 +47,14 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--resume-estop",
         action="store_true",
-        help="an operator decision: send the e-stop resume (0x150 0x02) to arms that report an e-stop",
+        help="leave an emergency stop. This CUTS MOTOR POWER for a moment (the vendor's reset, 0x150 0x02): "
+        "refused unless the arm is at rest, and asks you to confirm it is supported",
+    )
+    parser.add_argument(
+        "--confirm-arm-supported",
+        action="store_true",
+        help="with --resume-estop: confirm without a prompt that every stopped arm rests on its support "
+        "or is held (needed when standard input is not a terminal)",
     )
     parser.add_argument("--log-level", default="INFO")
     return parser.parse_args(argv)
@@ -61,8 +77,13 @@ def _log_tick(report: TickReport) -> None:
 
 
 def run(
-    config: RobotConfig, *, simulate: bool = False, max_steps: int | None = None, resume_estop: bool = False
+    config: RobotConfig,
+    *,
+    simulate: bool = False,
+    max_steps: int | None = None,
+    confirm: Confirm | None = None,
 ) -> int:
+    """Run the client; ``confirm`` given (``--resume-estop``): first leave any emergency stop."""
     if simulate:
         config = _simulated(config)
     with ExitStack() as stack:
@@ -74,6 +95,10 @@ def run(
         for arm_cfg in config.arms:
             bus = stack.enter_context(PiperBus.open(arm_cfg))
             arms.append(PiperArm(bus, arm_cfg))
+        enabled: set[str] = set()
+        if confirm is not None:
+            # Before the session opens: the operator's confirmation may take a while.
+            enabled = _resume_stopped_arms(arms, config, confirm)
         cameras = []
         for cam_cfg in config.cameras:
             cam = OpenCVCamera(cam_cfg)
@@ -93,13 +118,8 @@ def run(
         stack.callback(client.close_session)
 
         for arm in arms:
-            timeout = config.control.enable_timeout_s
-            status_known = arm.bus.wait_for(lambda s: s.status is not None, timeout) is not None
-            if resume_estop and status_known and arm.feedback().in_emergency_stop:
-                log.warning("arm %s: resuming from emergency stop (--resume-estop)", arm.name)
-                arm.resume_from_emergency_stop(timeout)
-            else:
-                arm.enable(timeout)
+            if arm.name not in enabled:
+                arm.enable(config.control.enable_timeout_s)
 
         loop = ControlLoop(
             arms,
@@ -135,14 +155,38 @@ def run(
     return 0
 
 
+def _resume_stopped_arms(arms: list[PiperArm], config: RobotConfig, confirm: Confirm) -> set[str]:
+    """--resume-estop: leave the emergency stop of every arm that reports one; returns those enabled."""
+    timeout = config.control.enable_timeout_s
+    criteria = RestCriteria(feedback_timeout_s=max(0.1, config.control.feedback_timeout_ms / 1000.0))
+    resumed = set()
+    for arm in arms:
+        fb = arm.bus.wait_for(lambda s: s.status is not None, timeout)
+        if fb is None:
+            continue  # no status at all: the enable step reports it
+        if not fb.in_emergency_stop:
+            log.info("arm %s: not in an emergency stop, nothing to resume", arm.name)
+            continue
+        resume_from_emergency_stop(arm, confirm, timeout_s=timeout, criteria=criteria)
+        log.warning("arm %s: left the emergency stop and enabled at its measured pose", arm.name)
+        resumed.add(arm.name)
+    return resumed
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parse(argv)
     logging.basicConfig(
         level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
     try:
+        if args.confirm_arm_supported and not args.resume_estop:
+            raise ConfigError("--confirm-arm-supported only goes with --resume-estop")
+        confirm: Confirm | None = None
+        if args.resume_estop:
+            # Decided before anything touches a bus: without a terminal and without the flag, refuse.
+            confirm = confirmed_by_flag if args.confirm_arm_supported else confirm_on_terminal()
         config = load_config(args.config)
-        return run(config, simulate=args.simulate, max_steps=args.max_steps, resume_estop=args.resume_estop)
+        return run(config, simulate=args.simulate, max_steps=args.max_steps, confirm=confirm)
     except (ConfigError, ArmError, SafeguardError, CameraError) as exc:
         log.error("%s", exc)
         return 2

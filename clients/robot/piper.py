@@ -8,7 +8,8 @@ limits), hold, emergency stop. Nothing here knows about gRPC or policies.
 
 Safety: there is no method that disables the motors. Disabling cuts motor power and the arm
 falls; every safe stop in this client is either *hold* (command the measured position) or the
-firmware's emergency stop (0x150).
+firmware's emergency stop (0x150 0x01). Leaving the emergency stop also cuts power for a moment
+and lives apart, behind its checks, in ``clients.robot.resume``.
 """
 
 from __future__ import annotations
@@ -331,7 +332,7 @@ class PiperArm:
     def feedback(self) -> ArmFeedback:
         return self.bus.snapshot()
 
-    def enable(self, timeout_s: float) -> ArmFeedback:
+    def enable(self, timeout_s: float, *, min_enable_frames: int = 1) -> ArmFeedback:
         """Bring the arm under CAN control without moving it.
 
         1. wait for complete position feedback (we must know where the arm is);
@@ -339,7 +340,8 @@ class PiperArm:
         3. command the measured position, so the first target after enabling is "stay here";
         4. 0x471 enable all motors, repeated until every motor reports enabled (0x261..0x266 bit 6);
         5. 0x159 gripper enable, at its measured opening.
-        Raises ArmError on timeout; the motors are never disabled on failure.
+        ``min_enable_frames``: send at least this many 0x471 enables even if the drivers
+        acknowledge the first. Raises ArmError on timeout; the motors are never disabled on failure.
         """
         if self.emergency_stopped:
             raise EmergencyStopped(f"arm {self.name}: emergency-stopped; resume explicitly first")
@@ -353,18 +355,21 @@ class PiperArm:
             )
         if fb.in_emergency_stop:
             raise EmergencyStopped(
-                f"arm {self.name}: the arm reports an emergency stop; resume it deliberately "
-                "(python -m clients.robot --resume-estop) once the cause is cleared"
+                f"arm {self.name}: the arm reports an emergency stop; once the cause is cleared and "
+                "the arm rests on its support, leave it with python -m clients.robot --resume-estop "
+                "(docs/robot.md: it cuts motor power)"
             )
         self._send_targets(fb.positions_rad, fb.gripper_m, include_gripper=False)
+        sent = 0
         while True:
             self.bus.send(p.encode_motor_enable(p.ALL_MOTORS))
+            sent += 1
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise ArmError(f"arm {self.name}: motors did not report enabled within {timeout_s:.1f} s")
             # Re-send the enable every 100 ms until the drivers acknowledge it.
             got = self.bus.wait_for(lambda s: s.all_enabled, min(0.1, remaining))
-            if got is not None:
+            if got is not None and sent >= min_enable_frames:
                 break
         fb = self.bus.snapshot()
         self.command(fb.positions_rad, fb.gripper_m)
@@ -408,22 +413,16 @@ class PiperArm:
         log.error("arm %s: EMERGENCY STOP", self.name)
         self.bus.send(p.encode_emergency_stop())
 
-    def resume_from_emergency_stop(self, timeout_s: float) -> ArmFeedback:
-        """Operator action: 0x150 0x02, wait for the firmware to leave e-stop, then the enable
-        sequence again (at the measured position)."""
-        self.bus.send(p.encode_emergency_resume())
-        deadline = time.monotonic() + timeout_s
-        # Wait for a status frame that arrived *after* the resume was sent.
-        sent_at = self.bus.clock()
-        fb = self.bus.wait_for(
-            lambda s: s.status_stamp_s is not None and s.status_stamp_s > sent_at and not s.in_emergency_stop,
-            timeout_s,
-        )
-        if fb is None:
-            raise ArmError(f"arm {self.name}: still in emergency stop {timeout_s:.1f} s after the resume")
+    def enable_after_reset(self, timeout_s: float) -> ArmFeedback:
+        """The enable sequence after the firmware left its emergency stop (``clients.robot.resume``).
+
+        The reset that leaves the stop cuts motor power, and the vendor's procedure re-enables
+        the arm twice afterwards: at least two 0x471 frames are sent, at the measured pose.
+        Only ``resume.resume_from_emergency_stop`` calls this, after its checks and the reset.
+        """
         self._estopped.clear()
         self._last_command = None
-        return self.enable(max(0.1, deadline - time.monotonic()))
+        return self.enable(timeout_s, min_enable_frames=2)
 
     def _send_targets(self, joints_rad: npt.ArrayLike, gripper_m: float, *, include_gripper: bool) -> None:
         # 0x151 precedes every target set, as in the vendor's examples: it re-asserts CAN control

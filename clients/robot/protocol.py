@@ -9,9 +9,17 @@ travel in 0.001°, gripper stroke in 0.001 mm (1 µm), speeds in 0.001 rad/s, cu
 torques in 0.001 N·m. This module converts between those integers and SI floats (rad, m, rad/s,
 A, N·m) so nothing above it ever sees a wire unit.
 
-There is deliberately no encoder for the motor-disable flag (0x471 with 0x01) nor for the gripper
-"disable" code (0x159 with 0x00): disabling cuts motor power and the arm falls, so no code path of
-this client can produce those frames.
+There is deliberately no encoder for the three frames that cut motor power, so no code path
+through this module can produce them:
+
+- the motor-disable flag (0x471 with 0x01) and the gripper "disable" codes (0x159 with 0x00 or
+  0x02): disabling cuts motor power and the arm falls;
+- 0x150 with byte 0 = 0x02. The SDK lists it as the "resume" value of ``EmergencyStop`` /
+  ``MotionCtrl_1``, but its ``ResetPiper()`` sends exactly this frame and is documented as "the
+  robot will immediately lose power and fall down, clearing all errors and internal flags"
+  (piper_sdk ``interface/piper_interface_v2.py``). It is the only way out of an emergency stop,
+  so it exists in this client once, in ``clients/robot/resume.py``, behind an at-rest check of
+  the arm's own feedback and an operator's confirmation that the arm is supported.
 """
 
 from __future__ import annotations
@@ -53,10 +61,13 @@ MIT_MODE_POSITION_VELOCITY = 0x00
 MOTOR_FLAG_ENABLE = 0x02
 MOTOR_FLAG_DISABLE = 0x01  # never sent; named so tests and the simulated arm can recognise it
 GRIPPER_CODE_DISABLE = 0x00  # never sent, for the same reason
+GRIPPER_CODE_DISABLE_CLEAR_ERROR = 0x02  # never sent: a disable too
 GRIPPER_CODE_ENABLE = 0x01
 GRIPPER_CODE_ENABLE_CLEAR_ERROR = 0x03
-ESTOP_STOP = 0x01
-ESTOP_RESUME = 0x02
+# 0x150 byte 0 (piper_sdk ``ArmMsgMotionCtrl_1.emergency_stop``); bytes 1-7 (trajectory and
+# drag-teach commands, trajectory index, name index, crc) are always 0 in this client.
+ESTOP_STOP = 0x01  # the firmware's emergency stop: the joints are damped and the arm sinks slowly
+ESTOP_RESET = 0x02  # "resume" = ResetPiper(): motor power is cut, the arm falls (see module doc)
 LOW_SPEED_STATUS_ENABLED_BIT = 6
 ARM_STATUS_NORMAL = 0x00
 ARM_STATUS_EMERGENCY_STOP = 0x01  # 0x2A1 byte 1
@@ -185,13 +196,21 @@ def encode_motor_enable(motor: int = ALL_MOTORS) -> Frame:
 
 
 def encode_emergency_stop() -> Frame:
-    """0x150 byte0 0x01: the firmware's emergency stop."""
+    """0x150 byte0 0x01, as ``MotionCtrl_1(0x01, 0x00, 0x00)``: the firmware's emergency stop.
+
+    There is no counterpart for byte0 0x02 here (see the module docstring).
+    """
     return Frame(ID_EMERGENCY_STOP, bytes([ESTOP_STOP, 0, 0, 0, 0, 0, 0, 0]))
 
 
-def encode_emergency_resume() -> Frame:
-    """0x150 byte0 0x02: leave the emergency-stop state (an operator's decision, never automatic)."""
-    return Frame(ID_EMERGENCY_STOP, bytes([ESTOP_RESUME, 0, 0, 0, 0, 0, 0, 0]))
+def is_power_cutting(frame: Frame) -> bool:
+    """Whether sending ``frame`` cuts motor power: a motor or gripper disable, or the 0x150 reset."""
+    fid, d = frame.arbitration_id, frame.data
+    return (
+        (fid == ID_MOTOR_ENABLE and d[1] == MOTOR_FLAG_DISABLE)
+        or (fid == ID_GRIPPER_CONTROL and d[6] in (GRIPPER_CODE_DISABLE, GRIPPER_CODE_DISABLE_CLEAR_ERROR))
+        or (fid == ID_EMERGENCY_STOP and d[0] == ESTOP_RESET)
+    )
 
 
 # ---- feedback ------------------------------------------------------------------------------------

@@ -3,11 +3,15 @@
 It speaks the same frames as the real arm (as piper_sdk ``piper_msgs/msg_v2`` defines them): publishes status, joint, gripper and
 motor feedback at ``feedback_hz``; tracks commanded joint and gripper targets with a rate limit
 (rated speed x the commanded speed percent) once its motors are enabled and CAN control was
-selected; honours motor enable (0x471) and emergency stop / resume (0x150); and records every
-frame it receives so tests can check exactly what the client sent.
+selected; honours motor enable (0x471), the emergency stop (0x150 0x01: with
+``estop_descent_rad_s`` > 0 the joints sink toward ``rest_joints_rad`` at that speed, as the
+firmware's damped stop lets a real arm sink) and the reset that leaves it (0x150 0x02: the stop
+is cleared and every motor loses power, as the vendor documents for ``ResetPiper``); and records
+every frame it receives so tests can check exactly what the client sent.
 
 It is kinematic only: a disabled real arm falls under gravity, this one just stops, so a test
-must check that no disable frame was *sent* rather than watch the arm fall.
+must check that no disable frame was *sent* rather than watch the arm fall; a reset that arrives
+while the joints move is counted in ``resets_while_moving`` (a real arm would have dropped).
 """
 
 from __future__ import annotations
@@ -37,11 +41,15 @@ class SimulatedPiper:
         feedback_hz: float = 100.0,
         low_speed_every: int = 4,
         feedback_paused: bool = False,
+        estop_descent_rad_s: float = 0.0,
+        rest_joints_rad: Sequence[float] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
     ) -> None:
         if len(initial_joints_rad) != p.NUM_JOINTS:
             raise ValueError(f"initial_joints_rad must have {p.NUM_JOINTS} values")
-        if feedback_hz <= 0 or low_speed_every < 1:
-            raise ValueError("feedback_hz must be positive and low_speed_every >= 1")
+        if feedback_hz <= 0 or low_speed_every < 1 or estop_descent_rad_s < 0:
+            raise ValueError("feedback_hz must be positive, low_speed_every >= 1, estop_descent_rad_s >= 0")
+        if len(rest_joints_rad) != p.NUM_JOINTS:
+            raise ValueError(f"rest_joints_rad must have {p.NUM_JOINTS} values")
         self._bus = bus
         self._period_s = 1.0 / feedback_hz
         self._low_speed_every = low_speed_every
@@ -56,6 +64,10 @@ class SimulatedPiper:
         self.speed_percent = 0
         self.estopped = False
         self.gripper_enabled = False
+        self.estop_descent_rad_s = float(estop_descent_rad_s)
+        self.rest_joints_rad = np.array(rest_joints_rad, dtype=np.float64)
+        self.resets = 0
+        self.resets_while_moving = 0
         self._received: list[p.Frame] = []
         self._feedback_paused = threading.Event()
         if feedback_paused:
@@ -116,8 +128,17 @@ class SimulatedPiper:
             if d[0] == p.ESTOP_STOP:
                 self.estopped = True
                 self.joint_targets_rad = None  # the firmware drops its target on e-stop
-            elif d[0] == p.ESTOP_RESUME:
+            elif d[0] == p.ESTOP_RESET:
+                # ResetPiper: errors and flags cleared, motor power cut.
+                self.resets += 1
+                if np.any(np.abs(self.velocities_rad_s) > 1e-9):
+                    self.resets_while_moving += 1
                 self.estopped = False
+                self.motors_enabled = [False] * p.NUM_JOINTS
+                self.can_control = False
+                self.gripper_enabled = False
+                self.joint_targets_rad = None
+                self.gripper_target_m = None
         elif fid == p.ID_MOTION_CONTROL:
             self.can_control = d[0] == p.CTRL_MODE_CAN and d[1] == p.MOVE_MODE_JOINT
             self.speed_percent = d[2]
@@ -136,7 +157,12 @@ class SimulatedPiper:
 
     def _step(self, dt_s: float) -> None:
         moving = self.can_control and not self.estopped and all(self.motors_enabled)
-        if moving and self.joint_targets_rad is not None:
+        if self.estopped and self.estop_descent_rad_s > 0:
+            max_step = self.estop_descent_rad_s * dt_s
+            delta = np.clip(self.rest_joints_rad - self.joints_rad, -max_step, max_step)
+            self.joints_rad = self.joints_rad + delta
+            self.velocities_rad_s = delta / dt_s if dt_s > 0 else np.zeros(p.NUM_JOINTS)
+        elif moving and self.joint_targets_rad is not None:
             max_step = RATED_JOINT_SPEED_RAD_S * self.speed_percent / 100.0 * dt_s
             delta = np.clip(self.joint_targets_rad - self.joints_rad, -max_step, max_step)
             self.joints_rad = self.joints_rad + delta

@@ -13,7 +13,7 @@ from clients.robot.config import ArmConfig
 from clients.robot.piper import PiperArm, PiperBus
 from clients.robot.simulated import SimulatedPiper
 
-FORBIDDEN = "0x471 with the disable flag or 0x159 with the disable code"
+FORBIDDEN = "0x471 with the disable flag or 0x159 with a disable code"
 
 
 @dataclass
@@ -21,16 +21,24 @@ class Rig:
     sim: SimulatedPiper
     bus: PiperBus
     arm: PiperArm
+    # A test that resumes from an e-stop on purpose says how many resets (0x150 0x02) it sent.
+    resets_expected: int = 0
 
 
 def disable_frames(sim: SimulatedPiper) -> list[p.Frame]:
-    """Frames that would cut motor power: must never appear in what the client sent."""
-    return [
-        f
-        for f in sim.received([p.ID_MOTOR_ENABLE, p.ID_GRIPPER_CONTROL])
-        if (f.arbitration_id == p.ID_MOTOR_ENABLE and f.data[1] == p.MOTOR_FLAG_DISABLE)
-        or (f.arbitration_id == p.ID_GRIPPER_CONTROL and f.data[6] == p.GRIPPER_CODE_DISABLE)
-    ]
+    """Disable frames (they cut motor power): must never appear in what the client sent."""
+    return [f for f in sim.received() if p.is_power_cutting(f) and f.arbitration_id != p.ID_EMERGENCY_STOP]
+
+
+def reset_frames(sim: SimulatedPiper) -> list[p.Frame]:
+    """0x150 0x02, the power-cutting reset: only ever sent by a deliberate resume."""
+    return [f for f in sim.received([p.ID_EMERGENCY_STOP]) if p.is_power_cutting(f)]
+
+
+def check_power_frames(r: Rig) -> None:
+    assert not disable_frames(r.sim), FORBIDDEN
+    assert len(reset_frames(r.sim)) == r.resets_expected, "unexpected 0x150 0x02 (power-cutting reset)"
+    assert r.sim.resets_while_moving == 0, "a reset reached a moving arm (a real one would have dropped)"
 
 
 def make_rig(name: str, **sim_kwargs) -> Rig:
@@ -54,7 +62,7 @@ def rig_factory() -> Iterator[Callable[..., Rig]]:
     for r in made:
         r.bus.close()
         r.sim.close()
-        assert not disable_frames(r.sim), FORBIDDEN
+        check_power_frames(r)
 
 
 @pytest.fixture
@@ -63,7 +71,7 @@ def rig() -> Iterator[Rig]:
     yield r
     r.bus.close()
     r.sim.close()
-    assert not disable_frames(r.sim), FORBIDDEN
+    check_power_frames(r)
 
 
 @pytest.fixture
@@ -74,4 +82,4 @@ def two_rigs() -> Iterator[tuple[Rig, Rig]]:
     for r in (left, right):
         r.bus.close()
         r.sim.close()
-        assert not disable_frames(r.sim), FORBIDDEN
+        check_power_frames(r)

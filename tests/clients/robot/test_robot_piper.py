@@ -5,6 +5,7 @@ import pytest
 
 from clients.robot import protocol as p
 from clients.robot.piper import ArmError, EmergencyStopped, clamp_to_limits
+from clients.robot.resume import RestCriteria, confirmed_by_flag, resume_from_emergency_stop
 
 ENABLE_TIMEOUT_S = 5.0
 
@@ -120,7 +121,10 @@ def test_emergency_stop_sends_0x150_and_latches(rig):
     with pytest.raises(EmergencyStopped):
         rig.arm.enable(ENABLE_TIMEOUT_S)
     # Only an explicit operator resume brings it back, through the enable sequence.
-    rig.arm.resume_from_emergency_stop(ENABLE_TIMEOUT_S)
+    resume_from_emergency_stop(
+        rig.arm, confirmed_by_flag, timeout_s=ENABLE_TIMEOUT_S, criteria=RestCriteria(feedback_timeout_s=1.0)
+    )
+    rig.resets_expected = 1
     assert rig.sim.wait_until(lambda s: not s.estopped, 5.0)
     assert not rig.arm.emergency_stopped
 
@@ -132,5 +136,8 @@ def test_an_arm_already_in_emergency_stop_is_not_enabled_around_it(rig):
     with pytest.raises(EmergencyStopped, match="reports an emergency stop"):
         rig.arm.enable(ENABLE_TIMEOUT_S)
     assert not rig.sim.received([p.ID_MOTOR_ENABLE])
-    rig.arm.resume_from_emergency_stop(ENABLE_TIMEOUT_S)  # the operator's --resume-estop
+    resume_from_emergency_stop(  # the operator's --resume-estop
+        rig.arm, confirmed_by_flag, timeout_s=ENABLE_TIMEOUT_S, criteria=RestCriteria(feedback_timeout_s=1.0)
+    )
+    rig.resets_expected = 1
     assert rig.sim.wait_until(lambda s: not s.estopped and all(s.motors_enabled), 5.0)

@@ -72,7 +72,7 @@ def test_command_frames_exact():
     assert (enable.arbitration_id, enable.data) == (0x471, bytes.fromhex("0702000000000000"))
     estop = p.encode_emergency_stop()
     assert (estop.arbitration_id, estop.data) == (0x150, bytes.fromhex("0100000000000000"))
-    assert p.encode_emergency_resume().data[0] == 0x02
+    assert not hasattr(p, "encode_emergency_resume")  # the power-cutting reset has no encoder
 
 
 def test_decode_feedback_dispatch_and_unknown_ids():

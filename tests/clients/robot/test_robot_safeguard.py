@@ -9,10 +9,14 @@ import grpc
 import numpy as np
 import pytest
 
+from clients.robot import protocol as p
 from clients.robot.__main__ import run
 from clients.robot.config import config_from_mapping
 from clients.robot.control import DecisionKind
+from clients.robot.piper import EmergencyStopped
+from clients.robot.resume import confirmed_by_flag
 from clients.robot.safeguard import SafeguardClient, SafeguardError, decision_from_proto
+from clients.robot.simulated import SimulatedPiper
 from rewind.api.v1 import safeguard_service_pb2 as sg
 from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
 from rewind.api.v1 import types_pb2
@@ -136,6 +140,65 @@ def test_unreachable_safeguard_is_a_safeguard_error():
         client = SafeguardClient(channel, action_dim=7)
         with pytest.raises(SafeguardError, match="OpenSession failed"):
             client.open_session(robot_id="r", timeout_s=0.5)
+
+
+@pytest.fixture
+def simulated_arms(monkeypatch):
+    """The SimulatedPipers ``run(simulate=True)`` builds, kept for inspection; ``estopped`` before start."""
+    made: list[SimulatedPiper] = []
+    state = {"estopped": False}
+
+    def factory(bus):
+        sim = SimulatedPiper(bus)
+        sim.estopped = state["estopped"]
+        made.append(sim)
+        return sim
+
+    monkeypatch.setattr("clients.robot.__main__.SimulatedPiper", factory)
+    return made, state
+
+
+def _bimanual(target):
+    return config_from_mapping(
+        {
+            "robot_id": "bimanual-1",
+            "arms": [
+                {"name": "left", "interface": "socketcan", "channel": "can_left"},
+                {"name": "right", "interface": "socketcan", "channel": "can_right"},
+            ],
+            "control": {"rate_hz": 30, "decision_deadline_ms": 25, "feedback_timeout_ms": 500},
+            "safeguard": {"target": target, "token_env": "", "checkpoint_db": "cube", "calibration": "cube"},
+        }
+    )
+
+
+def test_the_whole_client_never_sends_a_power_cutting_frame(safeguard, simulated_arms):
+    _servicer, target = safeguard
+    made, _ = simulated_arms
+    assert run(_bimanual(target), simulate=True, max_steps=8) == 0
+    assert len(made) == 2
+    for sim in made:
+        assert sim.received([p.ID_MOTOR_ENABLE])  # it did drive the arms
+        assert not [f for f in sim.received() if p.is_power_cutting(f)]
+
+
+def test_an_estopped_arm_is_refused_without_resume_and_reset_once_with_it(safeguard, simulated_arms):
+    servicer, target = safeguard
+    made, state = simulated_arms
+    state["estopped"] = True
+    with pytest.raises(EmergencyStopped, match="--resume-estop"):
+        run(_bimanual(target), simulate=True, max_steps=4)
+    assert not [f for sim in made for f in sim.received() if p.is_power_cutting(f)]
+    assert not [f for sim in made for f in sim.received([p.ID_MOTOR_ENABLE])]
+    made.clear()
+    assert run(_bimanual(target), simulate=True, max_steps=4, confirm=confirmed_by_flag) == 0
+    for sim in made:
+        resets = sim.received([p.ID_EMERGENCY_STOP])
+        assert [f.data for f in resets] == [bytes.fromhex("0200000000000000")]
+        assert sim.resets_while_moving == 0
+        assert not sim.estopped
+        assert all(sim.motors_enabled)
+    assert len(servicer.steps) >= 1
 
 
 def test_client_end_to_end_on_simulated_arms(safeguard, tmp_path):
