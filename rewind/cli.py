@@ -31,6 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     """The parser; only the ``selected`` subcommand's module is imported to add its arguments."""
     parser = argparse.ArgumentParser(prog="rewind", description=(__doc__ or "").splitlines()[0])
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module_name, help_text) in COMMANDS.items():
         sp = sub.add_parser(name, help=help_text, description=help_text)
@@ -38,14 +39,49 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
             module = importlib.import_module(module_name)
             module.add_arguments(sp)
             sp.set_defaults(_module=module)
+        _accept_debug(sp)
     return parser
+
+
+def _accept_debug(parser: argparse.ArgumentParser) -> None:
+    """``--debug`` after the command (and after a nested one, ``rewind eval detection --debug``);
+    SUPPRESS keeps ``rewind --debug train`` from being reset by the subcommand's default."""
+    parser.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for nested in action.choices.values():
+                _accept_debug(nested)
+
+
+def describe(exc: BaseException) -> str | None:
+    """The one-line message of a known error (``<path>: <reason>`` where a file is at fault);
+    None for anything else (a bug: its traceback is shown)."""
+    if isinstance(exc, SystemExit):
+        # Commands raise SystemExit("message") for bad flags and inputs they detect themselves.
+        return exc.code if isinstance(exc.code, str) else None
+    if isinstance(exc, OSError):
+        if exc.filename is not None and exc.strerror:
+            return f"{exc.filename}: {exc.strerror}"
+        return str(exc) or type(exc).__name__
+    if isinstance(exc, (ValueError, ImportError)):
+        # Library errors about input name their file first (datasets, checkpoints, calibrations).
+        return str(exc) or type(exc).__name__
+    return None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     selected = next((a for a in argv if not a.startswith("-")), None)
     args = build_parser(selected if selected in COMMANDS else None).parse_args(argv)
-    return int(args._module.run(args))
+    try:
+        return int(args._module.run(args))
+    except (SystemExit, OSError, ValueError, ImportError) as exc:
+        message = describe(exc)
+        if message is None or getattr(args, "debug", False):
+            raise
+        one_line = " ".join(message.splitlines())
+        print(f"rewind {args.command}: error: {one_line}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

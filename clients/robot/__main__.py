@@ -57,6 +57,7 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
         "or is held (needed when standard input is not a terminal)",
     )
     parser.add_argument("--log-level", default="INFO")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
     return parser.parse_args(argv)
 
 
@@ -188,7 +189,9 @@ def main(argv: list[str] | None = None) -> int:
         config = load_config(args.config)
         return run(config, simulate=args.simulate, max_steps=args.max_steps, confirm=confirm)
     except (ConfigError, ArmError, SafeguardError, CameraError) as exc:
-        log.error("%s", exc)
+        if args.debug:
+            raise
+        log.error("%s", " ".join(str(exc).splitlines()))
         return 2
 
 

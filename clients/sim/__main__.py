@@ -17,7 +17,7 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from clients.sim.link import SafeguardLink, SessionRefs
+from clients.sim.link import LinkError, SafeguardLink, SessionRefs
 from clients.sim.runner import EpisodeRecord, RunOptions, run_episode
 from rewind.api.v1 import types_pb2
 from rewind.sim import TASKS, make_env
@@ -49,6 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", type=Path, default=None, help="directory for per-episode records and summary.json"
     )
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--debug", action="store_true", help="show the traceback of an error")
     return p
 
 
@@ -75,6 +76,16 @@ def _status(record: EpisodeRecord, episode: int, total: int) -> Table:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return _run(args)
+    except (LinkError, ValueError, OSError) as exc:  # the service, the task options, --out
+        if args.debug:
+            raise
+        sys.stderr.write(f"python -m clients.sim: error: {' '.join(str(exc).splitlines())}\n")
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
     console = Console(stderr=True, quiet=args.quiet)
     link = SafeguardLink(args.safeguard, token=os.environ.get(args.token_env) or None)
     env = make_env(args.task, cameras=args.cameras, perturbation=args.perturbation)

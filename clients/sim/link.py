@@ -1,8 +1,8 @@
 """The client's side of the safeguard contract: open a session, step it, close it.
 
-Every failure mode of the link (deadline exceeded, service gone, a decision for another step or
+Every failure mode of a step (deadline exceeded, service gone, a decision for another step or
 epoch) comes back as ``None``: the caller then holds its position. A client never replays an old
-plan.
+plan. A session that cannot be opened raises ``LinkError`` (one line: target, RPC, status).
 """
 
 from __future__ import annotations
@@ -19,6 +19,10 @@ from services.common.auth import auth_metadata
 from services.common.channel import sync_channel
 
 log = logging.getLogger(__name__)
+
+
+class LinkError(RuntimeError):
+    """The safeguard refused or could not be reached for a session-level call."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -45,6 +49,7 @@ class SafeguardLink:
     """A blocking gRPC link to the safeguard service (one per robot)."""
 
     def __init__(self, target: str, *, token: str | None = None, timeout_s: float = 10.0) -> None:
+        self._target = target
         self._channel = sync_channel(target)
         self._stub = sg_grpc.SafeguardServiceStub(self._channel)
         self._metadata = auth_metadata(token)
@@ -54,17 +59,23 @@ class SafeguardLink:
 
     def open(self, refs: SessionRefs) -> OpenedSession:
         mode = sg_pb2.SESSION_MODE_GUARD if refs.guard else sg_pb2.SESSION_MODE_MONITOR
-        resp = self._stub.OpenSession(
-            sg_pb2.OpenSessionRequest(
-                robot_id=refs.robot_id,
-                policy_id=refs.policy_id,
-                checkpoint_db=refs.checkpoint_db,
-                calibration=refs.calibration,
-                mode=mode,
-            ),
-            metadata=self._metadata,
-            timeout=self._timeout_s,
-        )
+        try:
+            resp = self._stub.OpenSession(
+                sg_pb2.OpenSessionRequest(
+                    robot_id=refs.robot_id,
+                    policy_id=refs.policy_id,
+                    checkpoint_db=refs.checkpoint_db,
+                    calibration=refs.calibration,
+                    mode=mode,
+                ),
+                metadata=self._metadata,
+                timeout=self._timeout_s,
+            )
+        except grpc.RpcError as err:
+            code = err.code()
+            name = code.name if isinstance(code, grpc.StatusCode) else str(code)
+            details = " ".join(str(err.details() or "").split())
+            raise LinkError(f"{self._target}: OpenSession failed: {name}: {details}") from err
         self._session = OpenedSession(
             session_id=resp.session_id,
             epoch=resp.session_epoch,

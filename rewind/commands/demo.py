@@ -29,10 +29,11 @@ from rewind.commands.localstack import (
     wait_grpc_serving,
     wait_http_ok,
 )
+from rewind.commands.options import sim_task
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--task", default="pick_place")
+    parser.add_argument("--task", type=sim_task, default="pick_place")
     parser.add_argument("--policy", default="act", help="shipped policy under rewind/artifacts/<task>/")
     parser.add_argument("--episodes", type=int, default=4, help="episodes per arm of the comparison")
     parser.add_argument("--seed", type=int, default=7004, help="seed of the first episode (then +1 each)")
@@ -55,16 +56,14 @@ def run(args: argparse.Namespace) -> int:
     console = Console()
     policy_dir = ARTIFACTS / args.task / args.policy
     if not (policy_dir / "model.safetensors").is_file():
-        console.print(f"[red]no shipped model at {policy_dir}[/] (make artifacts builds them)")
-        return 1
+        raise SystemExit(f"{policy_dir}: no shipped model (make artifacts builds them)")
     for label, rel in (("calibration", args.calibration), ("checkpoint DB", args.checkpoint_db)):
         if not (policy_dir / rel).exists():
-            console.print(
-                f"[red]{policy_dir} ships no {label} {rel!r}[/] (the product default's artifacts: "
+            raise SystemExit(
+                f"{policy_dir}: ships no {label} {rel!r} (the product default's artifacts: "
                 f"`rewind build-db --keyframes recovery` and `rewind eval suite`; or pass "
                 f"--calibration calibration/smoothed/pooled.json --checkpoint-db checkpoint_db)"
             )
-            return 1
     out: Path = args.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"

@@ -57,6 +57,8 @@ def run(args: argparse.Namespace) -> int:
         env_state_names=spec.env_state_names,
         cameras={c.name: (c.height, c.width) for c in spec.cameras},
     )
+    if not args.overwrite and args.out.exists() and (not args.out.is_dir() or any(args.out.iterdir())):
+        raise SystemExit(f"{args.out}: exists and is not empty; pass --overwrite to replace it")
     # A bounded number of attempts, so a broken expert fails loudly instead of looping forever.
     max_attempts = 2 * args.episodes + 20
     attempts = failures = 0

@@ -23,6 +23,8 @@ from pathlib import Path
 import numpy as np
 from rich.console import Console
 
+from rewind.commands.options import sim_task
+
 SUBCOMMANDS = ("detection", "success", "ablations", "timing", "report")
 
 # The paper's Table IV (CUDA), mean and std in microseconds.
@@ -40,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     common.add_argument("--out", type=Path, default=Path("results"), help="results directory")
     common.add_argument("--threads", type=int, default=1)
     pol = argparse.ArgumentParser(add_help=False)
-    pol.add_argument("--task", required=True)
+    pol.add_argument("--task", required=True, type=sim_task)
     pol.add_argument("--policy", required=True, type=Path, help="policy checkpoint directory")
     pol.add_argument("--work", type=Path, default=Path("runs/eval"), help="rollout cache")
     pol.add_argument("--episodes", type=int, default=50, help="test episodes (per condition)")

@@ -15,13 +15,15 @@ from pathlib import Path
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from rewind.commands.options import sim_task
+
 log = logging.getLogger(__name__)
 
 DEFAULT_SEED_START = 100_000  # far from the demonstration seeds, so rollouts are held out
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--task", required=True, help="sim task, e.g. pick_place")
+    parser.add_argument("--task", required=True, type=sim_task, help="sim task, e.g. pick_place")
     parser.add_argument("--policy", required=True, type=Path, help="policy checkpoint directory")
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument(

@@ -18,6 +18,8 @@ from typing import TYPE_CHECKING
 
 from rich.console import Console
 
+from rewind.commands.options import sim_task
+
 if TYPE_CHECKING:
     from rewind.policies.act_policy import ACTPolicy
     from rewind.policies.training import Evaluator
@@ -35,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path, help="run directory; the final policy lands here")
     parser.add_argument("--policy-id", default=None, help="default: the last two parts of --out")
     parser.add_argument(
-        "--task", default=None, help="sim task for --eval-every and names (default: dataset's)"
+        "--task", type=sim_task, default=None, help="sim task for --eval-every and names (default: dataset's)"
     )
     parser.add_argument("--cameras", default="none", help="'none', 'all' or comma-separated camera names")
     parser.add_argument(
@@ -81,13 +83,19 @@ def run(args: argparse.Namespace) -> int:
     from rewind.policies.base import PolicyKind
     from rewind.policies.configuration_act import ACTConfig, Backbone
     from rewind.policies.datasets import load_training_data
-    from rewind.policies.training import TrainConfig, train_policy
+    from rewind.policies.training import STATE_DIR, TrainConfig, train_policy
 
+    if not args.resume and (args.out / STATE_DIR).exists():
+        raise SystemExit(
+            f"{args.out}: already holds a training run; pass --resume to continue it or choose another --out"
+        )
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     data = load_training_data(args.dataset, cameras=args.cameras, task=args.task)
     use_env = args.environment_state if args.environment_state is not None else not data.cameras
     if use_env and data.environment_state_dim == 0:
-        raise SystemExit(f"{args.dataset} has no observation.environment_state")
+        raise SystemExit(
+            f"{args.dataset}: no observation.environment_state (train with cameras or --no-environment-state)"
+        )
     cams = data.cameras
     cfg = ACTConfig(
         kind=PolicyKind(POLICIES[args.policy]),

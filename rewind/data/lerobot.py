@@ -23,6 +23,7 @@ The reader loads both ``image`` and ``video`` features; decoding/encoding video 
 from __future__ import annotations
 
 import contextlib
+import errno
 import io
 import json
 import math
@@ -54,6 +55,45 @@ VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.m
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 IMAGE_PREFIX = "observation.images."
 STATE, ENV_STATE, ACTION, PHASE = "observation.state", "observation.environment_state", "action", "phase"
+
+
+_EPISODE_COLUMNS = (
+    "episode_index", "length", "data/chunk_index", "data/file_index", "dataset_from_index", "dataset_to_index",
+)  # fmt: skip
+_FRAME_FEATURES = (STATE, ACTION, ENV_STATE, PHASE)
+
+
+class DatasetError(ValueError):
+    """A dataset file is missing something, malformed or unreadable; ``path`` names the file."""
+
+    def __init__(self, path: str | os.PathLike[str], reason: str) -> None:
+        super().__init__(f"{path}: {reason}")
+        self.path = Path(path)
+        self.reason = reason
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise DatasetError(
+            path, f"not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})"
+        ) from exc
+    except UnicodeDecodeError as exc:
+        raise DatasetError(path, f"not UTF-8 text ({exc.reason})") from exc
+
+
+def _read_parquet(path: Path) -> pa.Table:
+    if not path.is_file():
+        raise FileNotFoundError(errno.ENOENT, "missing (the dataset's metadata names it)", str(path))
+    try:
+        return pq.read_table(path)
+    except (pa.ArrowException, OSError) as exc:
+        # pyarrow repeats the path in its message; the reason is what follows it.
+        reason = str(exc).split(": ", 1)[-1] if str(path) in str(exc) else str(exc)
+        raise DatasetError(path, f"not a readable parquet file ({reason})") from exc
+
+
 _BOOKKEEPING = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 _QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 _IMAGE_STRUCT = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
@@ -812,13 +852,36 @@ class LeRobotDataset:
     def __init__(self, root: str | os.PathLike[str]) -> None:
         self.root = Path(root)
         info_path = self.root / "meta" / "info.json"
+        if not self.root.is_dir():
+            raise FileNotFoundError(errno.ENOENT, "no such dataset directory", str(self.root))
         if not info_path.is_file():
-            raise FileNotFoundError(f"{info_path} not found: not a LeRobot dataset")
-        raw = json.loads(info_path.read_text())
+            raise FileNotFoundError(errno.ENOENT, "not a LeRobot dataset (no meta/info.json)", str(self.root))
+        raw = _read_json(info_path)
+        if not isinstance(raw, dict):
+            raise DatasetError(info_path, f"expected a JSON object, got {type(raw).__name__}")
         version = str(raw.get("codebase_version", ""))
         if not version.startswith("v3."):
             raise ValueError(f"{self.root}: codebase_version {version!r} is not v3.x")
-        self.info = DatasetInfo(
+        try:
+            self.info = self._parse_info(raw)
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            what = f"no {exc} entry" if isinstance(exc, KeyError) else f"malformed ({exc})"
+            raise DatasetError(info_path, what) from exc
+        self.stats = MappingProxyType(self._read_stats())
+        tasks_path = self.root / "meta" / "tasks.parquet"
+        tasks = _read_parquet(tasks_path)
+        task_col = "task" if "task" in tasks.column_names else "__index_level_0__"
+        if "task_index" not in tasks.column_names or task_col not in tasks.column_names:
+            raise DatasetError(tasks_path, "needs a task_index column and the task strings")
+        pairs = sorted(zip(tasks["task_index"].to_pylist(), tasks[task_col].to_pylist(), strict=True))
+        self.tasks: tuple[str, ...] = tuple(str(t) for _, t in pairs)
+        self._records = self._read_episodes()
+        self._cache: tuple[Path, pa.Table] | None = None
+
+    @staticmethod
+    def _parse_info(raw: dict[str, Any]) -> DatasetInfo:
+        version = str(raw.get("codebase_version", ""))
+        return DatasetInfo(
             codebase_version=version,
             fps=float(raw["fps"]),
             robot_type=raw.get("robot_type"),
@@ -830,20 +893,16 @@ class LeRobotDataset:
             video_path=raw.get("video_path"),
             features=MappingProxyType({k: FeatureInfo.from_json(v) for k, v in raw["features"].items()}),
         )
-        self.stats = MappingProxyType(self._read_stats())
-        tasks = pq.read_table(self.root / "meta" / "tasks.parquet")
-        task_col = "task" if "task" in tasks.column_names else "__index_level_0__"
-        pairs = sorted(zip(tasks["task_index"].to_pylist(), tasks[task_col].to_pylist(), strict=True))
-        self.tasks: tuple[str, ...] = tuple(str(t) for _, t in pairs)
-        self._records = self._read_episodes()
-        self._cache: tuple[Path, pa.Table] | None = None
 
     def _read_stats(self) -> dict[str, FeatureStats]:
         path = self.root / "meta" / "stats.json"
         if not path.is_file():
             return {}
         out = {}
-        for name, s in json.loads(path.read_text()).items():
+        raw = _read_json(path)
+        if not isinstance(raw, dict):
+            raise DatasetError(path, f"expected a JSON object, got {type(raw).__name__}")
+        for name, s in raw.items():
             if not all(k in s for k in ("mean", "std", "min", "max")):
                 continue
             count = s.get("count", [0])
@@ -862,7 +921,11 @@ class LeRobotDataset:
             raise FileNotFoundError(f"{self.root}/meta/episodes has no parquet files")
         rows: list[dict[str, object]] = []
         for f in files:
-            rows.extend(pq.read_table(f).to_pylist())
+            table = _read_parquet(f)
+            missing = [c for c in _EPISODE_COLUMNS if c not in table.column_names]
+            if missing:
+                raise DatasetError(f, f"no {', '.join(missing)} column")
+            rows.extend(table.to_pylist())
         video_keys = [k for k, f in self.info.features.items() if f.dtype == "video"]
         records = []
         for r in sorted(rows, key=lambda r: int(r["episode_index"])):  # type: ignore[call-overload]
@@ -930,7 +993,19 @@ class LeRobotDataset:
             chunk_index=rec.data_chunk_index, file_index=rec.data_file_index
         )
         if self._cache is None or self._cache[0] != path:
-            self._cache = (path, pq.read_table(path))
+            table = _read_parquet(path)
+            needed = ["episode_index", "frame_index", "task_index"]
+            needed += [
+                k for k, f in self.info.features.items() if f.dtype != "video" and k in _FRAME_FEATURES
+            ]
+            needed += [
+                k for k, f in self.info.features.items() if k.startswith(IMAGE_PREFIX) and f.dtype != "video"
+            ]
+            missing = [c for c in dict.fromkeys(needed) if c not in table.column_names]
+            if missing:
+                cols = ", ".join(repr(c) for c in missing)
+                raise DatasetError(path, f"no {cols} column (meta/info.json lists it as a feature)")
+            self._cache = (path, table)
         return self._cache[1]
 
     def _video_frames(self, rec: EpisodeRecord, key: str, feature: FeatureInfo) -> npt.NDArray[np.uint8]:
@@ -948,8 +1023,9 @@ class LeRobotDataset:
         table = self._data_table(rec)
         rows = table.filter(pc.equal(table["episode_index"], rec.episode_index))
         if rows.num_rows != rec.length:
-            raise ValueError(
-                f"episode {index}: {rows.num_rows} rows in the data file, metadata says {rec.length}"
+            data_path = self._cache[0] if self._cache is not None else self.root
+            raise DatasetError(
+                data_path, f"episode {index}: {rows.num_rows} rows, meta/episodes says {rec.length}"
             )
         order = np.argsort(rows["frame_index"].to_numpy())
         if not np.array_equal(order, np.arange(len(order))):
@@ -957,7 +1033,7 @@ class LeRobotDataset:
         feats = self.info.features
         for required in (STATE, ACTION):
             if required not in feats:
-                raise ValueError(f"dataset has no {required!r} feature")
+                raise DatasetError(self.root / "meta" / "info.json", f"no {required!r} feature")
         images = {}
         for key, f in feats.items():
             if not key.startswith(IMAGE_PREFIX):

@@ -69,7 +69,10 @@ def load_training_data(path: str | Path, *, cameras: str = "none", task: str | N
         raise ValueError(f"{path}: dataset lacks feature {exc}") from exc
     if not state_names or not action_names:
         raise ValueError(f"{path}: observation.state and action need per-entry names")
-    meta = metadata_from_names(tuple(state_names), tuple(action_names), ds.info.fps)
+    try:
+        meta = metadata_from_names(tuple(state_names), tuple(action_names), ds.info.fps)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from exc
     prefix = "observation.images."
     available = {
         k[len(prefix) :]: (int(f.shape[0]), int(f.shape[1])) for k, f in feats.items() if k.startswith(prefix)

@@ -95,6 +95,8 @@ def test_cli_reports_a_bad_config_and_exits_2(tmp_path, caplog):
     path.write_text(json.dumps({"robot_id": "r", "arms": []}))
     assert main(["--config", str(path)]) == 2
     assert "non-empty list" in caplog.text
+    with pytest.raises(ConfigError, match="non-empty list"):
+        main(["--config", str(path), "--debug"])  # the traceback, on request
 
 
 def test_the_example_in_docs_robot_md_is_a_valid_config():

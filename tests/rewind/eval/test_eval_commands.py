@@ -90,7 +90,7 @@ def test_suite_calibration_commands(dirs: tuple[Path, Path], tmp_path: Path) -> 
         "tide",
     )  # type: ignore[union-attr]
     with pytest.raises(SystemExit, match="needs --db"):
-        main(["calibrate", "--rollouts", str(records), "--policy", str(POLICY), "--detectors", "progress",
+        main(["--debug", "calibrate", "--rollouts", str(records), "--policy", str(POLICY), "--detectors", "progress",
               "--out", str(tmp_path / "x")])  # fmt: skip
 
 

@@ -97,9 +97,10 @@ def test_calibrate_refuses_records_of_another_policy(tmp_path: Path, tiny_sim_po
     meta = json.loads(meta_path.read_text())
     meta["policy_digest"] = "c" * 64
     meta_path.write_text(json.dumps(meta))
-    with pytest.raises(SystemExit, match="another policy"):
+    with pytest.raises(SystemExit, match="another policy"):  # --debug: the error itself, not one line
         main(
             [
+                "--debug",
                 "calibrate",
                 "--rollouts",
                 str(runs),
@@ -191,10 +192,11 @@ def test_build_db_from_demonstrations(tmp_path: Path, tiny_sim_policy: Path) -> 
     rdb = CheckpointDB.load(rec)
     assert rdb.slot_names == ("pre_grasp_1", "grasped_1", "released_1")
     with pytest.raises(SystemExit, match="not a list of integers"):
-        main([*argv, "--gripper-dims", "six", "--out", str(rec)])
+        main(["--debug", *argv, "--gripper-dims", "six", "--out", str(rec)])
     with pytest.raises(SystemExit, match="needs --annotations"):
         main(
             [
+                "--debug",
                 "build-db",
                 "--dataset",
                 str(data),
@@ -208,8 +210,10 @@ def test_build_db_from_demonstrations(tmp_path: Path, tiny_sim_policy: Path) -> 
         )
 
 
-def test_demo_refuses_missing_artifacts_before_starting_anything(tmp_path: Path) -> None:
-    """A calibration the model does not ship: one line, exit 1, no run directory, no services."""
+def test_demo_refuses_missing_artifacts_before_starting_anything(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A calibration the model does not ship: one line, exit 2, no run directory, no services."""
     argv = [
         "demo",
         "--task",
@@ -219,5 +223,9 @@ def test_demo_refuses_missing_artifacts_before_starting_anything(tmp_path: Path)
         "--out",
         str(tmp_path / "run"),
     ]
-    assert main(argv) == 1
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert err[0].startswith("rewind demo: error: ")
+    assert "ships no calibration 'calibration/none.json'" in err[0]
     assert not (tmp_path / "run").exists()
