@@ -3,7 +3,9 @@
 Ctrl-C / SIGTERM: the arms hold where they are (motors stay enabled, so nothing falls), the
 session is closed and the program exits. SIGUSR1: emergency stop (0x150) on every arm.
 ``--simulate`` swaps each CAN channel for a simulated Piper on python-can's virtual bus (and each
-camera for a test pattern), for a dry run of the whole chain without hardware.
+camera for a test pattern), for a dry run of the whole chain without hardware. ``--resume-estop`` leaves an emergency stop, which
+cuts the arm's motor power for a moment: only for an arm at rest, after the operator confirms it
+is supported (``clients.robot.resume``, docs/robot.md).
 
 When the session opens, the observation that robot.yaml maps (``observation.state``, the
 cameras' crop/resize) is checked against what the policy reads; a mismatch stops the client
@@ -36,6 +38,13 @@ from clients.robot.control import ControlLoop, Outcome, TickReport
 from clients.robot.mapping import MappingError, ObservationLayout, PolicyInputs, observation_layout
 from clients.robot.piper import ARM_ACTION_DIM, ArmError, PiperArm, PiperBus
 from clients.robot.recording import LabelPrompt, TickRecorder, recorded_policy
+from clients.robot.resume import (
+    Confirm,
+    RestCriteria,
+    confirm_on_terminal,
+    confirmed_by_flag,
+    resume_from_emergency_stop,
+)
 from clients.robot.safeguard import SafeguardClient, SafeguardError, Session
 from clients.robot.simulated import SimulatedPiper
 from services.common.channel import sync_channel
@@ -54,7 +63,14 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--resume-estop",
         action="store_true",
-        help="an operator decision: send the e-stop resume (0x150 0x02) to arms that report an e-stop",
+        help="leave an emergency stop. This CUTS MOTOR POWER for a moment (the vendor's reset, 0x150 0x02): "
+        "refused unless the arm is at rest, and asks you to confirm it is supported",
+    )
+    parser.add_argument(
+        "--confirm-arm-supported",
+        action="store_true",
+        help="with --resume-estop: confirm without a prompt that every stopped arm rests on its support "
+        "or is held (needed when standard input is not a terminal)",
     )
     parser.add_argument(
         "--record", type=Path, default=None, metavar="DIR", help="record monitor-mode episodes into DIR"
@@ -73,6 +89,7 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
         help="--record: ask for success/failure on stdin at the end of each episode",
     )
     parser.add_argument("--log-level", default="INFO")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
     return parser.parse_args(argv)
 
 
@@ -106,7 +123,7 @@ def run(
     *,
     simulate: bool = False,
     max_steps: int | None = None,
-    resume_estop: bool = False,
+    confirm: Confirm | None = None,
     record: Path | None = None,
     episodes: int = 1,
     label_prompt: bool = False,
@@ -114,6 +131,7 @@ def run(
     stdin: TextIO | None = None,
     prompt_out: TextIO | None = None,
 ) -> int:
+    """Run the client; ``confirm`` given (``--resume-estop``): first leave any emergency stop."""
     if episodes < 1:
         raise ConfigError(f"--episodes must be at least 1, got {episodes}")
     if record is not None and config.safeguard.mode != "monitor":
@@ -139,6 +157,10 @@ def run(
         for arm_cfg in config.arms:
             bus = stack.enter_context(PiperBus.open(arm_cfg))
             arms.append(PiperArm(bus, arm_cfg))
+        enabled: set[str] = set()
+        if confirm is not None:
+            # Before the session opens: the operator's confirmation may take a while.
+            enabled = _resume_stopped_arms(arms, config, confirm)
         cameras: list[OpenCVCamera | SimulatedCamera] = []
         for cam_cfg in config.cameras:
             cam = SimulatedCamera(cam_cfg) if simulate else OpenCVCamera(cam_cfg)
@@ -169,11 +191,7 @@ def run(
             if episode == 0:
                 for arm in arms:
                     timeout = config.control.enable_timeout_s
-                    status_known = arm.bus.wait_for(lambda s: s.status is not None, timeout) is not None
-                    if resume_estop and status_known and arm.feedback().in_emergency_stop:
-                        log.warning("arm %s: resuming from emergency stop (--resume-estop)", arm.name)
-                        arm.resume_from_emergency_stop(timeout)
-                    else:
+                    if arm.name not in enabled:  # an arm --resume-estop resumed is enabled already
                         arm.enable(timeout)
 
             recorder = None
@@ -292,25 +310,51 @@ def _run_episode(loop: ControlLoop, max_steps: int | None, *, stop_all_on_int: b
     return stop_all
 
 
+def _resume_stopped_arms(arms: list[PiperArm], config: RobotConfig, confirm: Confirm) -> set[str]:
+    """--resume-estop: leave the emergency stop of every arm that reports one; returns those enabled."""
+    timeout = config.control.enable_timeout_s
+    criteria = RestCriteria(feedback_timeout_s=max(0.1, config.control.feedback_timeout_ms / 1000.0))
+    resumed = set()
+    for arm in arms:
+        fb = arm.bus.wait_for(lambda s: s.status is not None, timeout)
+        if fb is None:
+            continue  # no status at all: the enable step reports it
+        if not fb.in_emergency_stop:
+            log.info("arm %s: not in an emergency stop, nothing to resume", arm.name)
+            continue
+        resume_from_emergency_stop(arm, confirm, timeout_s=timeout, criteria=criteria)
+        log.warning("arm %s: left the emergency stop and enabled at its measured pose", arm.name)
+        resumed.add(arm.name)
+    return resumed
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parse(argv)
     logging.basicConfig(
         level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
     try:
+        if args.confirm_arm_supported and not args.resume_estop:
+            raise ConfigError("--confirm-arm-supported only goes with --resume-estop")
+        confirm: Confirm | None = None
+        if args.resume_estop:
+            # Decided before anything touches a bus: without a terminal and without the flag, refuse.
+            confirm = confirmed_by_flag if args.confirm_arm_supported else confirm_on_terminal()
         config = load_config(args.config)
         return run(
             config,
             simulate=args.simulate,
             max_steps=args.max_steps,
-            resume_estop=args.resume_estop,
+            confirm=confirm,
             record=args.record,
             episodes=args.episodes,
             label_prompt=args.label_prompt,
             dataset=args.dataset,
         )
     except (ConfigError, ArmError, SafeguardError, CameraError, OSError) as exc:
-        log.error("%s", exc)
+        if args.debug:
+            raise
+        log.error("%s", " ".join(str(exc).splitlines()))
         return 2
     except KeyboardInterrupt:  # at a label prompt: the arms already hold, the session is closed
         log.info("interrupted")

@@ -34,7 +34,7 @@ from clients.recording import (
     next_episode_index,
     save_episode,
 )
-from clients.sim.link import SafeguardLink, SessionRefs
+from clients.sim.link import LinkError, SafeguardLink, SessionRefs
 from clients.sim.runner import EpisodeRecord, RunOptions, policy_mismatch, run_episode
 from rewind.api.v1 import inference_service_pb2 as inf_pb2
 from rewind.api.v1 import types_pb2
@@ -84,6 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="--monitor: also write the episodes as a LeRobot v3 dataset (a new directory)",
     )
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--debug", action="store_true", help="show the traceback of an error")
     return p
 
 
@@ -129,6 +130,16 @@ def _fail(message: str) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return _run(args)
+    except (LinkError, ValueError, OSError) as exc:  # the service, the task options, --out
+        if args.debug:
+            raise
+        sys.stderr.write(f"python -m clients.sim: error: {' '.join(str(exc).splitlines())}\n")
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
     console = Console(stderr=True, quiet=args.quiet)
     if args.record is not None and not args.monitor:
         return _fail("--record records the plain policy for calibration: add --monitor")

@@ -132,7 +132,7 @@ def load_training_data(
     try:
         meta = metadata_from_names(tuple(state_names), tuple(action_names), ds.info.fps, action_names_map)
     except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from None
+        raise ValueError(f"{path}: {exc}") from exc
     prefix = "observation.images."
     available = {
         k[len(prefix) :]: (int(f.shape[0]), int(f.shape[1])) for k, f in feats.items() if k.startswith(prefix)

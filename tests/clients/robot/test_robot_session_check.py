@@ -121,7 +121,7 @@ def test_mapped_positions_record_labelled_monitor_episodes_that_calibrate(tmp_pa
     cal_args = ["calibrate", "--rollouts", str(runs), "--policy", str(policy), "--trim", "2"]
     cal_args += ["--alpha", "0.2", "--out", str(tmp_path / "cal")]
     with pytest.raises(SystemExit, match=r"episode\(s\) \[2\] are not labelled"):
-        rewind_main(cal_args)
+        rewind_main(["--debug", *cal_args])
     assert rewind_main(["label", str(runs), "--episode", "2", "success"]) == 0
     # Successes with a step the safeguard did not answer in time are left out (rare at 10 Hz).
     complete = [r for r in read_rollouts(runs) if r.meta.success and r.queried.all()]

@@ -114,14 +114,14 @@ def test_a_new_robot_records_labels_calibrates_and_is_guarded(tmp_path, sim_poli
         cal_args = ["calibrate", "--rollouts", str(runs), "--policy", str(sim_policy), "--trim", "5"]
         cal_args += ["--alpha", "0.2", "--out", str(cal_out)]
         with pytest.raises(SystemExit, match=r"episode\(s\) \[0, 1, 2\] are not labelled"):
-            rewind_main(cal_args)
+            rewind_main(["--debug", *cal_args])
         assert rewind_main(["label", str(runs), "show"]) == 0
         assert rewind_main(["label", str(runs), "success"]) == 0  # every unlabelled episode
         assert rewind_main(["label", str(runs), "--episode", "1", "failure"]) == 0  # relabel one
         with pytest.raises(SystemExit, match="no unlabelled episodes"):
-            rewind_main(["label", str(runs), "success"])
+            rewind_main(["--debug", "label", str(runs), "success"])
         with pytest.raises(SystemExit, match=r"no episode \[7\]"):
-            rewind_main(["label", str(runs), "--episode", "7", "success"])
+            rewind_main(["--debug", "label", str(runs), "--episode", "7", "success"])
         assert [r.meta.success for r in read_rollouts(runs)] == [True, False, True]
 
         # 4. Calibrate on the successes, unchanged.
@@ -170,9 +170,9 @@ def test_record_needs_monitor(tmp_path, capsys):
 def test_calibrate_takes_rollouts_or_writes_a_placeholder(tmp_path, sim_policy):
     base = ["calibrate", "--policy", str(sim_policy), "--out", str(tmp_path / "c")]
     with pytest.raises(SystemExit, match="--rollouts DIR is required"):
-        rewind_main(base)
+        rewind_main(["--debug", *base])
     with pytest.raises(SystemExit, match="leave out --rollouts"):
-        rewind_main([*base, "--placeholder", "--rollouts", str(tmp_path)])
+        rewind_main(["--debug", *base, "--placeholder", "--rollouts", str(tmp_path)])
     assert rewind_main([*base, "--placeholder"]) == 0
     cal = Calibration.load(tmp_path / "c" / "placeholder.json")
     assert (cal.n_scores, cal.threshold, cal.policy_digest) == (0, float("inf"), read_spec(sim_policy).digest)

@@ -52,7 +52,7 @@ def test_train_names_both_lists_when_actions_do_not_match_state(demos: Path, tmp
     actions = [f"a{i}" for i in range(7)]
     _rename(data, "action", actions)
     with pytest.raises(SystemExit) as err:
-        _train(data, tmp_path / "model")
+        _train(data, tmp_path / "model", "--debug")
     msg = str(err.value)
     assert "\n" not in msg
     assert str(actions) in msg
@@ -64,7 +64,7 @@ def test_train_names_both_lists_when_actions_do_not_match_state(demos: Path, tmp
     assert _train(data, tmp_path / "mapped", "--action-names-map", mapping) == 0
     assert read_spec(tmp_path / "mapped").position_indices == tuple(range(6, -1, -1))
     with pytest.raises(SystemExit, match="does not have"):
-        _train(data, tmp_path / "bad", "--action-names-map", "a0=nope")
+        _train(data, tmp_path / "bad", "--action-names-map", "a0=nope", "--debug")
 
 
 @pytest.mark.skipif(not LEROBOT_DATASET.is_dir(), reason="the LeRobot-written dataset is not committed")
@@ -72,7 +72,7 @@ def test_train_on_a_dataset_lerobot_wrote(tmp_path: Path) -> None:
     ds = read_dataset(LEROBOT_DATASET)
     assert ds.info.features["action"].names != ds.info.features["observation.state"].names
     with pytest.raises(SystemExit, match=r"action entries .*joint_1.*observation\.state.*joint_1\.pos"):
-        _train(LEROBOT_DATASET, tmp_path / "m")
+        _train(LEROBOT_DATASET, tmp_path / "m", "--debug")
     assert _train(LEROBOT_DATASET, tmp_path / "m", "--action-names-map", "positional") == 0
     spec = read_spec(tmp_path / "m")
     assert spec.action_names[0] == "joint_1"
@@ -93,12 +93,12 @@ def test_build_db_refuses_demonstrations_with_other_names(demos: Path, tmp_path:
     _rename(data, "action", [f"a{i}" for i in range(7)])
     argv = ["build-db", "--dataset", str(data), "--policy", str(policy), "--out", str(tmp_path / "db")]
     with pytest.raises(SystemExit, match=r"action names \['a0'.*are not the policy's \['joint1"):
-        main(argv)
+        main(["--debug", *argv])
     assert not (tmp_path / "db").exists()
     _rename(data, "action", list(meta.action_names))
     _rename(data, "observation.state", [f"s{i}" for i in range(len(meta.state_names))])
     with pytest.raises(SystemExit, match=r"observation\.state names"):
-        main(argv)
+        main(["--debug", *argv])
 
 
 def test_demos_video_writes_video_features(tmp_path: Path) -> None:
@@ -115,9 +115,9 @@ def test_demos_video_writes_video_features(tmp_path: Path) -> None:
     assert ep.images["scene"].dtype == np.uint8
     base = ["demos", "--task", "pick_place", "--episodes", "1", "--out", str(tmp_path / "x")]
     with pytest.raises(SystemExit, match="drop --no-cameras"):
-        main([*base, "--no-cameras", "--video"])
+        main(["--debug", *base, "--no-cameras", "--video"])
     with pytest.raises(SystemExit, match="even --image-size"):
-        main([*base, "--image-size", "25x32", "--video"])
+        main(["--debug", *base, "--image-size", "25x32", "--video"])
     with pytest.raises(SystemExit, match="not available"):
-        main([*base, "--video", "nope"])
+        main(["--debug", *base, "--video", "nope"])
     assert not (tmp_path / "x").exists()

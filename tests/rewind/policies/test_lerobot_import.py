@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -204,7 +205,7 @@ def test_the_command_imports_with_dataset_names(tmp_path: Path, capsys: pytest.C
     assert spec.action_names == tuple(names[::-1])
     assert spec.position_indices == (5, 4, 3, 2, 1, 0)  # matched by name
     with pytest.raises(SystemExit, match="not empty"):
-        main(["import-lerobot", str(src), "--out", str(out)])
+        main(["--debug", "import-lerobot", str(src), "--out", str(out)])
     assert main(["import-lerobot", str(src), "--out", str(out), "--force"]) == 0
     assert read_spec(out).state_names == tuple(f"state_{i}" for i in range(6))
 
@@ -214,8 +215,8 @@ def test_bad_sources_get_one_clear_error_and_write_nothing(tmp_path: Path) -> No
     out = tmp_path / "out"
     state, action = ",".join(f"s{i}" for i in range(6)), ",".join(f"a{i}" for i in range(6))
     argv = ["import-lerobot", str(src), "--out", str(out), "--state-names", state, "--action-names", action]
-    with pytest.raises(SystemExit, match=r"import-lerobot: .*action names .* are not all in the state names"):
-        main(argv)
+    with pytest.raises(SystemExit, match=r"action names .* are not all in the state names"):
+        main(["--debug", *argv])
     assert not out.exists()
     cfg = json.loads((src / "config.json").read_text())
     (src / "config.json").write_text(json.dumps({**cfg, "type": "diffusion"}))
@@ -231,7 +232,9 @@ def test_bad_sources_get_one_clear_error_and_write_nothing(tmp_path: Path) -> No
     assert not out.exists()
 
 
-def test_commands_given_a_lerobot_directory_say_so_in_one_line(tmp_path: Path) -> None:
+def test_commands_given_a_lerobot_directory_say_so_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     src = materialize(FIXTURES / "state_env", tmp_path)
     argv = [
         "build-db",
@@ -242,6 +245,6 @@ def test_commands_given_a_lerobot_directory_say_so_in_one_line(tmp_path: Path) -
         "--out",
         str(tmp_path / "db"),
     ]
-    with pytest.raises(SystemExit, match=r"^rewind build-db: .*rewind import-lerobot") as err:
-        main(argv)
-    assert "\n" not in str(err.value)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert re.fullmatch(r"rewind build-db: error: .*rewind import-lerobot.*\n", err), err

@@ -73,21 +73,33 @@ def test_push_errors_are_one_line_and_change_nothing(
     cal_dir = artifacts / "calibrations" / "pick"
     monkeypatch.delenv("REWIND_TOKEN", raising=False)
     with pytest.raises(SystemExit, match=r"refused the calibration \(401"):
-        main(["push", "calibration", "pick", str(cal_dir), "--admin", admin.url])
+        main(["--debug", "push", "calibration", "pick", str(cal_dir), "--admin", admin.url])
     token = tmp_path / "token"
     token.write_text(TOKEN + "\n")
     base = ["--admin", admin.url, "--token-file", str(token)]
     (artifacts / "checkpoint-dbs" / "pick" / "checkpoint_db.safetensors").unlink()
     with pytest.raises(SystemExit, match=r"missing checkpoint_db\.safetensors"):
-        main(["push", "checkpoint-db", "pick", str(artifacts / "checkpoint-dbs" / "pick"), *base])
+        main(["--debug", "push", "checkpoint-db", "pick", str(artifacts / "checkpoint-dbs" / "pick"), *base])
     bad = tmp_path / "bad"
     bad.mkdir()
     (bad / "calibration.json").write_text('{"format": "nope"}')
     with pytest.raises(SystemExit, match="not a valid calibration"):
-        main(["push", "calibration", "pick", str(bad), *base])
+        main(["--debug", "push", "calibration", "pick", str(bad), *base])
     with pytest.raises(SystemExit, match=r"refused the calibration \(422"):
-        main(["push", "calibration", "bad name!", str(cal_dir), *base])
+        main(["--debug", "push", "calibration", "bad name!", str(cal_dir), *base])
     with pytest.raises(SystemExit, match="unreachable"):
-        main(["push", "calibration", "pick", str(cal_dir), "--admin", "http://127.0.0.1:9", "--timeout", "5"])
+        main(
+            [
+                "--debug",
+                "push",
+                "calibration",
+                "pick",
+                str(cal_dir),
+                "--admin",
+                "http://127.0.0.1:9",
+                "--timeout",
+                "5",
+            ]
+        )
     assert httpx.get(f"{admin.url}/v1/calibrations").json() == {"names": []}
     assert httpx.get(f"{admin.url}/v1/checkpoint-dbs").json() == {"names": []}
