@@ -96,15 +96,13 @@ def run(args: argparse.Namespace) -> int:
             f"{args.out}: already holds a training run; pass --resume to continue it or choose another --out"
         )
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    try:
-        data = load_training_data(
-            args.dataset,
-            cameras=args.cameras,
-            task=args.task,
-            action_names_map=parse_action_names_map(args.action_names_map),
-        )
-    except (ValueError, OSError) as exc:
-        raise SystemExit(f"rewind train: {exc}") from None
+    # A bad dataset or map raises ValueError/OSError naming the file: `rewind.cli` makes it one line.
+    data = load_training_data(
+        args.dataset,
+        cameras=args.cameras,
+        task=args.task,
+        action_names_map=parse_action_names_map(args.action_names_map),
+    )
     use_env = args.environment_state if args.environment_state is not None else not data.cameras
     if use_env and data.environment_state_dim == 0:
         raise SystemExit(

@@ -45,16 +45,18 @@ def _train(data: Path, out: Path, *extra: str) -> int:
     return main([*argv, "--val-fraction", "0", "--checkpoint-every", "2", "--log-every", "1", *extra])
 
 
-def test_train_names_both_lists_when_actions_do_not_match_state(demos: Path, tmp_path: Path) -> None:
+def test_train_names_both_lists_when_actions_do_not_match_state(
+    demos: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     data = _copy(demos, tmp_path / "renamed")
     state = read_dataset(data).info.features["observation.state"].names
     assert state is not None
     actions = [f"a{i}" for i in range(7)]
     _rename(data, "action", actions)
-    with pytest.raises(SystemExit) as err:
-        _train(data, tmp_path / "model", "--debug")
-    msg = str(err.value)
-    assert "\n" not in msg
+    assert _train(data, tmp_path / "model") == 2
+    msg = capsys.readouterr().err
+    assert msg.startswith("rewind train: error: "), msg
+    assert msg.count("\n") == 1, msg
     assert str(actions) in msg
     assert str(list(state)) in msg
     assert "--action-names-map" in msg
@@ -63,7 +65,7 @@ def test_train_names_both_lists_when_actions_do_not_match_state(demos: Path, tmp
     mapping = ",".join(f"a{i}={state[6 - i]}" for i in range(7))
     assert _train(data, tmp_path / "mapped", "--action-names-map", mapping) == 0
     assert read_spec(tmp_path / "mapped").position_indices == tuple(range(6, -1, -1))
-    with pytest.raises(SystemExit, match="does not have"):
+    with pytest.raises(ValueError, match="does not have"):
         _train(data, tmp_path / "bad", "--action-names-map", "a0=nope", "--debug")
 
 
@@ -71,7 +73,7 @@ def test_train_names_both_lists_when_actions_do_not_match_state(demos: Path, tmp
 def test_train_on_a_dataset_lerobot_wrote(tmp_path: Path) -> None:
     ds = read_dataset(LEROBOT_DATASET)
     assert ds.info.features["action"].names != ds.info.features["observation.state"].names
-    with pytest.raises(SystemExit, match=r"action entries .*joint_1.*observation\.state.*joint_1\.pos"):
+    with pytest.raises(ValueError, match=r"action entries .*joint_1.*observation\.state.*joint_1\.pos"):
         _train(LEROBOT_DATASET, tmp_path / "m", "--debug")
     assert _train(LEROBOT_DATASET, tmp_path / "m", "--action-names-map", "positional") == 0
     spec = read_spec(tmp_path / "m")
