@@ -19,7 +19,8 @@ The committed cases (the default) cover: state + environment_state (LeRobot's de
 normalization, which leaves environment_state unnormalized), a LeRobot layer-count and
 norm variant (3 encoder and 3 decoder layers, all of which LeRobot runs; pre-norm, so the encoder
 ends in a LayerNorm; GELU; a VAE encoder of another depth; MIN_MAX normalization; chunk 100),
-no VAE at all, and one and two cameras with the ResNet18 backbone (chunk 30). ``--unseen`` makes
+no VAE at all, one and two cameras with the ResNet18 backbone (chunk 30), and the sim's pick_place
+layout for the end-to-end test of docs/lerobot.md (``--case NAME`` writes one case). ``--unseen`` makes
 configurations the tests were not written against (two cameras of different sizes with
 environment state at chunk 100, QUANTILES statistics, a wider transformer, LeRobot's default
 size with two cameras of 240x320 and 120x160; about 200 MB, never committed), for
@@ -90,7 +91,16 @@ CASES: dict[str, dict[str, object]] = {
         "cameras": {"top": (48, 64), "wrist": (48, 64)},
         "chunk": 30,
     },
+    # The sim's pick_place layout (rewind.sim: 7 positions, 7 velocities, 7 efforts; 9 values of
+    # environment_state; 7 joint-position targets), for the end-to-end test of docs/lerobot.md.
+    # Random weights: the path is tested, not the task. Its action statistics centre the targets
+    # on a mid pose of the arm with a small spread so that the random policy moves it gently.
+    "sim_pick_place": {"state": 21, "action": 7, "env": 9, "cameras": {}, "chunk": 30, "sim": True},
 }
+
+SIM_JOINTS = [f"joint{i}" for i in range(1, 7)] + ["gripper"]
+SIM_STATE_NAMES = [f"{j}.{q}" for q in ("pos", "vel", "effort") for j in SIM_JOINTS]
+SIM_MID_POSE = [0.0, 0.5, -0.5, 0.0, 0.3, 0.0, 0.02]
 
 UNSEEN: dict[str, dict[str, object]] = {
     "unseen_two_sizes_chunk100": {
@@ -200,6 +210,12 @@ def build_case(name: str, spec: dict[str, object], out: Path, seed: int) -> None
     }
     if spec["env"]:
         stats["observation.environment_state"] = _stats(rng, int(spec["env"]))
+    if spec.get("sim"):
+        mid = np.asarray(SIM_MID_POSE, np.float32)
+        std = np.asarray([0.02] * 6 + [0.002], np.float32)
+        stats["action"] = _stats(rng, 7) | {
+            "mean": mid, "std": std, "min": mid - 3 * std, "max": mid + 3 * std,
+        }  # fmt: skip
     for cam in cams:
         m = rng.uniform(0.3, 0.6, 3).astype(np.float32).reshape(3, 1, 1)
         s = rng.uniform(0.15, 0.3, 3).astype(np.float32).reshape(3, 1, 1)
@@ -265,7 +281,7 @@ def build_case(name: str, spec: dict[str, object], out: Path, seed: int) -> None
         tensors[f"image.{cam}"] = imgs
     save_file(tensors, str(case_dir / "reference.safetensors"))
     recipe = compact(pretrained, seed) if cams else None
-    state_names = [f"joint{i}.pos" for i in range(int(spec["state"]))]
+    state_names = SIM_STATE_NAMES if spec.get("sim") else [f"joint{i}.pos" for i in range(int(spec["state"]))]
     meta = {
         "case": name,
         "seed": seed,
@@ -292,6 +308,7 @@ def main() -> int:
         "--unseen", action="store_true", help="the configurations the tests were not written for"
     )
     parser.add_argument("--seed", type=int, default=1234)
+    parser.add_argument("--case", default=None, help="write only this case (its seed is unchanged)")
     parser.add_argument(
         "--dataset-out",
         type=Path,
@@ -304,6 +321,8 @@ def main() -> int:
         build_dataset(args.dataset_out, args.seed)
     cases = UNSEEN if args.unseen else CASES
     for i, (name, spec) in enumerate(cases.items()):
+        if args.case is not None and name != args.case:
+            continue
         build_case(name, spec, args.out, args.seed + i)
     return 0
 
