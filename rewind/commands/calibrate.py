@@ -15,7 +15,8 @@ the policy digest; records from another policy are refused.
 safeguard whose ``REWIND_SAFEGUARD_ARTIFACTS_DIR`` is ``<artifacts>`` (it reads
 ``calibration.json``), and what ``rewind push calibration <name> <dir>`` uploads to the admin.
 
-``--placeholder`` (no ``--rollouts``) writes ``placeholder.json``: a calibration over no scores whose
+``--placeholder`` (no ``--rollouts``) writes ``placeholder.json`` (and the same as
+``calibration.json``, so the directory is an artifact as it is): a calibration over no scores whose
 threshold is infinite, for the monitor-mode sessions that record a robot's first episodes
 (a session needs a calibration to open; this one never alarms).
 
@@ -75,7 +76,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--placeholder",
         action="store_true",
-        help="instead of --rollouts: write placeholder.json, a calibration that never alarms, for "
+        help="instead of --rollouts: write placeholder.json (and calibration.json), a calibration that never alarms, for "
         "the monitor-mode sessions that record a robot's first episodes",
     )
 
@@ -213,6 +214,7 @@ def _placeholder(args: argparse.Namespace) -> int:
     )  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
     cal.save(args.out / "placeholder.json")
+    cal.save(args.out / ARTIFACT_FILE)
     Console().print(f"placeholder: no threshold (never alarms), policy {spec.digest[:12]}")
     return 0
 

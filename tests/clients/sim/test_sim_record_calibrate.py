@@ -176,6 +176,9 @@ def test_calibrate_takes_rollouts_or_writes_a_placeholder(tmp_path, sim_policy):
     assert rewind_main([*base, "--placeholder"]) == 0
     cal = Calibration.load(tmp_path / "c" / "placeholder.json")
     assert (cal.n_scores, cal.threshold, cal.policy_digest) == (0, float("inf"), read_spec(sim_policy).digest)
+    # the directory is a calibration artifact as it is (what the safeguard and `rewind push` read)
+    out = tmp_path / "c"
+    assert (out / "calibration.json").read_bytes() == (out / "placeholder.json").read_bytes()
 
 
 def test_the_sim_renders_the_cameras_at_the_policys_size(tmp_path):
