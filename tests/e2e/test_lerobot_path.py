@@ -75,6 +75,27 @@ def test_the_piper_path_is_the_sim_path() -> None:
     assert sum("--monitor" in c for c in sim) == 1
 
 
+def test_actions_named_apart_from_the_state_take_position_indices(tmp_path: Path) -> None:
+    """The page's advice for datasets whose targets are `joint1`, readings `joint1.pos`."""
+    from rewind.cli import main
+
+    state = [
+        f"{j}.{q}" for q in ("pos", "vel", "effort") for j in (*(f"joint{i}" for i in range(1, 7)), "gripper")
+    ]
+    action = [n.removesuffix(".pos") for n in state[:7]]
+    features = {"observation.state": {"names": state}, "action": {"names": action}}
+    (tmp_path / "ds" / "meta").mkdir(parents=True)
+    (tmp_path / "ds" / "meta" / "info.json").write_text(json.dumps({"features": features, "fps": 30}))
+    argv = ["import-lerobot", str(FIXTURE), "--dataset", str(tmp_path / "ds"), "--out", str(tmp_path / "p")]
+    with pytest.raises(
+        SystemExit, match=r"action names \['joint1', .*not all in the state names \['joint1.pos'"
+    ):
+        main(argv)
+    assert main([*argv, "--position-indices", "0,1,2,3,4,5,6"]) == 0
+    spec = read_spec(tmp_path / "p")
+    assert (spec.action_names, spec.position_indices) == (tuple(action), tuple(range(7)))
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(1200)
 def test_a_lerobot_checkpoint_to_a_guarded_sim_session_as_documented(tmp_path: Path) -> None:
