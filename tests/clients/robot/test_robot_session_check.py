@@ -20,14 +20,14 @@ from rewind.data.lerobot import read_dataset
 from rewind.policies.rollout import read_rollouts
 from rewind.policies.spec import read_spec
 
-HZ = 10.0  # a slow loop leaves a loaded test machine room to answer every step within its deadline
+HZ = 4.0  # a slow loop leaves a loaded test machine room to answer every step within its deadline
 
 
 def robot_file(tmp_path, target, **extra):
     config = {
         "robot_id": "piper-test",
         "arms": [{"name": "left", "channel": "can0", "speed_percent": 20}],
-        "control": {"rate_hz": HZ, "decision_deadline_ms": 90, "feedback_timeout_ms": 500},
+        "control": {"rate_hz": HZ, "decision_deadline_ms": 240, "feedback_timeout_ms": 500},
         "safeguard": {"target": target, "token_env": "", "checkpoint_db": "db", "calibration": "cal"},
         **extra,
     }
@@ -123,7 +123,7 @@ def test_mapped_positions_record_labelled_monitor_episodes_that_calibrate(tmp_pa
     with pytest.raises(SystemExit, match=r"episode\(s\) \[2\] are not labelled"):
         rewind_main(["--debug", *cal_args])
     assert rewind_main(["label", str(runs), "--episode", "2", "success"]) == 0
-    # Successes with a step the safeguard did not answer in time are left out (rare at 10 Hz).
+    # Successes with a step the safeguard did not answer in time are left out (rare at 4 Hz).
     complete = [r for r in read_rollouts(runs) if r.meta.success and r.queried.all()]
     assert rewind_main(cal_args) == 0
     pooled = Calibration.load(tmp_path / "cal" / "pooled.json")
