@@ -167,7 +167,14 @@ class SafeguardConfig:
         the calibration never scored), and the change score's own calibrated start.
     retry_jitter_rad: a respawn to the start pose fired by the progress detector (a stall) adds
         a seeded offset of up to this much to every arm joint of the target, so a deterministic
-        policy does not replay the same stall from the same state (0: exactly the start pose).
+        policy does not replay the same stall from the same state (0: exactly the start pose;
+        at most pi).
+    max_respawn_s: the longest respawn trajectory the session will plan, at the speed limits. A
+        respawn that would take longer (the reported position is implausibly far from the
+        target, e.g. a corrupt proprio reading) is not planned: the session holds for a person
+        instead, so a trajectory, and the state that carries it, stays bounded.
+
+    Every duration times ``control_hz`` must stay below 2**31 steps (the state's step counters).
     """
 
     control_hz: float = 30.0
@@ -192,6 +199,7 @@ class SafeguardConfig:
     reset_statistic_on_respawn: bool = False
     alarm_from_step: int = -1
     retry_jitter_rad: float = 0.0
+    max_respawn_s: float = 15.0
 
     @classmethod
     def paper(cls, control_hz: float = 30.0, **kw: object) -> SafeguardConfig:
@@ -222,6 +230,16 @@ class SafeguardConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
+        if not (math.isfinite(self.max_respawn_s) and self.max_respawn_s > 0):
+            raise ValueError(f"max_respawn_s must be finite and > 0, got {self.max_respawn_s}")
+        for name in ("peak_gap_s", "cooldown_s", "ladder_window_s", "max_respawn_s"):
+            # round(inf) raises and the state packs step counts as int32: refuse here, not mid-episode.
+            if getattr(self, name) * self.control_hz >= _MAX_STEPS:
+                raise ValueError(
+                    f"{name} * control_hz must be below {_MAX_STEPS} steps, got {getattr(self, name)}"
+                )
+        if self.retry_jitter_rad > math.pi:
+            raise ValueError(f"retry_jitter_rad must be at most pi, got {self.retry_jitter_rad}")
         if self.n_execute < 1:
             raise ValueError(f"n_execute must be >= 1, got {self.n_execute}")
         if self.execution is Aggregation.ENSEMBLE and self.n_execute != 1:
@@ -246,6 +264,10 @@ class SafeguardConfig:
     def ladder_window_steps(self) -> int:
         return round(self.ladder_window_s * self.control_hz)
 
+    @property
+    def max_respawn_steps(self) -> int:
+        return max(1, math.floor(self.max_respawn_s * self.control_hz))
+
     def with_overrides(self, overrides: Mapping[str, str | float | int | bool]) -> SafeguardConfig:
         """A copy with wire-supplied overrides applied (strings are parsed); unknown keys raise."""
         fields = {f.name: f for f in dataclasses.fields(self)}
@@ -262,10 +284,11 @@ class SafeguardConfig:
         return dataclasses.replace(self, **changes)  # type: ignore[arg-type]
 
 
+_MAX_STEPS = 2**31 - 1
 _BOOL_WORDS = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
 _FLOAT_FIELDS = {
     "control_hz", "peak_gap_s", "max_joint_speed_rad_s", "max_gripper_speed_m_s", "cooldown_s",
-    "verify_min_similarity", "gripper_open_min_m", "ladder_window_s", "retry_jitter_rad",
+    "verify_min_similarity", "gripper_open_min_m", "ladder_window_s", "retry_jitter_rad", "max_respawn_s",
 }  # fmt: skip
 _INT_FIELDS = {"n_execute", "max_respawns", "alarm_from_step"}
 
@@ -315,6 +338,16 @@ def respawn_step_limits(config: SafeguardConfig, action_dim: int) -> F64:
     return step
 
 
+def trajectory_steps(start: F32, target: F32, max_step: F64) -> float:
+    """How many rows `plan_trajectory` needs (a float: +inf, or huge, for an absurd distance, so
+    a caller can refuse before anything is allocated)."""
+    with np.errstate(over="ignore"):
+        worst = float(np.max(np.abs(target.astype(np.float64) - start.astype(np.float64)) / max_step))
+    if not math.isfinite(worst):
+        return math.inf
+    return float(max(1, math.ceil(worst - 1e-9)))
+
+
 def plan_trajectory(start: F32, target: F32, max_step: F64) -> F32:
     """A straight joint-space line from ``start`` to ``target``, (N, D) float32, ending at target.
 
@@ -322,8 +355,19 @@ def plan_trajectory(start: F32, target: F32, max_step: F64) -> F32:
     dimensions arrive together, so each moves at most its limit and none jumps. The first row is
     one step away from ``start``, not ``start`` itself.
     """
+    n = trajectory_steps(start, target, max_step)
+    if not n < _MAX_STEPS:
+        raise ValueError(f"a trajectory of {n:.3g} steps is too long to plan")
+    return line_trajectory(start, target, int(n))
+
+
+def line_trajectory(start: F32, target: F32, n: int) -> F32:
+    """(n, D) float32: ``n`` evenly spaced rows from one step past ``start`` to exactly ``target``.
+
+    The session keeps only the two ends and ``n`` in its state and rebuilds the rows from them,
+    bit for bit.
+    """
     delta = target.astype(np.float64) - start.astype(np.float64)
-    n = max(1, math.ceil(float(np.max(np.abs(delta) / max_step)) - 1e-9))
     frac = np.arange(1, n + 1, dtype=np.float64)[:, None] / n
     traj = (start.astype(np.float64) + frac * delta).astype(np.float32)
     traj[-1] = target
@@ -341,10 +385,13 @@ class _Hold(IntEnum):
     NO_PEAK = 1
     VERIFY_FAILED = 2
     BUDGET = 3
+    TOO_FAR = 4
 
 
 _MAGIC = b"RWSS"
-_VERSION = 2
+# v3: a respawn trajectory is kept as its start, its target and its length (v2 stored every row,
+# rewritten to the store on every step of the trajectory).
+_VERSION = 3
 # magic, version, K, D, S, d, aggregation, n_execute, step_index, agg_steps, queue_has_chunk,
 # phase, has_start, hold_code, traj_len, traj_pos, cooldown_left, pending_verify, hold_slot,
 # respawn_count, smoothed, hold_similarity, hold_gate,
@@ -424,6 +471,7 @@ class SafeguardSession:
         self._start: F32 = np.zeros(d, dtype=np.float32)
         self._hold_pos: F32 = np.zeros(d, dtype=np.float32)
         self._traj: F32 = np.zeros((0, d), dtype=np.float32)
+        self._traj_from: F32 = np.zeros(d, dtype=np.float32)  # where the trajectory was planned from
         self._clear()
 
     def _clear(self) -> None:
@@ -437,6 +485,7 @@ class SafeguardSession:
         self._has_start = False
         self._hold = _Hold.NONE
         self._traj = np.zeros((0, self.action_dim), dtype=np.float32)
+        self._traj_from.fill(0.0)
         self._traj_pos = 0
         self._cooldown_left = 0
         self._pending_verify = -2  # slot to verify after the trajectory; -1 start pose; -2 none
@@ -733,7 +782,16 @@ class SafeguardSession:
         why: str,
         extra: tuple[str, float, float] = ("tide", math.nan, math.nan),
     ) -> Decision:
-        traj = plan_trajectory(position, target, self._max_step)
+        origin = np.asarray(position, dtype=np.float32)  # as the state keeps it: rebuilt bit for bit
+        n = trajectory_steps(origin, target, self._max_step)
+        if n > self.config.max_respawn_steps:
+            # Never plan (or store) an unbounded trajectory: hold for a person instead.
+            self._enter_hold(_Hold.TOO_FAR, position, k, n, math.nan)  # (similarity: the steps)
+            return self._finish(
+                DecisionKind.HOLD, self._hold_pos, tide, t, sims, None, f"{why}; {self._hold_reason()}",
+                threshold, True, *extra,
+            )  # fmt: skip
+        traj = line_trajectory(origin, target, int(n))
         reason = (
             f"{why}; respawn to {'slot ' + str(k) + ' ' if k >= 0 else ''}{name!r} in {traj.shape[0]} steps"
         )
@@ -751,6 +809,7 @@ class SafeguardSession:
                 tracker.forget_after(int(tracker.best_step[k]))
         self.respawn_count += 1
         self._traj = traj
+        self._traj_from[...] = origin
         self._traj_pos = 1
         self._pending_verify = k if self.config.verify_after_respawn else -2
         self._phase = _Phase.RESPAWNING
@@ -764,6 +823,7 @@ class SafeguardSession:
         self._phase = _Phase.NORMAL
         self._cooldown_left = self.config.cooldown_steps
         self._traj = np.zeros((0, self.action_dim), dtype=np.float32)
+        self._traj_from.fill(0.0)
         self._traj_pos = 0
         self._last_respawn_end = t
         self._det.restart_progress(t + 1)
@@ -786,6 +846,14 @@ class SafeguardSession:
             return "holding: failure flagged with no peaked slot (no_peak_policy=hold)"
         if self._hold is _Hold.BUDGET:
             return f"holding: the respawn budget ({self.config.max_respawns} per episode) is spent"
+        if self._hold is _Hold.TOO_FAR:
+            steps, k = self._hold_similarity, self._hold_slot
+            name = "start" if k < 0 or self.db is None else self.db.slot_names[k]
+            need = f"{steps / self.config.control_hz:.3g} s" if math.isfinite(steps) else "forever"
+            return (
+                f"holding: the respawn to {name!r} would take {need}, over max_respawn_s="
+                f"{self.config.max_respawn_s:g} at the speed limits (is the reported position plausible?)"
+            )
         name = self.db.slot_names[self._hold_slot] if self.db is not None else str(self._hold_slot)
         return (
             f"holding: after the respawn to {name!r} the similarity {self._hold_similarity:.4f} "
@@ -813,7 +881,10 @@ class SafeguardSession:
         tr = self._tracker
         if tr is not None:
             parts += [_le(tr.max_similarity, "<f4"), _le(tr.best_step, "<i8"), _le(tr.snapshots, "<f4")]
-        parts += [_le(self._start, "<f4"), _le(self._hold_pos, "<f4"), _le(self._traj, "<f4")]
+        # The trajectory as its two ends: the rows are rebuilt from them (`line_trajectory`).
+        target = self._traj[-1] if self._traj.shape[0] else self._traj_from
+        parts += [_le(self._start, "<f4"), _le(self._hold_pos, "<f4"), _le(self._traj_from, "<f4")]
+        parts.append(_le(target, "<f4"))
         parts += [
             _le(self._det.previous_feature, "<f4"),
             _le(self._prev_grip_pos, "<f4"),
@@ -850,14 +921,14 @@ class SafeguardSession:
          has_prev, rung, last_end, last_motion, has_prev_grip, stage) = h[8:]  # fmt: skip
         g = len(self._grip)
         expected = (
-            _HEADER.size + 8 * k * d + (4 * s + 8 * s + 4 * s * d) + 8 * d + 4 * traj_len * d
+            _HEADER.size + 8 * k * d + (4 * s + 8 * s + 4 * s * d) + 16 * d
             + 4 * fd + 8 * g + _CRC.size
         )  # fmt: skip
         if len(view) != expected:
             raise ValueError(f"session state is {len(view)} bytes, expected {expected}")
         if not (
-            0 <= phase <= 2 and 0 <= hold <= 3 and traj_pos <= traj_len and step_index >= 0
-            and 0 <= stage < max(1, s)
+            0 <= phase <= 2 and 0 <= hold <= 4 and traj_pos <= traj_len and step_index >= 0
+            and 0 <= stage < max(1, s) and traj_len <= self.config.max_respawn_steps
         ):  # fmt: skip
             raise ValueError("session state fields out of range")
         off = _HEADER.size
@@ -868,7 +939,8 @@ class SafeguardSession:
             snaps, off = _take(view, off, "<f4", (s, d))
         start, off = _take(view, off, "<f4", (d,))
         hold_pos, off = _take(view, off, "<f4", (d,))
-        traj, off = _take(view, off, "<f4", (traj_len, d))
+        traj_from, off = _take(view, off, "<f4", (d,))
+        traj_to, off = _take(view, off, "<f4", (d,))
         prev_feat, off = _take(view, off, "<f4", (fd,))
         grip_pos, off = _take(view, off, "<f4", (g,))
         grip_act, off = _take(view, off, "<f4", (g,))
@@ -886,7 +958,12 @@ class SafeguardSession:
         self._phase = _Phase(phase)
         self._has_start = bool(has_start)
         self._hold = _Hold(hold)
-        self._traj = traj.astype(np.float32)
+        self._traj_from[...] = traj_from
+        self._traj = (
+            line_trajectory(self._traj_from, traj_to.astype(np.float32), traj_len)
+            if traj_len
+            else np.zeros((0, d), dtype=np.float32)
+        )
         self._traj_pos = traj_pos
         self._cooldown_left = cooldown
         self._pending_verify = pending

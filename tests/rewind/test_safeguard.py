@@ -203,3 +203,73 @@ def test_time_varying_threshold_is_applied_per_step() -> None:
     d = s.step(const(2.0), None, ZERO)
     assert d.threshold == 11.0
     assert not d.failing
+
+
+# --- bounds on respawn trajectories and durations (issue 14, items 4 and 7) ---------------------
+
+
+def test_an_absurd_position_at_an_alarm_holds_instead_of_planning() -> None:
+    s = SafeguardSession(CFG, cal(), db())
+    for t in range(5):
+        s.step(const(0.1 * t), FA if t == 0 else FB if t == 1 else (FA + FB), ZERO + 0.1 * t)
+    far = np.full(D, 1e4, np.float32)  # a corrupt proprio reading: 1e4 rad from the target
+    d = s.step(const(5.0), FA + FB, far)
+    assert d.kind is DecisionKind.HOLD
+    assert d.failing
+    assert d.respawn is None
+    assert "max_respawn_s" in d.reason
+    np.testing.assert_array_equal(d.action, far)
+    state = s.to_bytes()
+    assert len(state) < 2048
+    # The HOLD survives a restore, reason and all, and stays a HOLD.
+    back = SafeguardSession(CFG, cal(), db())
+    back.load_bytes(state)
+    again = back.step(const(5.0), FA + FB, far)
+    assert again.kind is DecisionKind.HOLD
+    assert again.reason == s.step(const(5.0), FA + FB, far).reason
+
+
+def test_max_respawn_s_bounds_the_trajectory_length() -> None:
+    cfg = SafeguardConfig.paper(
+        control_hz=10.0, peak_gap_s=0.2, gripper_dims=(2,), max_joint_speed_rad_s=1.0,
+        max_gripper_speed_m_s=0.1, max_respawn_s=3.0,
+    )  # fmt: skip
+    for offset, kind in ((2.5, DecisionKind.RESPAWN), (3.5, DecisionKind.HOLD)):
+        s = SafeguardSession(cfg, cal(), db())
+        for t in range(5):
+            s.step(const(0.1 * t), FA if t == 0 else FB if t == 1 else (FA + FB), ZERO + 0.1 * t)
+        pos = np.array([0.1 + offset, 0.0, 0.0], np.float32)  # joint 0: `offset` rad at 1 rad/s
+        d = s.step(const(5.0), FA + FB, pos)
+        assert d.kind is kind, d.reason
+        if d.respawn is not None:
+            assert d.respawn.trajectory.shape[0] <= 30
+
+
+def test_state_keeps_a_trajectory_as_its_ends_and_rebuilds_it_exactly() -> None:
+    s = SafeguardSession(CFG, cal(), db())
+    for t in range(5):
+        s.step(const(0.1 * t), FA if t == 0 else FB if t == 1 else (FA + FB), ZERO + 0.1 * t)
+    size_before = len(s.to_bytes())
+    d = s.step(const(5.0), FA + FB, np.array([2.0, -1.0, 0.05], np.float32))
+    assert d.respawn is not None
+    traj = d.respawn.trajectory
+    assert traj.shape[0] > 10
+    assert len(s.to_bytes()) == size_before  # independent of the trajectory's length
+    rows = [d.action]
+    while len(rows) < traj.shape[0]:
+        restored = SafeguardSession(CFG, cal(), db())
+        restored.load_bytes(s.to_bytes())
+        a, b = s.step(None, None, rows[-1]), restored.step(None, None, rows[-1])
+        np.testing.assert_array_equal(a.action, b.action)
+        rows.append(a.action)
+    np.testing.assert_array_equal(np.array(rows), traj)  # bit for bit the planned rows
+
+
+@pytest.mark.parametrize("key", ["peak_gap_s", "cooldown_s", "ladder_window_s", "max_respawn_s"])
+def test_durations_that_overflow_the_step_counters_are_refused(key: str) -> None:
+    with pytest.raises(ValueError, match=key):
+        SafeguardConfig().with_overrides({key: 1e308})
+    with pytest.raises(ValueError, match="below 2147483647 steps"):
+        SafeguardConfig(control_hz=1e9)  # every duration in steps overflows at this rate
+    with pytest.raises(ValueError, match="retry_jitter_rad"):
+        SafeguardConfig(retry_jitter_rad=1e308)
