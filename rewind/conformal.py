@@ -189,8 +189,10 @@ class Calibration:
             scale = np.array(self.band_scale, dtype=np.float64)
             if mean.ndim != 1 or mean.size == 0 or mean.shape != scale.shape:
                 raise ValueError("band_mean and band_scale must be non-empty (L,) vectors of equal length")
-            if np.isinf(mean).any() or not (np.isfinite(scale).all() and (scale > 0).all()):
-                raise ValueError("band_mean must not be infinite; band_scale must be finite and > 0")
+            # A NaN entry would never alarm (TIDE > NaN is False): such a band disables detection
+            # at those steps, and `calibrate` always writes a finite one.
+            if not np.isfinite(mean).all() or not (np.isfinite(scale).all() and (scale > 0).all()):
+                raise ValueError("band_mean must be finite; band_scale must be finite and > 0")
             mean.setflags(write=False)
             scale.setflags(write=False)
             object.__setattr__(self, "band_mean", mean)
@@ -205,7 +207,7 @@ class Calibration:
         return math.isfinite(self.threshold)
 
     def threshold_at(self, step: int) -> float:
-        """The threshold applied at control step ``step`` of an episode (NaN where the band is undefined)."""
+        """The threshold applied at control step ``step`` of an episode."""
         if self.band_mean is None or self.band_scale is None:
             return self.threshold
         i = min(step, self.band_mean.size - 1)
@@ -251,6 +253,8 @@ class Calibration:
             doc = json.loads(text)
         except json.JSONDecodeError as exc:
             raise ValueError(f"calibration is not valid JSON: {exc}") from exc
+        except RecursionError:
+            raise ValueError("calibration JSON is nested too deeply") from None
         if not isinstance(doc, dict) or doc.get("format") != CALIBRATION_FORMAT:
             raise ValueError(f"not a {CALIBRATION_FORMAT} document")
         expected = {

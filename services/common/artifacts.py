@@ -109,5 +109,7 @@ def parse_checkpoint_db(files: Mapping[str, bytes]) -> CheckpointDB:
 def parse_calibration(files: Mapping[str, bytes]) -> Calibration:
     try:
         return Calibration.from_json(files["calibration.json"].decode("utf-8"))
-    except (ValueError, KeyError, UnicodeDecodeError) as exc:
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
         raise ArtifactInvalid(f"invalid calibration: {exc}") from exc
+    except RecursionError:  # a deeply nested document (json has no depth limit of its own)
+        raise ArtifactInvalid("invalid calibration: JSON nested too deeply") from None

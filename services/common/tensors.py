@@ -28,6 +28,7 @@ _TO_NUMPY: dict[int, np.dtype[np.generic]] = {
 _FROM_NUMPY: dict[str, int] = {dt.str.lstrip("<|="): wire for wire, dt in _TO_NUMPY.items()}
 
 DEFAULT_MAX_BYTES = 16 * 1024 * 1024
+_MAX_NDIM = 32  # numpy's limit on older releases; no tensor of this API has more than 4
 
 ShapeSpec = Sequence[int | None]
 
@@ -108,6 +109,8 @@ def decode_tensor(
     dims = tuple(msg.shape)
     if dims and min(dims) < 0:
         raise TensorError(f"{name}: negative dimension in shape {dims}")
+    if len(dims) > _MAX_NDIM:
+        raise TensorError(f"{name}: {len(dims)} dimensions, at most {_MAX_NDIM} are supported")
     if shape is not None:
         ok = len(dims) == len(shape)
         if ok:
@@ -121,6 +124,10 @@ def decode_tensor(
     nbytes = math.prod(dims) * got.itemsize
     if nbytes > max_bytes:
         raise TensorError(f"{name}: {nbytes} bytes exceeds the limit of {max_bytes}")
+    # An empty tensor may still claim absurd dimensions, e.g. (0, 2**62): numpy cannot even
+    # describe it. Bound the product of the non-zero dimensions as if they held data.
+    if not nbytes and dims and math.prod(d for d in dims if d) * got.itemsize > max_bytes:
+        raise TensorError(f"{name}: shape {dims} is too large (over {max_bytes} bytes if it held data)")
     if len(msg.data) != nbytes:
         raise TensorError(f"{name}: shape {dims} of {got.name} needs {nbytes} bytes, got {len(msg.data)}")
     arr = np.frombuffer(msg.data, dtype=got).reshape(dims)

@@ -172,3 +172,16 @@ def test_calibration_validation() -> None:
     q = TideSettings(np.ones(2, np.float32), aggregation=Aggregation.QUEUE, n_execute=10)
     with pytest.raises(ValueError, match="n_execute"):
         Calibration("pooled", 0.1, 1, 1.0, 0, q, 10, "p")
+
+
+def test_band_with_nan_entries_is_refused() -> None:
+    # TIDE > NaN is never true: a NaN band entry silently disables detection at that step.
+    tide = TideSettings(np.ones(2, np.float32))
+    for mean in (np.full(5, np.nan), np.array([0.1, np.nan, 0.2])):
+        with pytest.raises(ValueError, match="band_mean must be finite"):
+            Calibration("time_varying", 0.1, 10, 1.0, 0, tide, 4, "p", (), mean, np.ones(mean.size))
+
+
+def test_deeply_nested_json_is_a_value_error() -> None:
+    with pytest.raises(ValueError, match="nested too deeply"):
+        Calibration.from_json("[" * 100_000 + "]" * 100_000)

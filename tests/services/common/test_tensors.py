@@ -112,3 +112,15 @@ def test_decoded_array_is_read_only():
     out = decode_tensor(encode_tensor(np.zeros(3, np.float32)))
     with pytest.raises(ValueError, match="read-only"):
         out[0] = 1.0
+
+
+@pytest.mark.parametrize(
+    "dims", [(0, 2**62), (0, 2**31, 2**31), (0,) * 40, (2**40, 0, 2**40)], ids=["huge", "two", "ndim", "mid"]
+)
+def test_empty_tensors_with_absurd_dims_are_a_tensor_error(dims):
+    # No data, so the byte count is 0, but numpy cannot describe the shape: a TensorError, not
+    # numpy's ValueError (which a service would answer INTERNAL).
+    msg = types_pb2.Tensor(dtype=types_pb2.DATA_TYPE_FLOAT32, shape=list(dims), data=b"")
+    with pytest.raises(TensorError):
+        decode_tensor(msg)
+    assert decode_tensor(types_pb2.Tensor(dtype=types_pb2.DATA_TYPE_FLOAT32, shape=[0, 7])).shape == (0, 7)
