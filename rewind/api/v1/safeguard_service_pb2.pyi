@@ -185,7 +185,10 @@ class StepRequest(_message.Message):
     DEADLINE_MS_FIELD_NUMBER: _builtins.int
     session_id: _builtins.str
     deadline_ms: _builtins.int
-    """Budget for inference + safeguard; past it the decision is HOLD."""
+    """Budget for inference + safeguard; past it the decision is HOLD. 0 means the service's
+    default (REWIND_SAFEGUARD_DEFAULT_DEADLINE_MS, 33 ms: one tick at 30 Hz); more than the
+    service's maximum (REWIND_SAFEGUARD_MAX_DEADLINE_MS) is INVALID_ARGUMENT.
+    """
     @_builtins.property
     def observation(self) -> _types_pb2.Observation: ...
     def __init__(
@@ -232,6 +235,7 @@ class StreamStepsRequest(_message.Message):
     DEADLINE_MS_FIELD_NUMBER: _builtins.int
     session_id: _builtins.str
     deadline_ms: _builtins.int
+    """As StepRequest.deadline_ms (0: the service's default)."""
     @_builtins.property
     def observation(self) -> _types_pb2.Observation: ...
     def __init__(
@@ -280,6 +284,11 @@ class EvaluateRequest(_message.Message):
     PROPRIO_FIELD_NUMBER: _builtins.int
     session_id: _builtins.str
     step_index: _builtins.int
+    """The client's control step, >= 0 and strictly increasing within a session (gaps are
+    allowed: a client that held on stale feedback skips ticks). A step index not after the last
+    one answered is ABORTED (a retried, duplicated or reordered step) and changes nothing; the
+    decision echoes it in Decision.step_index.
+    """
     @_builtins.property
     def chunk(self) -> _types_pb2.Tensor:
         """(K, D) float32 action chunk in the robot's action units."""
@@ -342,6 +351,7 @@ class StreamEvaluateRequest(_message.Message):
     PROPRIO_FIELD_NUMBER: _builtins.int
     session_id: _builtins.str
     step_index: _builtins.int
+    """As EvaluateRequest.step_index."""
     @_builtins.property
     def chunk(self) -> _types_pb2.Tensor: ...
     @_builtins.property

@@ -281,7 +281,11 @@ class Decision(_message.Message):
     CHANGE_SCORE_FIELD_NUMBER: _builtins.int
     kind: Global___DecisionKind.ValueType
     tide: _builtins.float
-    """TIDE of this step in the policy's normalized action space."""
+    """TIDE of this step in the policy's normalized action space. NaN where it is undefined: at
+    step 0 (no earlier plan to compare with), on the rows of a respawn trajectory after the
+    deciding step, on a HOLD that compared no chunk (the session already holding, or a HOLD the
+    service decided: deadline, lost inference or store), and in queue execution between queries.
+    """
     threshold: _builtins.float
     """The calibrated threshold in force (may be +inf when calibration data were too few)."""
     failing: _builtins.bool
@@ -289,6 +293,7 @@ class Decision(_message.Message):
     TIDE alone; any detector of the calibration's suite otherwise: see `detector`).
     """
     step_index: _builtins.int
+    """The step index of the request this decision answers (the client's own clock)."""
     session_epoch: _builtins.int
     """Incremented whenever the session state is re-created; clients drop decisions of older epochs."""
     reason: _builtins.str
@@ -309,11 +314,15 @@ class Decision(_message.Message):
 
     @_builtins.property
     def respawn(self) -> Global___RespawnPlan:
-        """Set when kind is RESPAWN."""
+        """Set only on the step that decides a respawn (kind RESPAWN, the trajectory's first row in
+        `action`); the RESPAWN decisions that follow carry their row in `action` and no plan.
+        """
 
     @_builtins.property
     def slot_similarities(self) -> _containers.RepeatedScalarFieldContainer[_builtins.float]:
-        """(S,) cosine similarity of the current feature to each checkpoint template."""
+        """(S,) cosine similarity of the current feature to each checkpoint template (NaN entries
+        where the step had no feature, e.g. a HOLD the service decided).
+        """
 
     @_builtins.property
     def timings(self) -> Global___DecisionTimings: ...
