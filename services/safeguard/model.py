@@ -129,7 +129,9 @@ class TraceKind(enum.IntEnum):
 class TraceEntry:
     """One decision as the sessions view plots it.
 
-    similarities: (S,) slot similarities; tide and threshold may be NaN / +inf (JSON: null / "inf").
+    similarities: (S,) slot similarities, NaN where undefined (a HOLD, a step without a feature).
+    tide, threshold and similarities may be NaN / +-inf: JSON null / "inf" / "-inf", since strict
+    JSON has no literal for them.
     """
 
     step_index: int
@@ -150,7 +152,7 @@ class TraceEntry:
                 _num(self.tide),
                 _num(self.threshold),
                 self.failing,
-                [round(s, 5) for s in self.similarities],
+                [_num(round(s, 5)) for s in self.similarities],
                 self.unix_ms,
                 self.reason,
                 self.detector,
@@ -170,7 +172,7 @@ class TraceEntry:
             _unnum(tide),
             _unnum(threshold),
             bool(failing),
-            tuple(float(s) for s in sims),
+            tuple(_unnum(s) for s in sims),
             int(unix_ms),
             str(reason),
             str(detector),

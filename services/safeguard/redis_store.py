@@ -6,7 +6,8 @@ Layout (both keys share the ``{session_id}`` hash tag, so one script touches one
                              respawns, holds, max_tide, last_step, updated_ms
     <prefix>:s:{<id>}:trace  list of TraceEntry JSON, capped
     <prefix>:sessions        sorted set id -> created ms (listing only; members whose hash
-                             expired are dropped when listed)
+                             expired are dropped when listed, and a window of the oldest on
+                             every create, so abandoned sessions leave nothing behind)
 
 A commit is one EVALSHA round trip: check ``version``, write the step, bump ``version``, refresh
 both TTLs. Redis replication is asynchronous, so a failover can lose acknowledged writes; the
@@ -69,6 +70,7 @@ redis.call('PEXPIRE', KEYS[1], ARGV[1])
 return -1
 """
 
+_PRUNE_WINDOW = 64  # index members checked per create
 _FIELDS = (b"meta", b"version", b"epoch", b"steps", b"alarms", b"respawns", b"holds", b"max_tide")
 _FIELDS_TAIL = (b"last_step", b"updated_ms")
 
@@ -102,6 +104,7 @@ class RedisSessionStore(SessionStore):
         self._index = f"{prefix}:sessions"
         self._commit = self._client.register_script(_COMMIT)
         self._create = self._client.register_script(_CREATE)
+        self._prune_after = "-inf"  # where the next index window starts (a score, exclusive)
 
     def _keys(self, session_id: str) -> tuple[str, str]:
         h = f"{self._prefix}:s:{{{session_id}}}"
@@ -126,7 +129,27 @@ class RedisSessionStore(SessionStore):
         if found >= 0:
             raise VersionConflict(0, found)
         await self._call(self._client.zadd(self._index, {meta.session_id: meta.created_unix_ms}))
+        await self._prune_index()
         return StoredSession(meta, 1, epoch, state, SessionSummary(), -1, now)
+
+    async def _prune_index(self) -> None:
+        """Drop index members whose session expired, one window of the index per call, wrapping
+        around: the index is a plain sorted set, which Redis does not expire member by member."""
+        rows = await self._call(
+            self._client.zrangebyscore(
+                self._index, self._prune_after, "+inf", start=0, num=_PRUNE_WINDOW, withscores=True
+            )
+        )
+        self._prune_after = "-inf" if len(rows) < _PRUNE_WINDOW else f"({rows[-1][1]!r}"
+        if not rows:
+            return
+        async with self._client.pipeline(transaction=False) as pipe:
+            for sid, _ in rows:
+                pipe.exists(self._keys(sid.decode())[0])
+            exists = await self._call(pipe.execute())
+        gone = [sid for (sid, _), e in zip(rows, exists, strict=True) if not e]
+        if gone:
+            await self._call(self._client.zrem(self._index, *gone))
 
     @staticmethod
     def _record(values: list[bytes | None], state: bytes) -> StoredSession:

@@ -100,5 +100,6 @@ def create_server(
         inference,
         default_deadline_ms=settings.default_deadline_ms,
         max_deadline_ms=settings.max_deadline_ms,
+        idle_evict_s=settings.session_ttl_s,
     )
     return SafeguardServer(settings, manager)

@@ -8,6 +8,11 @@ is dropped, so the next step reloads what the store has.
 
 Service-level HOLDs (inference missed the deadline or is down, the store is unreachable, lost or
 stale state) leave the core state as it was: the robot held, so the plan did not advance either.
+
+The store is trusted only as far as it agrees with what this process saw: a version older than
+the last one this process committed or read (Redis restored from an older snapshot, a failover
+that lost acknowledged writes) is a rollback, answered HOLD at a new epoch, and a step index this
+process has already answered is never answered again with a fresh decision.
 """
 
 from __future__ import annotations
@@ -18,7 +23,8 @@ import logging
 import math
 import time
 import uuid
-from collections.abc import Awaitable
+from collections.abc import AsyncIterator, Awaitable
+from contextlib import asynccontextmanager
 from dataclasses import dataclass
 from typing import TypeVar
 
@@ -38,7 +44,7 @@ from services.safeguard.artifacts import (
     ArtifactResolver,
     ArtifactUnavailable,
 )
-from services.safeguard.inference_client import InferenceClient, InferenceError, InferenceFailure
+from services.safeguard.inference_client import InferenceClient, InferenceError, InferenceFailure, Prediction
 from services.safeguard.model import (
     OverrideValue,
     SessionMeta,
@@ -106,10 +112,31 @@ class Artifacts:
     config: SafeguardConfig
 
 
+class _Superseded(Exception):
+    """Another replica committed this session since this process last read it (not an error: the
+    step is redone once on the state the store holds)."""
+
+
+class _Lock:
+    """A session's asyncio lock and how many calls hold or wait for it (dropped at zero)."""
+
+    __slots__ = ("lock", "users")
+
+    def __init__(self) -> None:
+        self.lock = asyncio.Lock()
+        self.users = 0
+
+
 class _Live:
-    """A session this process is serving: the core object and the store version it matches."""
+    """A session this process is serving: the core object and the store version it matches.
+
+    version: the newest store version this process committed or read (the rollback check);
+    answered: the newest client step index this process answered with a decision, committed or
+    not (a HOLD while the store was unreachable counts: it was an answer).
+    """
 
     __slots__ = (
+        "answered",
         "artifacts",
         "core",
         "epoch",
@@ -118,6 +145,7 @@ class _Live:
         "position_idx",
         "stale",
         "summary",
+        "used",
         "version",
     )
 
@@ -134,6 +162,8 @@ class _Live:
         self.position_idx: npt.NDArray[np.intp] | None = None
         # Set when a commit could not be confirmed: the core may be ahead of the store.
         self.stale = False
+        self.answered = rec.last_step
+        self.used = time.monotonic()
 
     def refresh(self, core: SafeguardSession, rec: StoredSession) -> None:
         self.core = core
@@ -141,6 +171,7 @@ class _Live:
         self.epoch = rec.epoch
         self.summary = rec.summary
         self.last_step = rec.last_step
+        self.answered = max(self.answered, rec.last_step)
         self.stale = False
 
 
@@ -163,14 +194,19 @@ class SessionManager:
         *,
         default_deadline_ms: int = 33,
         max_deadline_ms: int = 2_000,
+        idle_evict_s: float = 3600.0,
     ) -> None:
         self.store = store
         self.artifacts = artifacts
         self.inference = inference
         self._live: dict[str, _Live] = {}
-        self._locks: dict[str, asyncio.Lock] = {}
+        self._locks: dict[str, _Lock] = {}
         self._default_deadline_ms = default_deadline_ms
         self._max_deadline_ms = max_deadline_ms
+        # A session idle this long is forgotten here (its store record expires with the same TTL);
+        # a later step reloads it from the store if it is still there.
+        self._idle_evict_s = idle_evict_s
+        self._next_sweep = time.monotonic() + min(idle_evict_s, 30.0)
 
     # --- open / get / close -------------------------------------------------------------------
     async def open(self, req: OpenRequest) -> tuple[SessionMeta, int]:
@@ -214,6 +250,7 @@ class SessionManager:
         core = self._new_core(meta, artifacts)
         state = core.to_bytes() if self.store.holds_state else b""
         rec = await self._store(self.store.create(meta, state))
+        self._sweep()
         live = _Live(meta, core, artifacts, rec)
         if spec is not None:
             live.position_idx = np.asarray(spec.position_indices, dtype=np.intp)
@@ -289,7 +326,6 @@ class SessionManager:
         except SessionNotFound:
             raise SessionError(ErrorKind.NOT_FOUND, f"no session {session_id!r}") from None
         self._live.pop(session_id, None)
-        self._locks.pop(session_id, None)
         log.info("session closed", extra={"session_id": session_id, "steps": rec.summary.steps})
         return rec.summary
 
@@ -300,6 +336,17 @@ class SessionManager:
             await self.inference.close()
 
     # --- helpers ----------------------------------------------------------------------------
+    def _sweep(self) -> None:
+        """Forget sessions idle past ``idle_evict_s`` (abandoned: the store expires them too)."""
+        now = time.monotonic()
+        if now < self._next_sweep:
+            return
+        self._next_sweep = now + min(self._idle_evict_s, 30.0)
+        horizon = now - self._idle_evict_s
+        for sid in [sid for sid, live in self._live.items() if live.used < horizon]:
+            if sid not in self._locks:  # a call in flight keeps its session
+                del self._live[sid]
+
     async def _store(self, coro: Awaitable[_T]) -> _T:
         try:
             return await coro
@@ -315,22 +362,30 @@ class SessionManager:
             raise SessionError(kind, str(exc)) from None
 
     async def _acquire(self, session_id: str) -> tuple[_Live, str | None]:
-        """The live session (the core restored from the store when needed) and, when the store
-        cannot be reached but this process knows the session, why it must HOLD."""
+        """The live session (the core restored from the store when needed) and, when it must
+        HOLD without stepping (the store cannot be reached, lost or rolled-back state), why."""
         live = self._live.get(session_id)
         if live is not None and not live.stale:
+            live.used = time.monotonic()
             return live, None
         if not session_id:
             raise SessionError(ErrorKind.INVALID_ARGUMENT, "session_id must be non-empty")
         try:
             rec = await self.store.load(session_id)
         except SessionNotFound:
-            self._live.pop(session_id, None)
+            if live is not None:
+                # This process answered for the session and the store no longer has it.
+                log.error("session state lost from the store", extra={"session_id": session_id})
+                return live, "session state lost from the store; reopen the session"
             raise SessionError(ErrorKind.NOT_FOUND, f"no session {session_id!r}") from None
         except StoreUnavailable as exc:
             if live is None:
                 raise SessionError(ErrorKind.UNAVAILABLE, f"session store unavailable: {exc}") from None
             return live, f"UNAVAILABLE: session store unreachable ({exc})"
+        if live is not None and rec.version < live.version:
+            # The store went back in time while this process could not commit (Redis restored
+            # from an older snapshot): never continue from that state, nor re-answer a step.
+            return await self._recreate(live, rec.version, rec.epoch)
         if not rec.state:
             raise SessionError(
                 ErrorKind.NOT_FOUND, f"session {session_id!r} has no state this process can resume"
@@ -357,6 +412,7 @@ class SessionManager:
         if live is not None:
             live.refresh(core, rec)
             return live, None
+        self._sweep()
         return self._live.setdefault(session_id, _Live(meta, core, artifacts, rec)), None
 
     def _deadline_s(self, deadline_ms: int) -> float:
@@ -376,77 +432,146 @@ class SessionManager:
                 ErrorKind.FAILED_PRECONDITION, "this safeguard has no inference service (use Evaluate)"
             )
         budget = self._deadline_s(deadline_ms)
+        if observation.step_index < 0:
+            raise SessionError(
+                ErrorKind.INVALID_ARGUMENT,
+                f"observation.step_index must be >= 0, got {observation.step_index}",
+            )
         async with self._session_lock(session_id):
-            live, unreachable = await self._acquire(session_id)
-            spec = await self._spec(live.meta.policy_id)
-            if live.position_idx is None:
-                live.position_idx = np.asarray(spec.position_indices, dtype=np.intp)
+            preds: list[Prediction] = []  # the first attempt's inference, reused by a redo
             try:
-                state = decode_state(observation, spec)
-            except ConversionError as exc:
-                raise SessionError(ErrorKind.INVALID_ARGUMENT, str(exc)) from None
-            position: F32 = state[live.position_idx]
-            step_index = observation.step_index
-            if unreachable is not None:
-                return self._result(live, self._hold(live, position, unreachable), t0, 0.0)
-            self._check_order(live, step_index)
-            inference_ms = 0.0
-            chunk = feature = None
-            needs_chunk = live.core.needs_chunk
-            if needs_chunk or live.core.wants_feature:  # features during trajectories too
-                remaining = budget - (time.perf_counter() - t0)
-                try:
+                return await self._step(session_id, observation, budget, t0, preds)
+            except _Superseded:
+                return await self._redo(session_id, self._step(session_id, observation, budget, t0, preds))
+
+    async def _redo(self, session_id: str, attempt: Awaitable[StepResult]) -> StepResult:
+        """Redo a step once on the state another replica committed (the same decision one
+        replica would have made); a second loss in a row is a real race, refused."""
+        live = self._live.get(session_id)
+        if live is not None:
+            live.stale = True
+        try:
+            return await attempt
+        except _Superseded:
+            raise SessionError(
+                ErrorKind.ABORTED,
+                f"session {session_id} is being advanced by another replica at the same time; "
+                "send one robot's steps one at a time",
+            ) from None
+
+    async def _step(
+        self,
+        session_id: str,
+        observation: types_pb2.Observation,
+        budget: float,
+        t0: float,
+        preds: list[Prediction],
+    ) -> StepResult:
+        assert self.inference is not None
+        live, held = await self._acquire(session_id)
+        spec = await self._spec(live.meta.policy_id)
+        if live.position_idx is None:
+            live.position_idx = np.asarray(spec.position_indices, dtype=np.intp)
+        try:
+            state = decode_state(observation, spec)
+        except ConversionError as exc:
+            raise SessionError(ErrorKind.INVALID_ARGUMENT, str(exc)) from None
+        position: F32 = state[live.position_idx]
+        step_index = observation.step_index
+        if held is not None:
+            return self._answer(
+                live, step_index, self._result(live, self._hold(live, position, held), t0, 0.0)
+            )
+        self._check_order(live, step_index)
+        inference_ms = 0.0
+        chunk = feature = None
+        needs_chunk = live.core.needs_chunk
+        if needs_chunk or live.core.wants_feature:  # features during trajectories too
+            remaining = budget - (time.perf_counter() - t0)
+            try:
+                if preds:
+                    pred = preds[0]
+                else:
                     if remaining <= 0:
                         raise InferenceError(InferenceFailure.DEADLINE, "no time left for inference")
                     t_inf = time.perf_counter()
                     pred = await self.inference.predict(spec, observation, timeout_s=remaining)
                     inference_ms = (time.perf_counter() - t_inf) * 1000.0
-                except InferenceError as exc:
-                    if exc.failure is InferenceFailure.INVALID_ARGUMENT:
-                        raise SessionError(ErrorKind.INVALID_ARGUMENT, exc.message) from None
-                    if not needs_chunk:
-                        # Mid-trajectory the feature only feeds the tracker: the planned row
-                        # does not depend on it, so the trajectory goes on without it.
-                        return await self._advance(live, None, None, position, step_index, t0, inference_ms)
-                    return await self._service_hold(live, position, step_index, str(exc), t0, inference_ms)
-                if pred.policy_digest != live.meta.policy_digest:
-                    return await self._service_hold(
-                        live, position, step_index,
-                        f"FAILED_PRECONDITION: inference now serves policy {pred.policy_digest[:12]}, "
-                        f"the session pinned {live.meta.policy_digest[:12]}", t0, inference_ms,
-                    )  # fmt: skip
-                chunk, feature = pred.chunk, pred.feature
-            return await self._advance(live, chunk, feature, position, step_index, t0, inference_ms)
+                    preds.append(pred)
+            except InferenceError as exc:
+                if exc.failure is InferenceFailure.INVALID_ARGUMENT:
+                    raise SessionError(ErrorKind.INVALID_ARGUMENT, exc.message) from None
+                if not needs_chunk:
+                    # Mid-trajectory the feature only feeds the tracker: the planned row
+                    # does not depend on it, so the trajectory goes on without it.
+                    return await self._advance(live, None, None, position, step_index, t0, inference_ms)
+                return await self._service_hold(live, position, step_index, str(exc), t0, inference_ms)
+            if pred.policy_digest != live.meta.policy_digest:
+                return await self._service_hold(
+                    live, position, step_index,
+                    f"FAILED_PRECONDITION: inference now serves policy {pred.policy_digest[:12]}, "
+                    f"the session pinned {live.meta.policy_digest[:12]}", t0, inference_ms,
+                )  # fmt: skip
+            chunk, feature = pred.chunk, pred.feature
+        return await self._advance(live, chunk, feature, position, step_index, t0, inference_ms)
 
     async def evaluate(
         self, session_id: str, step_index: int, chunk: F32, feature: F32, proprio: F32
     ) -> StepResult:
         """Bring-your-own-policy step: chunk (K, D), feature (d,), proprio (D,) float32, validated here."""
         t0 = time.perf_counter()
+        if step_index < 0:
+            raise SessionError(ErrorKind.INVALID_ARGUMENT, f"step_index must be >= 0, got {step_index}")
         async with self._session_lock(session_id):
-            live, unreachable = await self._acquire(session_id)
-            a = live.artifacts
-            k, d, fd = a.calibration.chunk_size, a.calibration.action_dim, a.db.feature_dim
-            for name, arr, want in (
-                ("chunk", chunk, (k, d)),
-                ("feature", feature, (fd,)),
-                ("proprio", proprio, (d,)),
-            ):
-                if arr.shape != want:
-                    raise SessionError(
-                        ErrorKind.INVALID_ARGUMENT, f"{name}: expected shape {want}, got {arr.shape}"
-                    )
-            if unreachable is not None:
-                return self._result(live, self._hold(live, proprio, unreachable), t0, 0.0)
-            self._check_order(live, step_index)
-            return await self._advance(live, chunk, feature, proprio, step_index, t0, 0.0)
+            try:
+                return await self._evaluate(session_id, step_index, chunk, feature, proprio, t0)
+            except _Superseded:
+                return await self._redo(
+                    session_id, self._evaluate(session_id, step_index, chunk, feature, proprio, t0)
+                )
 
-    def _session_lock(self, session_id: str) -> asyncio.Lock:
-        """Serializes the steps of one session within this process (replicas race via the CAS)."""
-        lock = self._locks.get(session_id)
-        if lock is None:
-            lock = self._locks[session_id] = asyncio.Lock()
-        return lock
+    async def _evaluate(
+        self, session_id: str, step_index: int, chunk: F32, feature: F32, proprio: F32, t0: float
+    ) -> StepResult:
+        live, held = await self._acquire(session_id)
+        a = live.artifacts
+        k, d, fd = a.calibration.chunk_size, a.calibration.action_dim, a.db.feature_dim
+        for name, arr, want in (
+            ("chunk", chunk, (k, d)),
+            ("feature", feature, (fd,)),
+            ("proprio", proprio, (d,)),
+        ):
+            if arr.shape != want:
+                raise SessionError(
+                    ErrorKind.INVALID_ARGUMENT, f"{name}: expected shape {want}, got {arr.shape}"
+                )
+        if held is not None:
+            return self._answer(
+                live, step_index, self._result(live, self._hold(live, proprio, held), t0, 0.0)
+            )
+        self._check_order(live, step_index)
+        return await self._advance(live, chunk, feature, proprio, step_index, t0, 0.0)
+
+    @asynccontextmanager
+    async def _session_lock(self, session_id: str) -> AsyncIterator[None]:
+        """Serializes the calls of one session within this process (replicas race via the CAS).
+        The lock lives only while a call holds or awaits it, so unknown ids leave nothing."""
+        entry = self._locks.get(session_id)
+        if entry is None:
+            entry = self._locks[session_id] = _Lock()
+        entry.users += 1
+        try:
+            async with entry.lock:
+                yield
+        finally:
+            entry.users -= 1
+            if entry.users == 0:
+                del self._locks[session_id]
+
+    @staticmethod
+    def _answer(live: _Live, step_index: int, result: StepResult) -> StepResult:
+        live.answered = max(live.answered, step_index)
+        return result
 
     @staticmethod
     def _result(live: _Live, decision: Decision, t0: float, inference_ms: float) -> StepResult:
@@ -456,10 +581,11 @@ class SessionManager:
 
     @staticmethod
     def _check_order(live: _Live, step_index: int) -> None:
-        if step_index <= live.last_step:
+        last = max(live.last_step, live.answered)
+        if step_index <= last:
             raise SessionError(
                 ErrorKind.ABORTED,
-                f"step_index {step_index} is not after the last committed step {live.last_step} "
+                f"step_index {step_index} is not after the last answered step {last} "
                 "(a retried, duplicated or reordered step)",
             )
 
@@ -514,7 +640,8 @@ class SessionManager:
         hold = await self._commit(live, state, summary, step_index, decision, position)
         if hold is not None:
             decision = hold
-        return self._result(live, decision, t0, inference_ms)
+            live = self._live.get(live.meta.session_id, live)  # re-created at a new epoch
+        return self._answer(live, step_index, self._result(live, decision, t0, inference_ms))
 
     async def _service_hold(
         self, live: _Live, position: F32, step_index: int, reason: str, t0: float, inference_ms: float
@@ -522,7 +649,9 @@ class SessionManager:
         decision = self._hold(live, position, reason)
         summary = live.summary.after(failing=False, respawn=False, hold=True, tide=math.nan)
         override = await self._commit(live, None, summary, step_index, decision, position)
-        return self._result(live, override or decision, t0, inference_ms)
+        if override is not None:
+            live = self._live.get(live.meta.session_id, live)
+        return self._answer(live, step_index, self._result(live, override or decision, t0, inference_ms))
 
     @staticmethod
     def _hold(live: _Live, position: F32, reason: str) -> Decision:
@@ -569,7 +698,6 @@ class SessionManager:
             log.warning("store unavailable; holding", extra={"session_id": sid, "error": str(exc)})
             return self._hold(live, position, f"UNAVAILABLE: session store unreachable ({exc})")
         except VersionConflict as conflict:
-            self._live.pop(sid, None)
             return await self._on_conflict(live, conflict, position)
         live.summary = summary
         live.last_step = step_index
@@ -579,32 +707,40 @@ class SessionManager:
         sid = live.meta.session_id
         if conflict.found is None:
             log.error("session state lost from the store", extra={"session_id": sid})
+            live.stale = True
             return self._hold(live, position, "session state lost from the store; reopen the session")
         if conflict.found > conflict.expected:
-            raise SessionError(
-                ErrorKind.ABORTED,
-                f"session {sid} was advanced by another replica (store version {conflict.found}, "
-                f"this replica had {conflict.expected}); retry on one replica",
-            )
+            # Another replica stepped the session: this core is behind. The caller redoes the
+            # step on the store's state (`_redo`); nothing was committed here.
+            live.stale = True
+            raise _Superseded()
         # The store went back in time (a failover lost acknowledged writes): that state is stale
-        # and must not be acted on. Start a fresh core at a new epoch; clients drop older epochs.
+        # and must not be acted on.
+        renewed, reason = await self._recreate(live, conflict.found, live.epoch)
+        return self._hold(renewed, position, reason)
+
+    async def _recreate(self, live: _Live, found: int, store_epoch: int) -> tuple[_Live, str]:
+        """The store holds version ``found``, older than ``live.version`` this process saw: start
+        a fresh core at a new epoch (clients drop older epochs and re-open), keeping the newest
+        step this process answered so that none is answered again. Returns the live session to
+        answer from and the HOLD reason."""
+        sid = live.meta.session_id
         fresh = self._new_core(live.meta, live.artifacts)
-        epoch = live.epoch + 1
+        epoch = max(live.epoch, store_epoch) + 1
+        last = max(live.last_step, live.answered)
         state = fresh.to_bytes() if self.store.holds_state else None
-        recreate = Commit(conflict.found, epoch, state, live.summary, live.last_step, None)
+        recreate = Commit(found, epoch, state, live.summary, last, None)
         try:
             version = await self.store.commit(sid, recreate)
         except (StoreUnavailable, VersionConflict) as exc:
-            return self._hold(live, position, f"UNAVAILABLE: stale session state, re-creation failed ({exc})")
-        rec = StoredSession(live.meta, version, epoch, b"", live.summary, live.last_step, now_unix_ms())
+            live.stale = True
+            return live, f"UNAVAILABLE: stale session state, re-creation failed ({exc})"
+        rec = StoredSession(live.meta, version, epoch, b"", live.summary, last, now_unix_ms())
         renewed = _Live(live.meta, fresh, live.artifacts, rec)
         renewed.position_idx = live.position_idx
         self._live[sid] = renewed
-        live.epoch = epoch
         log.error("stale session state detected; re-created", extra={"session_id": sid, "epoch": epoch})
-        return self._hold(
-            renewed,
-            position,
-            f"stale session state detected (store version {conflict.found} < {conflict.expected}); "
-            f"state re-created at epoch {epoch}",
+        return renewed, (
+            f"stale session state detected (store version {found} < {live.version}, the store went "
+            f"back in time); state re-created at epoch {epoch}"
         )

@@ -134,25 +134,29 @@ async def test_restart_mid_episode_continues_identically(setup, redis_server):
         proc.wait(timeout=20)
 
 
-async def test_two_replicas_cannot_both_advance_a_session(setup, redis_server):
+async def test_two_replicas_answer_as_one_and_never_replay_a_step(setup, redis_server):
     a = await replica(setup, redis_server)
     b = await replica(setup, redis_server)
     try:
-        steps = episode(setup, 6)
+        steps = episode(setup, 8)
         ref = reference(setup, steps)
         sid = (await a.stub.OpenSession(open_req())).session_id
         assert_same((await a.stub.Evaluate(ev(sid, 0, steps[0]))).decision, ref[0])
         # B has never seen the session: it resumes from Redis and advances it.
         assert_same((await b.stub.Evaluate(ev(sid, 1, steps[1]))).decision, ref[1])
-        # A still holds version 2 in memory: its compare-and-set loses.
+        # A still holds version 2 in memory: its compare-and-set loses, it reloads what B
+        # committed and redoes the step: the decision one replica would have made.
+        assert_same((await a.stub.Evaluate(ev(sid, 2, steps[2]))).decision, ref[2])
+        # A step B already answered is not answered again by A (a replay, not a new step).
         with pytest.raises(grpc.aio.AioRpcError) as err:
-            await a.stub.Evaluate(ev(sid, 2, steps[2]))
+            await a.stub.Evaluate(ev(sid, 1, steps[1]))
         assert err.value.code() == grpc.StatusCode.ABORTED
-        # The loser changed nothing; the winner's state continues (on either replica).
-        assert_same((await b.stub.Evaluate(ev(sid, 2, steps[2]))).decision, ref[2])
-        assert_same((await a.stub.Evaluate(ev(sid, 3, steps[3]))).decision, ref[3])
+        for t in range(3, 8):
+            r = (a, b)[t % 2]
+            assert_same((await r.stub.Evaluate(ev(sid, t, steps[t]))).decision, ref[t])
         info = (await b.stub.GetSession(sg_pb2.GetSessionRequest(session_id=sid))).session
-        assert info.summary.steps == 4
+        assert info.summary.steps == 8
+        assert info.session_epoch == 1
     finally:
         await a.close()
         await b.close()
