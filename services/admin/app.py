@@ -26,6 +26,7 @@ from rewind.templates import TemplateMode
 from services.admin.builds import BuildRejected, BuildRunner, BuildSpec, resolve_under_roots
 from services.admin.catalog import Catalog, Conflict, NotFound, publish
 from services.admin.jobs import LOST, JobStatus, JobStore
+from services.admin.limits import FRAMING_BYTES, BodyGuard
 from services.admin.metrics import Metrics
 from services.admin.settings import AdminSettings
 from services.common.artifacts import NAME_RE, VERSION_RE, ArtifactInvalid, ArtifactKind
@@ -162,6 +163,10 @@ def create_app(settings: AdminSettings, *, session_store: SessionStore | None = 
         description="Checkpoint DBs and calibrations as immutable sha-256 versions with aliases; sessions view.",
         lifespan=lifespan,
     )
+
+    # Auth and size are checked before the body is read (FastAPI parses a form before the
+    # route's dependencies run); the checks in the routes below stay as the precise ones.
+    app.add_middleware(BodyGuard, token=token, max_body_bytes=settings.max_upload_bytes + FRAMING_BYTES)
 
     def _authorized(creds: HTTPAuthorizationCredentials | None) -> None:
         if token is None:

@@ -10,6 +10,7 @@ changes nothing.
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import sqlite3
@@ -156,19 +157,41 @@ def publish(
     summary = validate(
         kind, files, expect_policy_digest=expect_policy_digest, expect_feature_dim=expect_feature_dim
     )
+    if alias:
+        check_aliasable(kind, summary.to_json())  # before anything is stored
     info = catalog.put(kind, name, files, summary)
     if alias:
         info = catalog.set_alias(kind, name, alias, info.version)
     return info
 
 
+def check_aliasable(kind: ArtifactKind, summary: Mapping[str, object]) -> None:
+    """An alias is what sessions open by (``name`` = ``name@production``): refuse to point one at
+    a calibration that can never alarm (a threshold of +inf: too few scores for its alpha)."""
+    if kind is not ArtifactKind.CALIBRATION:
+        return
+    t = summary.get("threshold")
+    if not isinstance(t, int | float) or isinstance(t, bool) or not math.isfinite(t):
+        raise ArtifactInvalid(
+            f"calibration threshold is {t!r}, not a finite number: it would never flag a failure "
+            "(too few calibration scores for its alpha); it may be stored but not aliased"
+        )
+
+
 class Catalog:
-    """Thread-safe (one lock; the admin's writes are rare and small)."""
+    """Thread-safe (one lock; the admin's writes are rare and small).
+
+    ``_blobs`` orders the writers of blob directories: a version's files and its row appear
+    together, and a blob is removed only together with its last row, so an upload of the same
+    bytes racing a delete can never leave a listed version without its files. (One admin process
+    per data directory: the locks are in-process.)
+    """
 
     def __init__(self, data_dir: Path) -> None:
         self.root = data_dir
         (self.root / "blobs").mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
+        self._blobs = threading.Lock()  # taken before ``_lock``, never after
         self._db = sqlite3.connect(self.root / CATALOG_FILE, check_same_thread=False, isolation_level=None)
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
@@ -197,6 +220,18 @@ class Catalog:
         if not NAME_RE.match(name):
             raise ArtifactInvalid(f"name {name!r} must match {NAME_RE.pattern}")
         version = artifact_digest(files)
+        with self._blobs:
+            self._put_locked(kind, name, version, files, summary)
+        return self.get(kind, name, version)
+
+    def _put_locked(
+        self,
+        kind: ArtifactKind,
+        name: str,
+        version: str,
+        files: Mapping[str, bytes],
+        summary: ArtifactSummary,
+    ) -> None:
         target = self._blob_dir(kind, version)
         if not target.exists():
             target.parent.mkdir(parents=True, exist_ok=True)
@@ -221,7 +256,6 @@ class Catalog:
                 "INSERT OR IGNORE INTO versions VALUES (?, ?, ?, ?, ?, ?)",
                 (kind.value, name, version, now_unix_ms(), size, json.dumps(summary.to_json())),
             )
-        return self.get(kind, name, version)
 
     def _info(self, kind: ArtifactKind, row: tuple[str, str, int, int, str]) -> VersionInfo:
         name, version, created, size, summary = row
@@ -283,7 +317,7 @@ class Catalog:
         """Point ``alias`` at ``version`` in one transaction (readers see the old or the new)."""
         if not NAME_RE.match(alias) or VERSION_RE.match(alias):
             raise ArtifactInvalid(f"alias {alias!r} must match {NAME_RE.pattern} and not look like a version")
-        self.get(kind, name, version)
+        check_aliasable(kind, self.get(kind, name, version).summary)
         with self._lock:
             self._db.execute(
                 "INSERT INTO aliases VALUES (?, ?, ?, ?, ?) ON CONFLICT (kind, name, alias) "
@@ -307,12 +341,14 @@ class Catalog:
             raise Conflict(
                 f"{kind.value} {name}@{version} is aliased as {list(info.aliases)}; move the aliases first"
             )
-        with self._lock:
-            self._db.execute(
-                "DELETE FROM versions WHERE kind=? AND name=? AND version=?", (kind.value, name, info.version)
-            )
-            still_used = self._db.execute(
-                "SELECT 1 FROM versions WHERE kind=? AND version=?", (kind.value, info.version)
-            ).fetchone()
-        if still_used is None:  # the same content may be registered under another name
-            shutil.rmtree(self._blob_dir(kind, info.version), ignore_errors=True)
+        with self._blobs:
+            with self._lock:
+                self._db.execute(
+                    "DELETE FROM versions WHERE kind=? AND name=? AND version=?",
+                    (kind.value, name, info.version),
+                )
+                still_used = self._db.execute(
+                    "SELECT 1 FROM versions WHERE kind=? AND version=?", (kind.value, info.version)
+                ).fetchone()
+            if still_used is None:  # the same content may be registered under another name
+                shutil.rmtree(self._blob_dir(kind, info.version), ignore_errors=True)
