@@ -118,13 +118,14 @@ def run(args: argparse.Namespace) -> int:
             )
         return 0
     series = [tide_series(r.chunks, tide) for r in track(ok, description="TIDE series")]
-    args.out.mkdir(parents=True, exist_ok=True)
     console = Console()
     summary: dict[str, object] = {"episodes": len(ok), "failed_excluded": len(records) - len(ok)}
+    cals = {}
     for m in modes:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", InfiniteThresholdWarning)
-            cal = calibrate(
+        with warnings.catch_warnings():
+            # An infinite threshold is refused below, with the numbers, in one line.
+            warnings.simplefilter("ignore", InfiniteThresholdWarning)
+            cals[m] = calibrate(
                 series,
                 tide=tide,
                 chunk_size=spec.chunk_size,
@@ -134,17 +135,19 @@ def run(args: argparse.Namespace) -> int:
                 mode=m,
                 source_episodes=[r.meta.episode_index for r in ok],
             )
-        cal.save(args.out / f"{m}.json")
-        note = (
-            " (no finite threshold: too few scores for this alpha)"
-            if caught or not math.isfinite(cal.threshold)
-            else ""
+    infinite = [f"{m} ({c.n_scores} scores)" for m, c in cals.items() if not math.isfinite(c.threshold)]
+    if infinite:
+        # A threshold of +inf never alarms: such a file would silently disable detection.
+        raise SystemExit(
+            f"{args.rollouts}: too few calibration scores for alpha {args.alpha:g} in {', '.join(infinite)}: "
+            f"no finite threshold (need at least about {math.ceil(1 / args.alpha) - 1} scores per mode; "
+            "add successful rollouts or raise --alpha); nothing written"
         )
-        console.print(f"{m}: threshold {cal.threshold:.6g} over {cal.n_scores} scores{note}")
-        summary[m] = {
-            "threshold": cal.threshold if math.isfinite(cal.threshold) else "inf",
-            "n_scores": cal.n_scores,
-        }
+    args.out.mkdir(parents=True, exist_ok=True)
+    for m, cal in cals.items():
+        cal.save(args.out / f"{m}.json")
+        console.print(f"{m}: threshold {cal.threshold:.6g} over {cal.n_scores} scores")
+        summary[m] = {"threshold": cal.threshold, "n_scores": cal.n_scores}
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return 0
 

@@ -134,6 +134,17 @@ def _clean(x: float | None) -> float | None:
     return None if x is None or (isinstance(x, float) and math.isnan(x)) else round(float(x), 4)
 
 
+def _undefined_note(n_success: int, n_failure: int) -> str:
+    """The note for a test set on which balanced accuracy is undefined ("" when it is defined)."""
+    if n_success and n_failure:
+        return ""
+    missing = "no failures (TPR" if not n_failure else "no successes (TNR"
+    return (
+        f"Balanced accuracy is undefined (`-` here, null in detection.json): the test set has "
+        f"{missing} is undefined)."
+    )
+
+
 def _slug(key: str) -> str:
     return key.replace("/", "_")
 
@@ -272,6 +283,10 @@ def _detection(args: argparse.Namespace) -> int:
         "largest calibration score is then the threshold (effective alpha 1/(n+1)).",
         "",
     ]
+    undefined = _undefined_note(len(test) - n_fail, n_fail)
+    if undefined:
+        lines += [undefined, ""]
+        console.print(undefined)
     (args.out / f"detection_{_slug(key)}.md").write_text("\n".join(lines))
     _plot_detection(outcomes, test, args.out / "figures" / f"tide_{_slug(key)}.png", key)
     for m, o in outcomes.items():

@@ -83,8 +83,9 @@ def detection_metrics(
     alarms: first alarm step per episode (None: never flagged).
     onsets: failure onset step per episode (ignored for successes).
     Delays are clipped at zero: an alarm before the onset proxy counts as immediate.
-    With no failures (or no successes) the corresponding rate is NaN and balanced accuracy is
-    the other rate, flagged by the counts.
+    With no failures (or no successes) the corresponding rate is NaN, and so is balanced
+    accuracy: the mean of one defined rate would read as a score it is not (a test set without
+    successes and a detector that flags everything would get 1.0).
     """
     if not (len(alarms) == len(success) == len(onsets)):
         raise ValueError("alarms, success and onsets must have one entry per episode")
@@ -92,8 +93,7 @@ def detection_metrics(
     ok_idx = [i for i, ok in enumerate(success) if ok]
     tpr = float(np.mean([alarms[i] is not None for i in fail_idx])) if fail_idx else math.nan
     tnr = float(np.mean([alarms[i] is None for i in ok_idx])) if ok_idx else math.nan
-    rates = [r for r in (tpr, tnr) if not math.isnan(r)]
-    bal = float(np.mean(rates)) if rates else math.nan
+    bal = (tpr + tnr) / 2 if fail_idx and ok_idx else math.nan
     delays = [max(0, a - onsets[i]) / fps for i in fail_idx if (a := alarms[i]) is not None]
     return DetectionResult(
         tpr=tpr,

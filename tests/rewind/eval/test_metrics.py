@@ -43,8 +43,17 @@ def test_detection_metrics_without_failures():
     r = detection_metrics([None, None], [True, True], [0, 0], fps=30)
     assert math.isnan(r.tpr)
     assert r.tnr == 1.0
-    assert r.balanced_accuracy == 1.0
+    # TPR undefined: balanced accuracy is undefined too, not the one defined rate.
+    assert math.isnan(r.balanced_accuracy)
     assert r.mean_detection_delay_s is None
+
+
+def test_balanced_accuracy_is_undefined_without_successes():
+    # A detector flagging everything on a test set with no successes is not "1.00 balanced".
+    r = detection_metrics([3, 4], [False, False], [0, 0], fps=30)
+    assert r.tpr == 1.0
+    assert math.isnan(r.tnr)
+    assert math.isnan(r.balanced_accuracy)
 
 
 def test_wilson_interval_known_values():

@@ -53,29 +53,23 @@ def test_rollout_then_calibrate(tmp_path: Path, tiny_sim_policy: Path) -> None:
         meta["success"] = True
         meta_path.write_text(json.dumps(meta))
     out = tmp_path / "cal"
-    rc = main(
-        [
-            "calibrate",
-            "--rollouts",
-            str(runs),
-            "--policy",
-            str(tiny_sim_policy),
-            "--alpha",
-            "0.1",
-            "--trim",
-            "5",
-            "--out",
-            str(out),
-        ]
-    )
-    assert rc == 0
+    argv = ["calibrate", "--rollouts", str(runs), "--policy", str(tiny_sim_policy), "--alpha", "0.1"]
+    argv += ["--trim", "5", "--out", str(out)]
+    # episode_max has 2 scores, which cannot support alpha 0.1: a threshold of +inf would never
+    # alarm, so nothing is written and one line says why.
+    with pytest.raises(SystemExit) as refused:
+        main(argv)
+    message = str(refused.value.code)
+    assert "too few calibration scores" in message
+    assert "episode_max (2 scores)" in message
+    assert "\n" not in message
+    assert not out.exists()
+    assert main([*argv, "--modes", "pooled"]) == 0
     pooled = Calibration.load(out / "pooled.json")
     assert pooled.policy_digest == read_spec(tiny_sim_policy).digest
     assert pooled.n_scores == 2 * (40 - 10)
     assert np.isfinite(pooled.threshold)
-    per_episode = Calibration.load(out / "episode_max.json")
-    assert per_episode.n_scores == 2
-    assert not np.isfinite(per_episode.threshold)  # 2 scores cannot support alpha 0.1
+    assert sorted(p.name for p in out.iterdir()) == ["pooled.json", "summary.json"]
 
 
 def test_rollout_replaces_the_records_of_a_longer_earlier_run(tmp_path: Path, tiny_sim_policy: Path) -> None:
