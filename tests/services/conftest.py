@@ -89,3 +89,14 @@ def redis_server(tmp_path: Path) -> Iterator[RedisProcess]:
     r.start()
     yield r
     r.stop()
+
+
+@pytest.fixture(scope="module")
+def redis_module(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RedisProcess]:
+    """One redis-server (no persistence) shared by a module's tests (the fuzz suite)."""
+    if shutil.which("redis-server") is None:
+        pytest.fail("redis-server is not installed (apt-get install -y redis-server, or make setup)")
+    r = RedisProcess(tmp_path_factory.mktemp("redis"), persist=False)
+    r.start()
+    yield r
+    r.stop()
