@@ -36,6 +36,15 @@ class LoopThread:
         self.loop.close()
 
 
+def _die_with_parent() -> None:
+    """In the child: SIGKILL it when the test process dies, even by pytest-timeout's os._exit
+    (no service outlives a test run)."""
+    import ctypes
+
+    pr_set_pdeathsig = 1
+    ctypes.CDLL("libc.so.6", use_errno=True).prctl(pr_set_pdeathsig, signal.SIGKILL)
+
+
 class ServiceProcess:
     """``python -m services.<name>`` with JSON logs; ``address`` from its "grpc server listening"
     record (the port is 0: the OS picks). ``stop()`` SIGTERMs, ``kill()`` SIGKILLs."""
@@ -44,8 +53,9 @@ class ServiceProcess:
         self.module = module
         full = {**os.environ, **env}
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", module], cwd=REPO, env=full, stderr=subprocess.PIPE, text=True
-        )
+            [sys.executable, "-m", module], cwd=REPO, env=full, stderr=subprocess.PIPE, text=True,
+            preexec_fn=_die_with_parent,
+        )  # fmt: skip
         self.records: list[dict[str, Any]] = []
         self.address = self._wait_listening()
 
