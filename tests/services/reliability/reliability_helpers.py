@@ -113,3 +113,16 @@ async def until(condition: Callable[[], Awaitable[bool]], what: str, timeout_s: 
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
         await asyncio.sleep(0.05)
+
+
+def bytes_queued_to(port: int) -> int:
+    """Bytes waiting in the kernel's receive queues of the TCP sockets whose local port is
+    ``port``: what a stopped (SIGSTOP) server has been sent but not read."""
+    total = 0
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):  # gRPC listens dual-stack: IPv4-mapped
+        for line in Path(table).read_text().splitlines()[1:]:
+            fields = line.split()
+            local, queues = fields[1], fields[4]
+            if int(local.rsplit(":", 1)[1], 16) == port:
+                total += int(queues.split(":")[1], 16)
+    return total

@@ -20,7 +20,7 @@ import grpc
 import grpc.aio
 import numpy as np
 import pytest
-from reliability_helpers import ServiceProcess
+from reliability_helpers import ServiceProcess, bytes_queued_to, until
 from svc_helpers import TINY_POLICY, episode, local_setup
 
 from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
@@ -270,9 +270,16 @@ async def test_sigterm_drains_in_flight_steps_then_exits(tiny, request, store):
             d, _ = await timed_step(stub, sid, observation(spec, 0), 2000)
             assert d.kind == ACT, d.reason
             inference.signal(signal.SIGSTOP)  # the next step waits out its deadline: in flight
+            inference_port = int(inference.address.rsplit(":", 1)[1])
+            queued = bytes_queued_to(inference_port)
             obs = observation(spec, 1)
-            in_flight = asyncio.ensure_future(timed_step(stub, sid, obs, 1500))
-            await asyncio.sleep(0.3)  # let the request reach the server (it then waits 1.5 s)
+            in_flight = asyncio.ensure_future(timed_step(stub, sid, obs, 1900))
+
+            async def reached_inference() -> bool:
+                # The safeguard forwarded the step to the stopped inference: the step is in flight.
+                return bytes_queued_to(inference_port) > queued
+
+            await until(reached_inference, "the step to reach the (stopped) inference service")
             proc.signal(signal.SIGTERM)
             d, _ = await in_flight  # answered, not cancelled: the drain waited for it
             assert_held_at(d, spec, obs)

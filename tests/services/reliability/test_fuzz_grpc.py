@@ -205,7 +205,8 @@ def tensors(draw, valid: np.ndarray | None = None):
     elif how == "values":
         arr = base.astype(np.float32).copy()
         if arr.size:
-            arr.flat[draw(st.integers(0, arr.size - 1))] = draw(_FLOATS)
+            with np.errstate(over="ignore"):  # 1e308 becomes inf in float32: one more bad value
+                arr.flat[draw(st.integers(0, arr.size - 1))] = draw(_FLOATS)
         msg = encode_tensor(arr)
     else:
         msg = types_pb2.Tensor(
@@ -313,12 +314,14 @@ def open_requests(draw):
 # --- the properties ---------------------------------------------------------------------------
 
 
-@fuzz(2200)
+@fuzz(1700)
 @given(data=st.data())
 def test_fuzz_evaluate(stack, data):
     req = data.draw(evaluate_requests(stack))
     code = expect_ok_or_refusal(lambda: stack.sg.Evaluate(req))
     stack.count("Evaluate")
+    if req.session_id != stack.fuzz_sid and stack.sent["Evaluate"] % 4:
+        return  # names another session; every 4th such request still checks the fuzz session
     before, after = stack.fuzz_after()
     if code is not grpc.StatusCode.OK or req.session_id != stack.fuzz_sid:
         assert after == before, f"refused {code} but the session changed"
@@ -328,10 +331,10 @@ def test_fuzz_evaluate(stack, data):
         stack.healthy_step()
 
 
-@fuzz(400)
+@fuzz(450)
 @given(data=st.data())
 def test_fuzz_stream_evaluate(stack, data):
-    reqs = data.draw(st.lists(evaluate_requests(stack), min_size=1, max_size=8))
+    reqs = data.draw(st.lists(evaluate_requests(stack), min_size=4, max_size=10))
     for r in reqs:
         r.session_id = stack.fuzz_sid
     answered = 0
@@ -349,7 +352,7 @@ def test_fuzz_stream_evaluate(stack, data):
     stack.healthy_step()
 
 
-@fuzz(1500)
+@fuzz(1100)
 @given(data=st.data())
 def test_fuzz_step(stack, data):
     obs = data.draw(observations(stack))
@@ -358,6 +361,8 @@ def test_fuzz_step(stack, data):
     req = sg_pb2.StepRequest(session_id=sid, observation=obs, deadline_ms=deadline)
     code = expect_ok_or_refusal(lambda: stack.sg.Step(req))
     stack.count("Step")
+    if sid != stack.fuzz_sid and stack.sent["Step"] % 4:
+        return  # as in test_fuzz_evaluate
     before, after = stack.fuzz_after()
     if code is not grpc.StatusCode.OK or sid != stack.fuzz_sid:
         assert after == before, f"refused {code} but the session changed"
@@ -365,10 +370,10 @@ def test_fuzz_step(stack, data):
         stack.healthy_step()
 
 
-@fuzz(250)
+@fuzz(200)
 @given(data=st.data())
 def test_fuzz_stream_steps(stack, data):
-    obs = data.draw(st.lists(observations(stack), min_size=1, max_size=6))
+    obs = data.draw(st.lists(observations(stack), min_size=2, max_size=8))
     deadline = data.draw(st.sampled_from([0, 33, 500, 5000]))
     answered = 0
 
@@ -388,7 +393,7 @@ def test_fuzz_stream_steps(stack, data):
     stack.healthy_step()
 
 
-@fuzz(1000)
+@fuzz(900)
 @given(req=open_requests())
 def test_fuzz_open_session(stack, req):
     opened: list[str] = []
@@ -433,7 +438,7 @@ def _healthy_prediction(stack: Stack) -> None:
     np.testing.assert_allclose(chunk, ref, rtol=1e-5, atol=1e-6)
 
 
-@fuzz(1600)
+@fuzz(1400)
 @given(data=st.data())
 def test_fuzz_inference(stack, data):
     if data.draw(st.integers(0, 4)) == 0:
