@@ -90,7 +90,7 @@ def test_actions_named_apart_from_the_state_take_position_indices(tmp_path: Path
     with pytest.raises(
         SystemExit, match=r"action names \['joint1', .*not all in the state names \['joint1.pos'"
     ):
-        main(argv)
+        main(["--debug", *argv])
     assert main([*argv, "--position-indices", "0,1,2,3,4,5,6"]) == 0
     spec = read_spec(tmp_path / "p")
     assert (spec.action_names, spec.position_indices) == (tuple(action), tuple(range(7)))

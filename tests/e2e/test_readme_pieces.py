@@ -33,6 +33,8 @@ def test_the_readme_pieces_run_as_written(tmp_path: Path) -> None:
         **{f"{p}": q for p, q in ports.items()},
         "--episodes 40": "--episodes 3",
         "--episodes 50": "--episodes 3",
+        # 3 episodes give about 200 TIDE scores: alpha 0.001 needs about 1000 for a finite threshold.
+        "--alpha 0.001 --ema 0.98": "--alpha 0.01 --ema 0.98",
     }
     commands = bash_block(REPO / "README.md", "## Running the pieces yourself")
     assert len(commands) == 12, commands

@@ -112,7 +112,7 @@ def test_a_new_robot_records_labels_calibrates_and_is_guarded(tmp_path, sim_poli
         # 3. Label; calibrate refuses until every episode is labelled.
         cal_out = tmp_path / "calibration"
         cal_args = ["calibrate", "--rollouts", str(runs), "--policy", str(sim_policy), "--trim", "5"]
-        cal_args += ["--alpha", "0.2", "--out", str(cal_out)]
+        cal_args += ["--alpha", "0.2", "--modes", "pooled", "--out", str(cal_out)]
         with pytest.raises(SystemExit, match=r"episode\(s\) \[0, 1, 2\] are not labelled"):
             rewind_main(["--debug", *cal_args])
         assert rewind_main(["label", str(runs), "show"]) == 0

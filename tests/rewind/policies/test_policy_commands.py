@@ -36,7 +36,9 @@ def _rollout(policy: Path, out: Path, *, episodes: int, max_steps: int, seed_sta
     return main(argv)
 
 
-def test_rollout_then_calibrate(tmp_path: Path, tiny_sim_policy: Path) -> None:
+def test_rollout_then_calibrate(
+    tmp_path: Path, tiny_sim_policy: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     runs = tmp_path / "runs"
     assert _rollout(tiny_sim_policy, runs, episodes=2, max_steps=40) == 0
     summary = json.loads((runs / "summary.json").read_text())
@@ -53,29 +55,23 @@ def test_rollout_then_calibrate(tmp_path: Path, tiny_sim_policy: Path) -> None:
         meta["success"] = True
         meta_path.write_text(json.dumps(meta))
     out = tmp_path / "cal"
-    rc = main(
-        [
-            "calibrate",
-            "--rollouts",
-            str(runs),
-            "--policy",
-            str(tiny_sim_policy),
-            "--alpha",
-            "0.1",
-            "--trim",
-            "5",
-            "--out",
-            str(out),
-        ]
-    )
-    assert rc == 0
+    argv = ["calibrate", "--rollouts", str(runs), "--policy", str(tiny_sim_policy), "--alpha", "0.1"]
+    argv += ["--trim", "5", "--out", str(out)]
+    # episode_max has 2 scores, which cannot support alpha 0.1: a threshold of +inf would never
+    # alarm, so nothing is written and one line says why.
+    assert main(argv) == 2
+    message = capsys.readouterr().err
+    assert message.startswith("rewind calibrate: error: ")
+    assert message.count("\n") == 1
+    assert "too few calibration scores" in message
+    assert "episode_max (2 scores)" in message
+    assert not out.exists()
+    assert main([*argv, "--modes", "pooled"]) == 0
     pooled = Calibration.load(out / "pooled.json")
     assert pooled.policy_digest == read_spec(tiny_sim_policy).digest
     assert pooled.n_scores == 2 * (40 - 10)
     assert np.isfinite(pooled.threshold)
-    per_episode = Calibration.load(out / "episode_max.json")
-    assert per_episode.n_scores == 2
-    assert not np.isfinite(per_episode.threshold)  # 2 scores cannot support alpha 0.1
+    assert sorted(p.name for p in out.iterdir()) == ["calibration.json", "pooled.json", "summary.json"]
     # The directory is a calibration as the safeguard's artifacts directory and the admin take it.
     assert (out / "calibration.json").read_bytes() == (out / "pooled.json").read_bytes()
 
