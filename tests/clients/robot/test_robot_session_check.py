@@ -119,7 +119,7 @@ def test_mapped_positions_record_labelled_monitor_episodes_that_calibrate(tmp_pa
     # A third, unlabelled episode appended to the same directory stops calibration until labelled.
     assert run(config, simulate=True, max_steps=20, record=runs) == 0
     cal_args = ["calibrate", "--rollouts", str(runs), "--policy", str(policy), "--trim", "2"]
-    cal_args += ["--alpha", "0.2", "--out", str(tmp_path / "cal")]
+    cal_args += ["--alpha", "0.2", "--modes", "pooled", "--out", str(tmp_path / "cal")]
     with pytest.raises(SystemExit, match=r"episode\(s\) \[2\] are not labelled"):
         rewind_main(["--debug", *cal_args])
     assert rewind_main(["label", str(runs), "--episode", "2", "success"]) == 0

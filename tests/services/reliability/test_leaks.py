@@ -21,6 +21,7 @@ from services.common.tensors import encode_tensor
 
 MIB = 1024 * 1024
 TTL_S = 1.0
+HISTORY_MAX = 3
 # Growth allowed between the measurements. Measured on a loaded 2-core machine, three runs each:
 # with the leaks, +11.1 to +11.2 MiB over the 1,500 (small) sessions and +8.1 to +8.6 MiB over the
 # 20,000 ids; without them, -1.3 to +0.2 MiB and +1.2 to +3.1 MiB (allocator noise, mostly in the
@@ -40,6 +41,8 @@ async def test_abandoned_sessions_and_unknown_ids_leave_rss_and_redis_flat(tmp_p
             "REWIND_SAFEGUARD_STATE_URL": redis_server.url,
             "REWIND_SAFEGUARD_ARTIFACTS_DIR": str(setup.root),
             "REWIND_SAFEGUARD_SESSION_TTL_S": str(TTL_S),
+            # Closed sessions go to the history, bounded by its own retention: keep a few.
+            "REWIND_SAFEGUARD_HISTORY_MAX_SESSIONS": str(HISTORY_MAX),
         },
     )
     client = redis_server.client()
@@ -78,14 +81,21 @@ async def test_abandoned_sessions_and_unknown_ids_leave_rss_and_redis_flat(tmp_p
                 for start in range(0, n, 64):
                     await asyncio.gather(*(unknown_one() for _ in range(min(64, n - start))))
 
+            def live_keys() -> list[bytes]:
+                return list(client.scan_iter(match="rewind:s:*", count=1000))
+
+            def history_keys() -> list[bytes]:
+                return list(client.scan_iter(match="rewind:h:*", count=1000))
+
             async def settled() -> bool:
                 """Everything abandoned has expired in Redis (touching a key expires it) and the
-                index has been pruned by new sessions (each opened and closed again)."""
-                for key in list(client.scan_iter(match="rewind:s:*", count=1000)):
+                index has been pruned by new sessions (each opened and closed again: a closed
+                session moves to the history, which keeps at most HISTORY_MAX)."""
+                for key in live_keys():
                     client.exists(key)
                 sid = (await stub.OpenSession(open_req)).session_id
                 await stub.CloseSession(sg_pb2.CloseSessionRequest(session_id=sid))
-                return client.dbsize() <= 1 and client.zcard("rewind:sessions") == 0
+                return not live_keys() and client.zcard("rewind:sessions") == 0
 
             # Warm-up: caches, gRPC buffers and allocator arenas reach their working size.
             await abandon(500)
@@ -107,8 +117,13 @@ async def test_abandoned_sessions_and_unknown_ids_leave_rss_and_redis_flat(tmp_p
             assert growth_abandoned < RSS_TOLERANCE_ABANDONED
             assert growth_unknown < RSS_TOLERANCE_UNKNOWN
             await until(settled, "abandoned sessions to expire and leave the index", timeout_s=120)
-            assert client.dbsize() == 0
+            assert live_keys() == []
             assert client.zcard("rewind:sessions") == 0
+            # What is left is the bounded history of the sessions settled() closed: at most
+            # HISTORY_MAX records (a hash and a trace each) and their index.
+            assert client.zcard("rewind:history") <= HISTORY_MAX
+            assert len(history_keys()) <= 2 * HISTORY_MAX
+            assert client.dbsize() == len(history_keys()) + int(client.exists("rewind:history"))
     finally:
         client.close()
         proc.stop()
