@@ -26,12 +26,14 @@ ship() {  # ship <task> <name> <models dir> <dataset>
   $R rollout --task "$task" --policy "$dst" --episodes "$EPISODES" --threads "$THREADS" --out "runs/$task/$name/eval" \
     --results results/policies.json
   $R rollout --task "$task" --policy "$dst" --episodes "$EPISODES" --threads "$THREADS" --seed-start 300000 --out "runs/$task/$name/calib"
-  $R calibrate --rollouts "runs/$task/$name/calib" --policy "$dst" --alpha 0.001 --out "$dst/calibration"
-  $R calibrate --rollouts "runs/$task/$name/calib" --policy "$dst" --alpha 0.05 --out "$dst/calibration/alpha_0.05"
+  # Per-step (pooled) thresholds: an episode_max one at alpha 0.001 would need ~1000 successful
+  # episodes, and `rewind calibrate` refuses to write a threshold that never alarms.
+  $R calibrate --rollouts "runs/$task/$name/calib" --policy "$dst" --alpha 0.001 --modes pooled --out "$dst/calibration"
+  $R calibrate --rollouts "runs/$task/$name/calib" --policy "$dst" --alpha 0.05 --modes pooled --out "$dst/calibration/alpha_0.05"
   # The smoothed statistic the demo alarms on (EMA 0.98), from its own held-out rollouts.
   $R rollout --task "$task" --policy "$dst" --episodes 40 --threads "$THREADS" --seed-start 200000 --out "runs/$task/$name/calib_smoothed"
   $R calibrate --rollouts "runs/$task/$name/calib_smoothed" --policy "$dst" --alpha 0.001 --ema 0.98 \
-    --modes pooled,episode_max --out "$dst/calibration/smoothed"
+    --modes pooled --out "$dst/calibration/smoothed"
   $R build-db --dataset "$data" --policy "$dst" --keyframes heuristic --out "$dst/checkpoint_db"
   # The product default: the recovery checkpoints and the detector suite (60 calibration successes).
   $R build-db --dataset "$data" --policy "$dst" --keyframes recovery --out "$dst/recovery_db"

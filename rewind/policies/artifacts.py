@@ -1,8 +1,8 @@
 """The shipped models (package data under ``rewind/artifacts/<task>/<name>/``).
 
 Each shipped directory is a policy checkpoint (``config.json``, ``model.safetensors``,
-``manifest.json``) with its calibration (``calibration/pooled.json``,
-``calibration/episode_max.json``) and checkpoint DB (``checkpoint_db/``), all pinned to the
+``manifest.json``) with its calibrations (``calibration/pooled.json``, ``calibration/smoothed/pooled.json``,
+``calibration/alpha_0.05/``, the detector suite ``calibration/detectors.json``) and checkpoint DBs (``checkpoint_db/``), all pinned to the
 policy's digest. Torch-free.
 """
 
@@ -24,7 +24,6 @@ class ShippedPolicy:
     policy_id: str
     checkpoint: Path
     calibration_pooled: Path
-    calibration_episode_max: Path
     checkpoint_db: Path
 
 
@@ -40,7 +39,6 @@ def shipped_policy(policy_id: str = DEFAULT_POLICY) -> ShippedPolicy:
         policy_id=policy_id,
         checkpoint=root,
         calibration_pooled=root / "calibration" / "pooled.json",
-        calibration_episode_max=root / "calibration" / "episode_max.json",
         checkpoint_db=root / "checkpoint_db",
     )
 

@@ -29,10 +29,11 @@ def test_shipped_artifacts_are_consistent(policy_id: str) -> None:
     root = shipped.calibration_pooled.parent
     paths = sorted(p for name in ("pooled.json", "episode_max.json") for p in root.glob(f"**/{name}"))
     assert shipped.calibration_pooled in paths
-    assert shipped.calibration_episode_max in paths
     assert root / "smoothed" / "pooled.json" in paths
     for path in paths:
         cal = Calibration.load(path)
+        # None that never alarms: `rewind calibrate` refuses to write an infinite threshold.
+        assert np.isfinite(cal.threshold), path
         assert cal.policy_digest == spec.digest
         assert cal.chunk_size == spec.chunk_size
         np.testing.assert_allclose(cal.tide.action_scale, spec.action_scale)
