@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hmac
 import logging
-import math
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
@@ -32,9 +31,9 @@ from services.admin.jobs import LOST, JobStatus, JobStore
 from services.admin.limits import FRAMING_BYTES, BodyGuard
 from services.admin.metrics import CONTENT_TYPE, Metrics
 from services.admin.settings import AdminSettings
-from services.admin.views import create_views
+from services.admin.views import create_views, meta_json
 from services.common.artifacts import NAME_RE, VERSION_RE, ArtifactInvalid, ArtifactKind
-from services.safeguard.model import HistoryQuery, StoredSession, TraceEntry
+from services.safeguard.model import HistoryQuery, StoredSession, TraceEntry, json_number
 from services.safeguard.redis_store import RedisSessionStore
 from services.safeguard.store import SessionNotFound, SessionStore, StoreUnavailable
 
@@ -90,22 +89,10 @@ class BuildBody(BaseModel):
         return self
 
 
-def _num(x: float) -> float | str | None:
-    if math.isnan(x):
-        return None
-    return x if math.isfinite(x) else ("inf" if x > 0 else "-inf")
-
-
 def _session_json(rec: StoredSession) -> dict[str, object]:
     m, s = rec.meta, rec.summary
     return {
-        "session_id": m.session_id,
-        "robot_id": m.robot_id,
-        "policy_id": m.policy_id,
-        "policy_digest": m.policy_digest,
-        "checkpoint_db": {"name": m.checkpoint_db.name, "version": m.checkpoint_db.version},
-        "calibration": {"name": m.calibration.name, "version": m.calibration.version},
-        "mode": m.mode.name,
+        **meta_json(m),
         "epoch": rec.epoch,
         "version": rec.version,
         "summary": {
@@ -120,11 +107,11 @@ def _trace_json(trace: list[TraceEntry]) -> dict[str, list[object]]:
     return {
         "step_index": [e.step_index for e in trace],
         "kind": [e.kind.name for e in trace],
-        "tide": [_num(e.tide) for e in trace],
-        "threshold": [_num(e.threshold) for e in trace],
+        "tide": [json_number(e.tide) for e in trace],
+        "threshold": [json_number(e.threshold) for e in trace],
         "failing": [e.failing for e in trace],
         "detector": [e.detector for e in trace],
-        "similarities": [[_num(v) for v in e.similarities] for e in trace],
+        "similarities": [[json_number(v) for v in e.similarities] for e in trace],
         "reason": [e.reason for e in trace],
     }
 

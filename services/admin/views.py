@@ -34,6 +34,7 @@ from services.safeguard.model import (
     StoredSession,
     TraceEntry,
     event_fields,
+    json_number,
 )
 from services.safeguard.store import SessionNotFound, SessionStore, StoreUnavailable
 
@@ -55,13 +56,6 @@ class LabelBody(BaseModel):
     label: Label
 
 
-def num(x: float) -> float | str | None:
-    """A float for strict JSON: NaN -> null, +-inf -> "inf" / "-inf"."""
-    if math.isnan(x):
-        return None
-    return x if math.isfinite(x) else ("inf" if x > 0 else "-inf")
-
-
 def trace_columns(trace: list[TraceEntry], control_hz: float) -> dict[str, list[object]]:
     """The trace column-wise, with the episode time ``t_s`` = step / control rate."""
     return {
@@ -69,13 +63,13 @@ def trace_columns(trace: list[TraceEntry], control_hz: float) -> dict[str, list[
         "t_s": [e.step_index / control_hz for e in trace],
         "unix_ms": [e.unix_ms for e in trace],
         "kind": [e.kind.name for e in trace],
-        "tide": [num(e.tide) for e in trace],
-        "threshold": [num(e.threshold) for e in trace],
+        "tide": [json_number(e.tide) for e in trace],
+        "threshold": [json_number(e.threshold) for e in trace],
         "failing": [e.failing for e in trace],
         "detector": [e.detector for e in trace],
-        "progress_s": [num(e.progress_s) for e in trace],
-        "change_score": [num(e.change) for e in trace],
-        "similarities": [[num(v) for v in e.similarities] for e in trace],
+        "progress_s": [json_number(e.progress_s) for e in trace],
+        "change_score": [json_number(e.change) for e in trace],
+        "similarities": [[json_number(v) for v in e.similarities] for e in trace],
         "respawn_slot": [e.respawn_slot for e in trace],
         "respawn_slot_name": [e.respawn_slot_name for e in trace],
         "respawn_steps": [e.respawn_steps for e in trace],
@@ -87,15 +81,15 @@ def trace_columns(trace: list[TraceEntry], control_hz: float) -> dict[str, list[
 
 def detectors_json(meta: SessionMeta) -> dict[str, float | str | None]:
     """Detector name -> the calibrated threshold the session alarms at."""
-    return {name: num(thr) for name, thr in meta.detectors}
+    return {name: json_number(thr) for name, thr in meta.detectors}
 
 
 def events(trace: list[TraceEntry], session_id: str) -> list[dict[str, object]]:
     return [event_fields(e, session_id) for e in trace if e.event]
 
 
-def history_json(rec: HistoryRecord) -> dict[str, object]:
-    m, s = rec.meta, rec.summary
+def meta_json(m: SessionMeta) -> dict[str, object]:
+    """What a session pins, as the live list and the history show it."""
     return {
         "session_id": m.session_id,
         "robot_id": m.robot_id,
@@ -104,13 +98,20 @@ def history_json(rec: HistoryRecord) -> dict[str, object]:
         "checkpoint_db": {"name": m.checkpoint_db.name, "version": m.checkpoint_db.version},
         "calibration": {"name": m.calibration.name, "version": m.calibration.version},
         "mode": m.mode.name,
+    }
+
+
+def history_json(rec: HistoryRecord) -> dict[str, object]:
+    m, s = rec.meta, rec.summary
+    return {
+        **meta_json(m),
         "epoch": rec.epoch,
         "slot_names": list(m.slot_names),
         "detectors": detectors_json(m),
         "control_hz": m.control_hz,
         "summary": {
             "steps": s.steps, "alarms": s.alarms, "respawns": s.respawns, "holds": s.holds,
-            "max_tide": num(s.max_tide),
+            "max_tide": json_number(s.max_tide),
         },
         "created_unix_ms": m.created_unix_ms,
         "closed_unix_ms": rec.closed_unix_ms,
@@ -174,7 +175,7 @@ def calibration_details(files: dict[str, bytes]) -> dict[str, object]:
     if suite is None:
         detectors.append(
             {
-                "detector": "tide", "threshold": num(cal.threshold), "alpha": cal.alpha,
+                "detector": "tide", "threshold": json_number(cal.threshold), "alpha": cal.alpha,
                 "n_scores": cal.n_scores, "scores": list(cal.scores),
             }
         )  # fmt: skip
@@ -182,7 +183,7 @@ def calibration_details(files: dict[str, bytes]) -> dict[str, object]:
         for e in suite.entries:
             detectors.append(
                 {
-                    "detector": e.detector.value, "threshold": num(e.threshold), "alpha": e.alpha,
+                    "detector": e.detector.value, "threshold": json_number(e.threshold), "alpha": e.alpha,
                     "alpha_effective": e.alpha_effective, "n_scores": e.n_scores, "scores": list(e.scores),
                 }
             )  # fmt: skip
@@ -191,7 +192,7 @@ def calibration_details(files: dict[str, bytes]) -> dict[str, object]:
         "mode": cal.mode.value,
         "alpha": cal.alpha,
         "n_scores": cal.n_scores,
-        "threshold": num(cal.threshold),
+        "threshold": json_number(cal.threshold),
         "trim": cal.trim,
         "chunk_size": cal.chunk_size,
         "action_dim": cal.action_dim,
@@ -203,8 +204,8 @@ def calibration_details(files: dict[str, bytes]) -> dict[str, object]:
         "band": None
         if cal.band_mean is None or cal.band_scale is None
         else {
-            "mean": [num(float(x)) for x in cal.band_mean],
-            "upper": [num(cal.threshold_at(i)) for i in range(cal.band_mean.size)],
+            "mean": [json_number(float(x)) for x in cal.band_mean],
+            "upper": [json_number(cal.threshold_at(i)) for i in range(cal.band_mean.size)],
         },
     }
 
@@ -223,10 +224,10 @@ def db_details(files: dict[str, bytes]) -> dict[str, object]:
             {
                 "index": k,
                 "name": name,
-                "gate": None if db.gates is None else num(float(db.gates[k])),
+                "gate": None if db.gates is None else json_number(float(db.gates[k])),
                 "chosen_episode": None if built is None else built.chosen_episode,
                 "pca_dims": None if built is None else built.pca_dims,
-                "bandwidth": None if built is None else num(float(built.bandwidth)),
+                "bandwidth": None if built is None else json_number(float(built.bandwidth)),
             }
         )
     return {
@@ -238,7 +239,7 @@ def db_details(files: dict[str, bytes]) -> dict[str, object]:
         "dropped_episodes": list(params.dropped_episodes),
         "mode": params.mode.value,
         "slots": slots,
-        "template_similarity": [[num(float(v)) for v in row] for row in cross],
+        "template_similarity": [[json_number(float(v)) for v in row] for row in cross],
     }
 
 

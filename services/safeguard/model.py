@@ -77,7 +77,7 @@ class SessionMeta:
                 "overrides": [[k, type(v).__name__, v] for k, v in self.overrides],
                 "created_unix_ms": self.created_unix_ms,
                 "slot_names": list(self.slot_names),
-                "detectors": [[name, _num(thr)] for name, thr in self.detectors],
+                "detectors": [[name, json_number(thr)] for name, thr in self.detectors],
             },
             separators=(",", ":"),
             allow_nan=False,
@@ -183,15 +183,15 @@ class TraceEntry:
             [
                 self.step_index,
                 int(self.kind),
-                _num(self.tide),
-                _num(self.threshold),
+                json_number(self.tide),
+                json_number(self.threshold),
                 self.failing,
-                [_num(round(s, 5)) for s in self.similarities],
+                [json_number(round(s, 5)) for s in self.similarities],
                 self.unix_ms,
                 self.reason,
                 self.detector,
-                _num(self.progress_s),
-                _num(self.change),
+                json_number(self.progress_s),
+                json_number(self.change),
                 self.respawn_slot,
                 self.respawn_slot_name,
                 self.respawn_steps,
@@ -231,7 +231,8 @@ class TraceEntry:
         )
 
 
-def _num(x: float) -> float | str | None:
+def json_number(x: float) -> float | str | None:
+    """A float for strict JSON: NaN -> null, +-inf -> "inf" / "-inf" (read back by `_unnum`)."""
     if math.isnan(x):
         return None
     if math.isinf(x):
@@ -298,10 +299,10 @@ def event_fields(entry: TraceEntry, session_id: str) -> dict[str, object]:
         "unix_ms": entry.unix_ms,
         "decision": entry.kind.name,
         "detector": entry.detector,
-        "tide": _num(entry.tide),
-        "threshold": _num(entry.threshold),
-        "progress_s": _num(entry.progress_s),
-        "change_score": _num(entry.change),
+        "tide": json_number(entry.tide),
+        "threshold": json_number(entry.threshold),
+        "progress_s": json_number(entry.progress_s),
+        "change_score": json_number(entry.change),
         "target_slot": entry.respawn_slot if entry.respawn_slot > -2 else None,
         "target_slot_name": entry.respawn_slot_name or None,
         "trajectory_steps": entry.respawn_steps or None,

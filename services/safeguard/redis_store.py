@@ -224,13 +224,7 @@ class RedisSessionStore(SessionStore):
             version=int(version),
             epoch=int(epoch or 1),
             state=state,
-            summary=SessionSummary(
-                steps=int(steps or 0),
-                alarms=int(alarms or 0),
-                respawns=int(respawns or 0),
-                holds=int(holds or 0),
-                max_tide=float(max_tide or 0.0),
-            ),
+            summary=_summary(steps, alarms, respawns, holds, max_tide),
             last_step=int(last_step if last_step is not None else -1),
             updated_unix_ms=int(updated or 0),
         )
@@ -353,13 +347,7 @@ class RedisSessionStore(SessionStore):
             raise StoreUnavailable("history hash without meta/closed_ms: not written by this store")
         return HistoryRecord(
             meta=SessionMeta.from_json(meta),
-            summary=SessionSummary(
-                steps=int(steps or 0),
-                alarms=int(alarms or 0),
-                respawns=int(respawns or 0),
-                holds=int(holds or 0),
-                max_tide=float(max_tide or 0.0),
-            ),
+            summary=_summary(steps, alarms, respawns, holds, max_tide),
             epoch=int(epoch or 1),
             last_step=int(last_step if last_step is not None else -1),
             closed_unix_ms=int(closed),
@@ -425,3 +413,20 @@ class RedisSessionStore(SessionStore):
 
     async def close(self) -> None:
         await self._client.aclose()
+
+
+def _summary(
+    steps: bytes | None,
+    alarms: bytes | None,
+    respawns: bytes | None,
+    holds: bytes | None,
+    max_tide: bytes | None,
+) -> SessionSummary:
+    """The summary fields as both the live and the history hashes keep them (absent: zero)."""
+    return SessionSummary(
+        steps=int(steps or 0),
+        alarms=int(alarms or 0),
+        respawns=int(respawns or 0),
+        holds=int(holds or 0),
+        max_tide=float(max_tide or 0.0),
+    )
