@@ -105,6 +105,9 @@ class Decision:
         ("" when none did).
     progress_s: seconds since the last slot progress (NaN without a DB or during a trajectory).
     change: the sudden-change score 1 - cos(f_t, f_{t-1}) (NaN when undefined).
+    steady: the change score's gripper gate was open this step (no gripper moved within the
+        calibration's gate window), i.e. ``change`` could alarm; what calibrating the change
+        detector from a session's trace needs (False where the gate was not evaluated).
     """
 
     kind: DecisionKind
@@ -119,6 +122,7 @@ class Decision:
     detector: str = ""
     progress_s: float = math.nan
     change: float = math.nan
+    steady: bool = False
 
     def __post_init__(self) -> None:
         if self.kind is DecisionKind.UNSPECIFIED:
@@ -621,13 +625,14 @@ class SafeguardSession:
             if self._cooldown_left > 0:
                 self._cooldown_left -= 1
             return self._finish(
-                DecisionKind.ACT, action, tide, t, sims, None, "", threshold, False, "", progress_s, change
-            )
+                DecisionKind.ACT, action, tide, t, sims, None, "", threshold, False, "", progress_s, change,
+                steady,
+            )  # fmt: skip
         if self._cooldown_left > 0:
             self._cooldown_left -= 1
             return self._finish(
                 DecisionKind.ACT, action, tide, t, sims, None, "failure flagged during the post-respawn cooldown",
-                threshold, True, fired, progress_s, change,
+                threshold, True, fired, progress_s, change, steady,
             )  # fmt: skip
         why = self._why(fired, tide, threshold, progress_s, change, stage)
         if self.config.max_respawns and self.respawn_count >= self.config.max_respawns:
@@ -662,7 +667,7 @@ class SafeguardSession:
             )  # fmt: skip
         return self._finish(
             DecisionKind.ACT, action, tide, t, sims, None, f"{why} but no slot has peaked; acting",
-            threshold, True, fired, progress_s, change,
+            threshold, True, fired, progress_s, change, steady,
         )  # fmt: skip
 
     def _why(
@@ -758,6 +763,7 @@ class SafeguardSession:
         detector: str = "",
         progress_s: float = math.nan,
         change: float = math.nan,
+        steady: bool = False,
     ) -> Decision:
         self.step_index = t + 1
         return Decision(
@@ -773,6 +779,7 @@ class SafeguardSession:
             detector=detector,
             progress_s=progress_s,
             change=change,
+            steady=steady,
         )
 
     def _respawn(

@@ -159,6 +159,9 @@ class TraceEntry:
         checkpoint, each failed recovery one lower).
     event: ``EventKind`` value when this step is an operator event (alarm, respawn, fallback,
         hold), else "".
+    steady: whether the change score's gripper gate was open (the change score could alarm):
+        a fleet calibration of the change detector scores only such steps. None in entries
+        written before it was kept.
     """
 
     step_index: int
@@ -177,6 +180,7 @@ class TraceEntry:
     respawn_steps: int = 0
     rung: int = 0
     event: str = ""
+    steady: bool | None = None
 
     def to_json(self) -> str:
         return json.dumps(
@@ -197,6 +201,7 @@ class TraceEntry:
                 self.respawn_steps,
                 self.rung,
                 self.event,
+                self.steady,
             ],
             separators=(",", ":"),
             allow_nan=False,
@@ -211,6 +216,7 @@ class TraceEntry:
         progress_s, change, slot, slot_name, steps, rung, event = (
             fields[9:16] if len(fields) >= 16 else (None, None, -2, "", 0, 0, "")
         )
+        steady = fields[16] if len(fields) > 16 else None  # entries written before the gate was kept
         return cls(
             int(step),
             TraceKind(int(kind)),
@@ -228,6 +234,7 @@ class TraceEntry:
             int(steps),
             int(rung),
             str(event),
+            None if steady is None else bool(steady),
         )
 
 

@@ -648,7 +648,7 @@ class SessionManager:
                 kind=decision.kind, action=decision.action, tide=decision.tide, threshold=decision.threshold,
                 failing=decision.failing, similarities=sims, step_index=decision.step_index,
                 reason=decision.reason, detector=decision.detector, progress_s=decision.progress_s,
-                change=decision.change,
+                change=decision.change, steady=decision.steady,
             )  # fmt: skip
         summary = live.summary.after(
             failing=decision.failing,
@@ -717,6 +717,7 @@ class SessionManager:
             respawn_steps=0 if plan is None else int(plan.trajectory.shape[0]),
             rung=live.core.ladder_rung if plan is not None else 0,
             event=self._event(live, decision, fallback),
+            steady=decision.steady,
         )
         commit = Commit(live.version, live.epoch, state, summary, step_index, trace)
         try:

@@ -141,6 +141,26 @@ def test_offline_scores_match_the_online_session() -> None:
     assert t == 24
 
 
+def test_the_decision_says_whether_the_gate_was_open_as_the_offline_mask() -> None:
+    """``Decision.steady`` (kept in the service's trace) is the offline gate of `suite_scores`:
+    what a fleet calibration of the change score from traces needs."""
+    feats, positions, actions = _trace()
+    s = SafeguardSession(cfg(), suite_cal(detset(progress_s=100.0, change=100.0)), db3())
+    grip = [0.05] * 6 + [0.05 + 0.01 * k for k in range(6)] + [0.11] * 18  # the gripper moves at 6..11
+    steady, executed = [], []
+    for t in range(feats.shape[0]):
+        d = s.step(chunk(0.0, g=grip[t]), feats[t], pos(0.0, g=grip[t]))
+        assert d.kind is DecisionKind.ACT
+        steady.append(d.steady)
+        executed.append(d.action)
+    offline = steady_mask(
+        np.stack([pos(0.0, g=g) for g in grip]), np.stack(executed), (2,), eps=1e-3, steps=3
+    )
+    assert steady == offline.tolist()
+    assert not all(steady)
+    assert any(steady)
+
+
 def test_calibrate_suite_and_json_round_trip(tmp_path) -> None:  # type: ignore[no-untyped-def]
     feats, positions, actions = _trace()
     recs = [

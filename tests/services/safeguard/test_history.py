@@ -259,8 +259,15 @@ def test_records_written_before_the_operator_view_still_load():
         -2,
     )
     assert math.isnan(old.progress_s)
+    assert old.steady is None  # unknown, so a fleet calibration of the change score leaves it out
     new = TraceEntry.from_json(old.to_json())
     assert new.to_json() == old.to_json()
+    # Entries of the operator view, before the change score's gate was kept: 16 fields.
+    view = TraceEntry.from_json('[4,1,0.3,0.25,false,[0.5],1234,"","",0.1,0.02,-2,"",0,0,""]')
+    assert (view.change, view.steady) == (0.02, None)
+    for steady in (True, False):
+        e = TraceEntry.from_json(dataclasses.replace(view, steady=steady).to_json())
+        assert e.steady is steady
     m = meta("m" * 32)
     doc = json.loads(m.to_json())
     del doc["slot_names"], doc["detectors"]
