@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from rewind.detectors import DetectorSet
+from rewind.detectors import DetectorSet, DetectorThreshold
 from rewind.tide import Aggregation, TideSettings
 
 F64 = npt.NDArray[np.float64]
@@ -415,3 +415,22 @@ def calibrate(
     first = int(np.argmax(defined))
     idx = np.where(idx < 0, first, idx)
     return make(np.asarray(exceed, dtype=np.float64), h, mean[idx], scale[idx])
+
+
+def suite_calibration(
+    detectors: DetectorSet,
+    tide_threshold: DetectorThreshold,
+    *,
+    trim: int,
+    tide: TideSettings,
+    chunk_size: int,
+    policy_digest: str,
+    source_episodes: Sequence[int] = (),
+) -> Calibration:
+    """The `Calibration` that holds a detector suite (`rewind.detectors.calibrate_suite` or
+    `suite_thresholds`): per-episode maxima, so its own TIDE field is the episode-level bound."""
+    return Calibration(
+        mode=CalibrationMode.EPISODE_MAX, alpha=tide_threshold.alpha, n_scores=tide_threshold.n_scores,
+        threshold=tide_threshold.threshold, trim=trim, tide=tide, chunk_size=chunk_size,
+        policy_digest=policy_digest, source_episodes=tuple(source_episodes), detectors=detectors,
+    )  # fmt: skip

@@ -453,7 +453,6 @@ def calibrate_suite(
         raise ValueError("name at least one detector")
     if not records:
         raise ValueError("no successful rollouts to calibrate on")
-    alpha = alpha_total / len(names)
     p_scale: tuple[float, ...] = ()
     c_scale: tuple[float, ...] = ()
     if per_stage:
@@ -490,6 +489,40 @@ def calibrate_suite(
                      progress_scale=p_scale, change_scale=c_scale)
         for r in records
     ]  # fmt: skip
+    return suite_thresholds(
+        scores, names, alpha_total=alpha_total, trim=trim, control_hz=control_hz, margin=margin,
+        gate_eps=gate_eps, gate_steps=gate_steps, gate_position=gate_position, change_from=change_from,
+        progress_scale=p_scale, change_scale=c_scale,
+    )  # fmt: skip
+
+
+def suite_thresholds(
+    scores: Sequence[Mapping[Detector, F64]],
+    detectors: Sequence[Detector | str],
+    *,
+    alpha_total: float,
+    trim: int,
+    control_hz: float,
+    margin: float = 1e-3,
+    gate_eps: float = 1e-3,
+    gate_steps: int = 15,
+    gate_position: bool = False,
+    change_from: int = 5,
+    progress_scale: Sequence[float] = (),
+    change_scale: Sequence[float] = (),
+) -> tuple[DetectorSet, DetectorThreshold]:
+    """The thresholds step of `calibrate_suite`, from per-step scores already computed: one
+    mapping per successful episode, each detector's (T,) series as the session alarms on it
+    (progress in s, the change score NaN where the gripper gate blinds it, both already divided
+    by their stage's scale when scales are given). The settings are recorded in the set; they
+    must be those the scores were computed with. A session's trace holds these series, so the
+    admin calibrates a fleet from its history with this same function."""
+    names = tuple(Detector(d) for d in detectors)
+    if not names:
+        raise ValueError("name at least one detector")
+    if not scores:
+        raise ValueError("no successful rollouts to calibrate on")
+    alpha = alpha_total / len(names)
     entries = []
     for det in names:
         maxima = episode_maxima([s[det] for s in scores], change_from if det is Detector.CHANGE else trim)
@@ -500,7 +533,7 @@ def calibrate_suite(
     tide = fit_threshold(Detector.TIDE, episode_maxima([s[Detector.TIDE] for s in scores], trim), tide_alpha)
     dset = DetectorSet(
         tuple(entries), alpha_total, margin, control_hz, gate_eps, gate_steps, gate_position, change_from,
-        p_scale, c_scale,
+        tuple(progress_scale), tuple(change_scale),
     )  # fmt: skip
     return dset, tide
 

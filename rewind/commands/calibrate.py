@@ -236,7 +236,7 @@ def suite_calibration(
 ) -> Calibration:
     """A `Calibration` holding the detector suite, from successful rollout records (every step
     queried) and the checkpoint DB the session will track."""
-    from rewind.conformal import Calibration, CalibrationMode
+    from rewind.conformal import suite_calibration as holding
     from rewind.detectors import SuiteRecord, calibrate_suite
     from rewind.safeguard import piper_gripper_dims
     from rewind.tide import tide_series
@@ -248,8 +248,12 @@ def suite_calibration(
         recs, db.templates, detectors, alpha_total=alpha_total, trim=trim, control_hz=spec.control_hz,
         gripper_dims=piper_gripper_dims(spec.action_size), per_stage=per_stage, gate_position=gate_position,
     )  # fmt: skip
-    return Calibration(
-        mode=CalibrationMode.EPISODE_MAX, alpha=tide_thr.alpha, n_scores=tide_thr.n_scores,
-        threshold=tide_thr.threshold, trim=trim, tide=tide, chunk_size=spec.chunk_size,
-        policy_digest=spec.digest, source_episodes=tuple(r.meta.episode_index for r in records), detectors=dset,
-    )  # fmt: skip
+    return holding(
+        dset,
+        tide_thr,
+        trim=trim,
+        tide=tide,
+        chunk_size=spec.chunk_size,
+        policy_digest=spec.digest,
+        source_episodes=[r.meta.episode_index for r in records],
+    )

@@ -144,7 +144,7 @@ def test_offline_scores_match_the_online_session() -> None:
 def test_the_decision_says_whether_the_gate_was_open_as_the_offline_mask() -> None:
     """``Decision.steady`` (kept in the service's trace) is the offline gate of `suite_scores`:
     what a fleet calibration of the change score from traces needs."""
-    feats, positions, actions = _trace()
+    feats, _, _ = _trace()
     s = SafeguardSession(cfg(), suite_cal(detset(progress_s=100.0, change=100.0)), db3())
     grip = [0.05] * 6 + [0.05 + 0.01 * k for k in range(6)] + [0.11] * 18  # the gripper moves at 6..11
     steady, executed = [], []
