@@ -8,6 +8,7 @@ store is read.
 
 from __future__ import annotations
 
+import asyncio
 import hmac
 import logging
 import time
@@ -24,16 +25,19 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from starlette.concurrency import run_in_threadpool
 
+from rewind.conformal import Calibration, CalibrationMode
+from rewind.detectors import Detector
 from rewind.templates import TemplateMode
 from services.admin.builds import BuildRejected, BuildRunner, BuildSpec, resolve_under_roots
+from services.admin.calibrations import CalibrationRejected, CalibrationRequest, plan_calibration
 from services.admin.catalog import Catalog, Conflict, NotFound, publish
 from services.admin.jobs import LOST, JobStatus, JobStore
 from services.admin.limits import FRAMING_BYTES, BodyGuard
 from services.admin.metrics import CONTENT_TYPE, Metrics
 from services.admin.settings import AdminSettings
 from services.admin.views import create_views, meta_json
-from services.common.artifacts import NAME_RE, VERSION_RE, ArtifactInvalid, ArtifactKind
-from services.safeguard.model import HistoryQuery, StoredSession, TraceEntry, json_number
+from services.common.artifacts import NAME_RE, VERSION_RE, ArtifactInvalid, ArtifactKind, parse_calibration
+from services.safeguard.model import HistoryQuery, Label, StoredSession, TraceEntry, json_number
 from services.safeguard.redis_store import RedisSessionStore
 from services.safeguard.store import SessionNotFound, SessionStore, StoreUnavailable
 
@@ -46,6 +50,12 @@ Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_BEARER)]
 
 class AliasBody(BaseModel):
     version: str = Field(pattern=r"^[0-9a-f]{64}$", description="sha-256 of the version to point at")
+
+
+def _checked_alias(v: str | None) -> str | None:
+    if v is not None and (not NAME_RE.match(v) or VERSION_RE.match(v)):
+        raise ValueError(f"alias must match {NAME_RE.pattern} and not look like a version")
+    return v
 
 
 class BuildBody(BaseModel):
@@ -78,15 +88,87 @@ class BuildBody(BaseModel):
     @field_validator("alias")
     @classmethod
     def _alias(cls, v: str | None) -> str | None:
-        if v is not None and (not NAME_RE.match(v) or VERSION_RE.match(v)):
-            raise ValueError(f"alias must match {NAME_RE.pattern} and not look like a version")
-        return v
+        return _checked_alias(v)
 
     @model_validator(mode="after")
     def _annotations(self) -> BuildBody:
         if (self.keyframes == "manual") != (self.annotations is not None):
             raise ValueError("annotations is required with keyframes=manual and not allowed otherwise")
         return self
+
+
+class HistoryFilter(BaseModel):
+    """Which completed sessions a calibration job considers (every given criterion must hold);
+    their labels decide: successes calibrate, failures are reported, unlabelled ones left out."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    robot_id: str | None = None
+    policy_id: str | None = None
+    calibration: str | None = Field(
+        default=None, description="the pinned calibration's name or sha-256 version"
+    )
+    since_unix_ms: int | None = Field(default=None, ge=0)
+    until_unix_ms: int | None = Field(default=None, ge=0)
+    limit: int = Field(default=1000, ge=1, le=100_000, description="the most recently closed ones first")
+
+
+class CalibrationBuildBody(BaseModel):
+    """A calibration computed on the server from completed sessions labelled ``success``.
+
+    Either ``mode`` + ``alpha`` (TIDE alone, as ``rewind calibrate --modes``; defaults pooled and
+    0.001) or ``detectors`` + ``alpha_total`` (the detector suite, as ``rewind calibrate
+    --detectors``; default 0.05). The statistic is the one the sessions computed (their pinned
+    calibration's), so it is not a parameter.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    sessions: list[str] | None = Field(
+        default=None, min_length=1, max_length=100_000, description="completed session ids (the history's)"
+    )
+    filter: HistoryFilter | None = Field(default=None, description="instead of sessions")
+    mode: Literal["pooled", "episode_max", "time_varying"] | None = None
+    alpha: float | None = Field(default=None, gt=0, lt=1)
+    detectors: list[Literal["tide", "progress", "change"]] | None = Field(default=None, min_length=1)
+    alpha_total: float | None = Field(default=None, gt=0, lt=1)
+    trim: int = Field(default=30, ge=0, description="steps dropped at both ends of each episode")
+    change_from: int = Field(default=5, ge=0, description="detectors: the change score's first step")
+    alias: str | None = Field(default=None, description="move this alias to the new version")
+
+    @field_validator("alias")
+    @classmethod
+    def _alias(cls, v: str | None) -> str | None:
+        return _checked_alias(v)
+
+    @model_validator(mode="after")
+    def _choice(self) -> CalibrationBuildBody:
+        if (self.sessions is None) == (self.filter is None):
+            raise ValueError("give exactly one of sessions (ids) and filter")
+        if self.sessions is not None and len(set(self.sessions)) != len(self.sessions):
+            raise ValueError("session ids must be distinct")
+        if self.detectors is not None:
+            if len(set(self.detectors)) != len(self.detectors):
+                raise ValueError("detectors must be distinct")
+            if self.mode is not None or self.alpha is not None:
+                raise ValueError(
+                    "detectors calibrate per-episode maxima under alpha_total: leave out mode and alpha"
+                )
+        elif self.alpha_total is not None:
+            raise ValueError("alpha_total goes with detectors (a TIDE mode takes alpha)")
+        return self
+
+    def calibration_request(self) -> CalibrationRequest:
+        if self.detectors is not None:
+            return CalibrationRequest(
+                trim=self.trim, detectors=tuple(Detector(d) for d in self.detectors),
+                alpha_total=0.05 if self.alpha_total is None else self.alpha_total, change_from=self.change_from,
+            )  # fmt: skip
+        return CalibrationRequest(
+            trim=self.trim,
+            mode=CalibrationMode(self.mode or "pooled"),
+            alpha=0.001 if self.alpha is None else self.alpha,
+        )
 
 
 def _session_json(rec: StoredSession) -> dict[str, object]:
@@ -392,6 +474,81 @@ def create_app(settings: AdminSettings, *, session_store: SessionStore | None = 
             return builds.submit(name, spec, body.alias).to_json()
 
         job = await run_in_threadpool(work)  # path checks touch the filesystem
+        return JSONResponse(job, 202, headers={"Location": f"/v1/jobs/{job['id']}"})
+
+    @app.post("/v1/calibrations/{name}/builds", status_code=202, tags=["jobs"], dependencies=[Write])
+    async def calibration_build(request: Request, name: str, body: CalibrationBuildBody) -> JSONResponse:
+        """Calibrate ``name`` on the server from completed sessions labelled ``success`` (by id or
+        by filter), as a background job; the result is a new version, stored like an upload.
+        Refused (4xx, no job) when the sessions cannot give a valid threshold. Answers 202 with
+        the job; poll ``Location``."""
+        if not NAME_RE.match(name):
+            raise HTTPException(422, f"name {name!r} must match {NAME_RE.pattern}")
+        s = store(request)
+        req = body.calibration_request()
+        try:
+            if body.sessions is not None:
+                records, unknown = [], []
+                for sid in body.sessions:
+                    try:
+                        records.append(await s.history(sid))
+                    except SessionNotFound:
+                        unknown.append(sid)
+                if unknown:
+                    raise HTTPException(
+                        422,
+                        f"no completed session {unknown[:10]} in the history (live, expired or never opened)",
+                    )
+            else:
+                f = body.filter
+                assert f is not None
+                records = await s.list_history(
+                    HistoryQuery(
+                        f.robot_id,
+                        f.policy_id,
+                        f.calibration,
+                        None,
+                        f.since_unix_ms,
+                        f.until_unix_ms,
+                        f.limit,
+                    )
+                )
+                if not records:
+                    raise HTTPException(422, "the filter matches no completed session in the history")
+        except StoreUnavailable as exc:
+            raise HTTPException(503, f"session store unavailable: {exc}") from None
+        cat = catalog(request)
+
+        def pinned_calibrations() -> dict[str, Calibration]:
+            out: dict[str, Calibration] = {}
+            for r in records:
+                pin = r.meta.calibration
+                if r.label is not Label.SUCCESS or pin.version in out:
+                    continue
+                try:
+                    path = cat.read_file(ArtifactKind.CALIBRATION, pin.name, pin.version, "calibration.json")
+                    out[pin.version] = parse_calibration({"calibration.json": path.read_bytes()})
+                except (NotFound, OSError):
+                    raise CalibrationRejected(
+                        422,
+                        f"session {r.meta.session_id} pinned calibration {pin.name}@{pin.version}, which this "
+                        "admin does not hold: push that file (rewind push calibration) so the job knows the "
+                        "statistic the session computed",
+                    ) from None
+            return out
+
+        pinned = await run_in_threadpool(pinned_calibrations)
+        plan = plan_calibration(req, records, pinned, explicit=body.sessions is not None)
+        loop = asyncio.get_running_loop()
+
+        def read_trace(session_id: str) -> list[TraceEntry]:
+            # From the build worker: the store's client lives on this event loop.
+            return asyncio.run_coroutine_threadsafe(s.history_trace(session_id), loop).result(timeout=120)
+
+        builds: BuildRunner = request.app.state.builds
+        job = await run_in_threadpool(
+            lambda: builds.submit_calibration(name, plan, body.alias, read_trace).to_json()
+        )
         return JSONResponse(job, 202, headers={"Location": f"/v1/jobs/{job['id']}"})
 
     @app.get("/v1/jobs", tags=["jobs"], dependencies=[Read])

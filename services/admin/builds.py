@@ -17,7 +17,7 @@ from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -25,9 +25,15 @@ from rewind.templates import TemplateMode
 from services.admin.catalog import Catalog, CatalogError, publish
 from services.admin.jobs import Job, JobStore
 from services.common.artifacts import ArtifactInvalid, ArtifactKind
+from services.safeguard.store import SessionNotFound, StoreUnavailable
+
+if TYPE_CHECKING:
+    from services.admin.calibrations import CalibrationPlan
+    from services.safeguard.model import TraceEntry
 
 log = logging.getLogger(__name__)
 BUILD_JOB_KIND = "checkpoint-db-build"
+CALIBRATION_JOB_KIND = "calibration-build"
 
 
 class Progress(Protocol):
@@ -202,16 +208,103 @@ class BuildRunner:
 
     def submit(self, name: str, spec: BuildSpec, alias: str | None) -> Job:
         """Queue a build of checkpoint DB ``name``; raises BuildRejected (429) when too many wait."""
+        return self._submit(
+            BUILD_JOB_KIND, ArtifactKind.CHECKPOINT_DB, name, spec.to_json() | {"alias": alias},
+            lambda job_id: self._run(job_id, name, spec, alias),
+        )  # fmt: skip
+
+    def submit_calibration(
+        self,
+        name: str,
+        plan: CalibrationPlan,
+        alias: str | None,
+        read_trace: Callable[[str], list[TraceEntry]],
+    ) -> Job:
+        """Queue a calibration of ``name`` from completed sessions (`services.admin.calibrations`);
+        ``read_trace`` reads a session's trace from the history (blocking, from the worker)."""
+        return self._submit(
+            CALIBRATION_JOB_KIND, ArtifactKind.CALIBRATION, name, plan.to_json() | {"alias": alias},
+            lambda job_id: self._run_calibration(job_id, name, plan, alias, read_trace),
+        )  # fmt: skip
+
+    def _submit(
+        self,
+        kind: str,
+        akind: ArtifactKind,
+        name: str,
+        request: Mapping[str, object],
+        run: Callable[[str], None],
+    ) -> Job:
         with self._submit_lock:  # so that concurrent submits cannot both pass the limit
             if self._jobs.count_unfinished() >= self._max_pending:
                 raise BuildRejected(
                     429, f"{self._max_pending} builds are already queued or running; retry later"
                 )
-            job = self._jobs.create(
-                BUILD_JOB_KIND, ArtifactKind.CHECKPOINT_DB.value, name, spec.to_json() | {"alias": alias}
-            )
-            self._executor.submit(self._run, job.id, name, spec, alias)
+            job = self._jobs.create(kind, akind.value, name, request)
+            self._executor.submit(run, job.id)
         return job
+
+    def _run_calibration(
+        self,
+        job_id: str,
+        name: str,
+        plan: CalibrationPlan,
+        alias: str | None,
+        read_trace: Callable[[str], list[TraceEntry]],
+    ) -> None:
+        from services.admin.calibrations import calibrate_from_traces
+
+        stage = "starting"
+
+        def progress(new_stage: str, done: int, total: int) -> None:
+            nonlocal stage
+            stage = new_stage
+            self._jobs.progress(job_id, new_stage, done, total)
+
+        try:
+            done = calibrate_from_traces(plan, read_trace, progress=progress, should_stop=self._stop.is_set)
+            progress("storing", len(plan.sessions), len(plan.sessions))
+            files = {"calibration.json": (done.calibration.to_json() + "\n").encode()}
+            info = publish(
+                self._catalog, ArtifactKind.CALIBRATION, name, files,
+                expect_policy_digest=plan.scoring.policy_digest, alias=alias,
+            )  # fmt: skip
+        except (
+            BuildFailed,
+            ArtifactInvalid,
+            CatalogError,
+            SessionNotFound,
+            StoreUnavailable,
+            ValueError,
+        ) as exc:
+            why = (
+                f"session {exc} left the history before the job read it"
+                if isinstance(exc, SessionNotFound)
+                else exc
+            )
+            log.warning("calibration job %s failed in stage %r: %s", job_id, stage, why)
+            self._jobs.fail(job_id, f"{stage}: {why}")
+            return
+        except Exception:
+            log.exception("calibration job %s crashed in stage %r", job_id, stage)
+            self._jobs.fail(job_id, f"{stage}: internal error (details are in the admin log)")
+            return
+        cal = done.calibration
+        if cal.detectors is not None:
+            what = ", ".join(f"{e.detector.value} {e.threshold:.6g}" for e in cal.detectors.entries)
+        else:
+            what = f"{cal.mode.value} threshold {cal.threshold:.6g} over {cal.n_scores} scores"
+        late = done.left_out[len(plan.left_out) :]  # left out once their traces were read
+        left = f"; {len(plan.left_out)} left out (the request's left_out says why)" if plan.left_out else ""
+        left += "".join(f"; left out {sid}: {why}" for sid, why in late)
+        failures = f"; {len(plan.failures)} labelled failure(s) reported, not used" if plan.failures else ""
+        self._jobs.succeed(
+            job_id,
+            info.version,
+            f"{what} from {len(done.sessions)} successful session(s){failures}{left}"
+            + (f"; alias {alias!r} moved" if alias else ""),
+        )
+        log.info("calibration job %s stored %s@%s", job_id, name, info.version)
 
     def _run(self, job_id: str, name: str, spec: BuildSpec, alias: str | None) -> None:
         stage = "starting"

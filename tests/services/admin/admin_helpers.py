@@ -8,12 +8,17 @@ import uvicorn
 
 from services.admin.app import create_app
 from services.admin.settings import AdminSettings
+from services.safeguard.store import SessionStore
 
 
 class AdminServer:
-    def __init__(self, settings: AdminSettings) -> None:
+    def __init__(self, settings: AdminSettings, *, session_store: SessionStore | None = None) -> None:
         config = uvicorn.Config(
-            create_app(settings), host="127.0.0.1", port=0, log_config=None, lifespan="on"
+            create_app(settings, session_store=session_store),
+            host="127.0.0.1",
+            port=0,
+            log_config=None,
+            lifespan="on",
         )
         self.server = uvicorn.Server(config)
         self.thread = threading.Thread(target=self.server.run, daemon=True)

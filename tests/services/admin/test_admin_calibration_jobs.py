@@ -1,0 +1,404 @@
+"""Calibrating a fleet from the admin: episodes run through a real safeguard (gRPC on port 0,
+artifacts from the admin), close into the history (real Redis, or the memory store shared with
+the admin), are labelled over REST, and a calibration job computes a new version that the
+safeguard then opens sessions with. The job's calibration equals what `rewind calibrate`
+computes from rollout records of the same episodes (TIDE pooled and the detector suite); bad
+requests are refused with 4xx and create nothing."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import grpc
+import httpx
+import numpy as np
+import pytest
+from admin_helpers import AdminServer
+from svc_helpers import TINY_POLICY, cal_files, db_files
+
+from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
+from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
+from rewind.cli import main as rewind_main
+from rewind.conformal import Calibration, CalibrationMode
+from rewind.detectors import Detector, DetectorSet, DetectorThreshold
+from rewind.policies.rollout import ExecutionMode, RolloutMeta, RolloutRecord, write_rollout
+from rewind.policies.spec import read_spec
+from rewind.templates import CheckpointDB, normalize_rows
+from rewind.tide import TideSettings
+from services.admin.settings import AdminSettings
+from services.common.channel import aio_channel
+from services.common.tensors import decode_tensor, encode_tensor
+from services.safeguard.server import create_server
+from services.safeguard.settings import SafeguardSettings
+from services.safeguard.store import MemorySessionStore
+
+TOKEN = "fleet-token"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+SPEC = read_spec(TINY_POLICY)
+K, D, FD = SPEC.chunk_size, SPEC.action_size, SPEC.feature_dim
+HZ = [sg_pb2.ConfigOverride(key="control_hz", number_value=SPEC.control_hz)]
+
+
+def placeholder(ema: float, *, suite: bool = False) -> Calibration:
+    """What monitor sessions (or never-alarming guard sessions) open with: thresholds +inf."""
+    dets = None
+    if suite:
+        dets = DetectorSet(
+            tuple(DetectorThreshold(d, math.inf, 0.01, 1, 0.01) for d in Detector), alpha_total=0.03,
+            control_hz=SPEC.control_hz,
+        )  # fmt: skip
+    return Calibration(
+        mode=CalibrationMode.POOLED, alpha=0.01, n_scores=0, threshold=math.inf, trim=0,
+        tide=TideSettings(action_scale=SPEC.action_scale, ema=ema), chunk_size=K,
+        policy_digest=SPEC.digest, detectors=dets,
+    )  # fmt: skip
+
+
+def make_db() -> CheckpointDB:
+    rng = np.random.default_rng(7)
+    return CheckpointDB(
+        slot_names=("reach", "grasp"), templates=normalize_rows(rng.normal(size=(2, FD))),
+        policy_digest=SPEC.digest,
+    )  # fmt: skip
+
+
+def steps_of(db: CheckpointDB, seed: int, n: int, *, fail: bool = False) -> list[tuple[np.ndarray, ...]]:
+    """(chunk (K, D), feature (d,), proprio (D,)) float32 per step: a noisy smooth plan whose
+    features drift from one template to the other; ``fail`` breaks the plan halfway."""
+    rng = np.random.default_rng(seed)
+    phase = rng.uniform(0, 6.0, D)
+    out = []
+    for t in range(n):
+        times = (t + np.arange(K))[:, None] / 20.0
+        chunk = np.sin(times + phase[None, :]) + rng.normal(0, 0.03, (K, D))
+        if fail and t >= n // 2:
+            chunk = chunk + rng.normal(0, 1.0, (K, D))
+        w = t / n
+        feature = (1 - w) * db.templates[0] + w * db.templates[1] + rng.normal(0, 0.15, FD)
+        out.append((chunk.astype(np.float32), feature.astype(np.float32), chunk[0].astype(np.float32)))
+    return out
+
+
+@dataclass
+class Fleet:
+    admin: AdminServer
+    http: httpx.AsyncClient
+    stub: sg_grpc.SafeguardServiceStub
+
+
+async def upload(c: httpx.AsyncClient, kind: str, name: str, files: dict[str, bytes], alias: str) -> str:
+    parts = [("files", (k, v, "application/octet-stream")) for k, v in files.items()]
+    r = await c.post(f"/v1/{kind}/{name}/versions", files=parts, data={"alias": alias}, headers=AUTH)
+    assert r.status_code == 201, r.text
+    return str(r.json()["version"])
+
+
+async def run_episode(
+    stub: sg_grpc.SafeguardServiceStub, steps: list[tuple[np.ndarray, ...]], *, calibration: str, mode: int
+) -> tuple[str, np.ndarray]:
+    """One closed session over ``steps`` (Evaluate); returns its id and the executed actions."""
+    opened = await stub.OpenSession(
+        sg_pb2.OpenSessionRequest(
+            robot_id="arm-1", policy_id="tiny", checkpoint_db="db", calibration=calibration, mode=mode,
+            config_overrides=HZ,
+        )
+    )  # fmt: skip
+    actions = []
+    for t, (chunk, feature, proprio) in enumerate(steps):
+        r = await stub.Evaluate(
+            sg_pb2.EvaluateRequest(
+                session_id=opened.session_id, step_index=t, chunk=encode_tensor(chunk),
+                feature=encode_tensor(feature), proprio=encode_tensor(proprio),
+            )
+        )  # fmt: skip
+        actions.append(decode_tensor(r.decision.action))
+    await stub.CloseSession(sg_pb2.CloseSessionRequest(session_id=opened.session_id))
+    return opened.session_id, np.stack(actions).astype(np.float32)
+
+
+def record(
+    index: int, steps: list[tuple[np.ndarray, ...]], actions: np.ndarray, success: bool
+) -> RolloutRecord:
+    """The rollout record a recording client writes for the same episode."""
+    n = len(steps)
+    meta = RolloutMeta(
+        episode_index=index, task="fleet", seed=index, success=success, policy_id="tiny",
+        policy_digest=SPEC.digest, mode=ExecutionMode.ENSEMBLE, n_execute=1, control_hz=SPEC.control_hz,
+        steps=n,
+    )  # fmt: skip
+    return RolloutRecord(
+        meta=meta, chunks=np.stack([s[0] for s in steps]), features=np.stack([s[1] for s in steps]),
+        actions=actions, positions=np.stack([s[2] for s in steps]), phases=np.full(n, -1, np.int64),
+        queried=np.ones(n, bool),
+    )  # fmt: skip
+
+
+async def wait_job(c: httpx.AsyncClient, location: str) -> dict:
+    while True:  # bounded by pytest-timeout; the job advances on the admin's worker
+        job = (await c.get(location)).json()
+        if job["status"] in ("succeeded", "failed"):
+            return job
+        await asyncio.sleep(0.05)
+
+
+async def calibration_file(c: httpx.AsyncClient, version: str) -> Calibration:
+    r = await c.get(f"/v1/calibrations/fleet/versions/{version}/files/calibration.json")
+    assert r.status_code == 200
+    return Calibration.from_json(r.text)
+
+
+@pytest.fixture(params=["redis", "memory"])
+async def fleet(request, tmp_path: Path):
+    store = None
+    if request.param == "redis":
+        redis_server = request.getfixturevalue("redis_server")
+        admin = AdminServer(
+            AdminSettings(data_dir=tmp_path / "admin", state_url=redis_server.url, auth_token=TOKEN)
+        )
+        state_url = redis_server.url
+    else:
+        store = MemorySessionStore(ttl_s=600, trace_length=18_000)
+        admin = AdminServer(AdminSettings(data_dir=tmp_path / "admin", auth_token=TOKEN), session_store=store)
+        state_url = "memory://"
+    sg = create_server(
+        SafeguardSettings(port=0, admin_url=admin.url, admin_token=TOKEN, state_url=state_url), store=store
+    )
+    await sg.start()
+    try:
+        async with aio_channel(sg.address) as ch, httpx.AsyncClient(base_url=admin.url, timeout=60) as c:
+            await upload(c, "checkpoint-dbs", "db", db_files(make_db(), tmp_path / "db"), "production")
+            yield Fleet(admin, c, sg_grpc.SafeguardServiceStub(ch))
+    finally:
+        await sg.stop(0)
+        admin.stop()
+
+
+async def test_fleet_calibration_equals_rewind_calibrate(fleet: Fleet, tmp_path: Path) -> None:
+    c, stub = fleet.http, fleet.stub
+    db = make_db()
+    await upload(c, "calibrations", "fleet", cal_files(placeholder(0.9)), "monitor")
+    rollouts = tmp_path / "rollouts"
+    ids, n_ok = [], 0
+    for i in range(12):
+        fail = i in (3, 8)
+        steps = steps_of(db, 100 + i, 40, fail=fail)
+        sid, actions = await run_episode(stub, steps, calibration="fleet@monitor", mode=2)
+        label = "failure" if fail else "success"
+        r = await c.put(f"/v1/sessions/history/{sid}/label", json={"label": label}, headers=AUTH)
+        assert r.status_code == 200, r.text
+        ids.append(sid)
+        # The successes numbered in session order: the CLI's source_episodes are then the
+        # job's (positions among the sessions it calibrated on).
+        write_rollout(rollouts, record(100 + i if fail else n_ok, steps, actions, not fail))
+        n_ok += not fail
+
+    # The trace keeps every step, raw: TIDE as the session alarmed on it.
+    ep = (await c.get(f"/v1/sessions/history/{ids[0]}")).json()
+    assert ep["trace"]["step_index"] == list(range(40))
+    assert ep["trace"]["tide"][0] is None
+    assert all(isinstance(x, float) for x in ep["trace"]["tide"][1:])
+
+    before = (await c.get("/v1/calibrations/fleet/versions")).json()["versions"]
+    r = await c.post(
+        "/v1/calibrations/fleet/builds",
+        json={"sessions": ids, "mode": "pooled", "alpha": 0.01, "trim": 5, "alias": "production"},
+        headers=AUTH,
+    )
+    assert r.status_code == 202, r.text
+    assert r.json()["kind"] == "calibration-build"
+    assert r.json()["request"]["failures_reported"] == [ids[3], ids[8]]
+    job = await wait_job(c, r.headers["location"])
+    assert job["status"] == "succeeded", job
+    assert "from 10 successful session(s)" in job["message"]
+    assert "2 labelled failure(s) reported, not used" in job["message"]
+    after = (await c.get("/v1/calibrations/fleet/versions")).json()["versions"]
+    assert len(after) == len(before) + 1  # a new version; the placeholder is still there
+    assert {v["version"] for v in before} < {v["version"] for v in after}
+    fleet_cal = await calibration_file(c, job["version"])
+
+    # The same episodes, offline: rollout records through `rewind calibrate`.
+    out = tmp_path / "offline"
+    argv = ["calibrate", "--rollouts", str(rollouts), "--policy", str(TINY_POLICY), "--alpha", "0.01",
+            "--trim", "5", "--ema", "0.9", "--modes", "pooled", "--out", str(out)]  # fmt: skip
+    assert rewind_main(argv) == 0
+    offline = Calibration.load(out / "pooled.json")
+    assert offline.n_scores == fleet_cal.n_scores == 10 * (40 - 10)
+    assert fleet_cal == offline  # every field: threshold, scores, statistic, source episodes
+    assert math.isfinite(fleet_cal.threshold)
+
+    # The safeguard opens a guarded session with it, by alias, exactly like an uploaded one.
+    opened = await stub.OpenSession(
+        sg_pb2.OpenSessionRequest(
+            robot_id="arm-2", checkpoint_db="db", calibration="fleet@production", mode=1, config_overrides=HZ
+        )
+    )
+    assert opened.calibration.version == job["version"]
+
+    # By filter, episode_max: the same successes; a second new version, the first one kept.
+    r = await c.post(
+        "/v1/calibrations/fleet/builds",
+        json={"filter": {"robot_id": "arm-1"}, "mode": "episode_max", "alpha": 0.1, "trim": 5},
+        headers=AUTH,
+    )
+    assert r.status_code == 202, r.text
+    job2 = await wait_job(c, r.headers["location"])
+    assert job2["status"] == "succeeded", job2
+    assert job2["version"] != job["version"]
+    per_episode = await calibration_file(c, job2["version"])
+    assert per_episode.mode is CalibrationMode.EPISODE_MAX
+    assert per_episode.n_scores == 10
+    assert sorted(per_episode.scores) == sorted(max(s) for s in np.split(np.asarray(offline.scores), 10))
+    assert (await c.get("/v1/calibrations/fleet/versions/production")).json()["version"] == job["version"]
+
+    # time_varying (FAIL-Detect's band) from the same sessions equals the CLI's too.
+    r = await c.post(
+        "/v1/calibrations/fleet/builds",
+        json={"sessions": ids, "mode": "time_varying", "alpha": 0.2, "trim": 5},
+        headers=AUTH,
+    )
+    assert r.status_code == 202, r.text
+    job3 = await wait_job(c, r.headers["location"])
+    assert job3["status"] == "succeeded", job3
+    argv = ["calibrate", "--rollouts", str(rollouts), "--policy", str(TINY_POLICY), "--alpha", "0.2",
+            "--trim", "5", "--ema", "0.9", "--modes", "time_varying", "--out", str(tmp_path / "band")]  # fmt: skip
+    assert rewind_main(argv) == 0
+    assert await calibration_file(c, job3["version"]) == Calibration.load(
+        tmp_path / "band" / "time_varying.json"
+    )
+
+
+async def test_fleet_suite_calibration_equals_rewind_calibrate_detectors(
+    fleet: Fleet, tmp_path: Path
+) -> None:
+    """Guarded sessions under a suite that never alarms compute all three scores; the job's
+    suite equals `rewind calibrate --detectors` on the same episodes."""
+    c, stub = fleet.http, fleet.stub
+    db = make_db()
+    await upload(c, "calibrations", "fleet", cal_files(placeholder(0.98, suite=True)), "watch")
+    rollouts = tmp_path / "rollouts"
+    ids = []
+    for i in range(10):
+        steps = steps_of(db, 300 + i, 40)
+        sid, actions = await run_episode(stub, steps, calibration="fleet@watch", mode=1)
+        assert (
+            await c.put(f"/v1/sessions/history/{sid}/label", json={"label": "success"}, headers=AUTH)
+        ).status_code == 200
+        ids.append(sid)
+        write_rollout(rollouts, record(i, steps, actions, True))
+    r = await c.post(
+        "/v1/calibrations/fleet/builds",
+        json={"sessions": ids, "detectors": ["tide", "progress", "change"], "alpha_total": 0.3, "trim": 5},
+        headers=AUTH,
+    )
+    assert r.status_code == 202, r.text
+    job = await wait_job(c, r.headers["location"])
+    assert job["status"] == "succeeded", job
+    fleet_cal = await calibration_file(c, job["version"])
+
+    db.save(tmp_path / "dbdir")
+    out = tmp_path / "offline"
+    argv = ["calibrate", "--rollouts", str(rollouts), "--policy", str(TINY_POLICY), "--trim", "5",
+            "--detectors", "tide,progress,change", "--db", str(tmp_path / "dbdir"), "--alpha-total", "0.3",
+            "--out", str(out)]  # fmt: skip
+    assert rewind_main(argv) == 0
+    offline = Calibration.load(out / "detectors.json")
+    assert fleet_cal.detectors is not None
+    assert offline.detectors is not None
+    assert [e.n_scores for e in fleet_cal.detectors.entries] == [10, 10, 10]
+    assert fleet_cal == offline
+
+
+async def test_bad_calibration_requests_are_refused_and_change_nothing(fleet: Fleet) -> None:
+    c, stub = fleet.http, fleet.stub
+    db = make_db()
+    await upload(c, "calibrations", "fleet", cal_files(placeholder(0.9)), "monitor")
+    await upload(c, "calibrations", "other", cal_files(placeholder(0.5)), "monitor")
+    good, bad, unlabelled, other = [], [], [], []
+    for i in range(3):
+        good.append((await run_episode(stub, steps_of(db, i, 40), calibration="fleet@monitor", mode=2))[0])
+    bad.append(
+        (await run_episode(stub, steps_of(db, 9, 40, fail=True), calibration="fleet@monitor", mode=2))[0]
+    )
+    unlabelled.append((await run_episode(stub, steps_of(db, 10, 40), calibration="fleet@monitor", mode=2))[0])
+    other.append((await run_episode(stub, steps_of(db, 11, 40), calibration="other@monitor", mode=2))[0])
+    for sid in [*good, *other]:
+        await c.put(f"/v1/sessions/history/{sid}/label", json={"label": "success"}, headers=AUTH)
+    await c.put(f"/v1/sessions/history/{bad[0]}/label", json={"label": "failure"}, headers=AUTH)
+    versions = (await c.get("/v1/calibrations/fleet/versions")).json()
+    url = "/v1/calibrations/fleet/builds"
+
+    async def refused(body: dict, status: int, words: str, headers: dict = AUTH) -> None:
+        r = await c.post(url, json=body, headers=headers)
+        assert r.status_code == status, r.text
+        assert words in r.text, r.text
+
+    ok = {"sessions": good, "mode": "pooled", "alpha": 0.05, "trim": 5}
+    await refused(ok, 401, "bearer", headers={})
+    await refused({**ok, "sessions": [*good, "nope"]}, 422, "no completed session ['nope']")
+    await refused({**ok, "sessions": [*good, unlabelled[0]]}, 422, "not labelled")
+    await refused({**ok, "sessions": bad}, 422, "no labelled success")
+    await refused({**ok, "sessions": [*good, *other]}, 422, "different statistics")
+    await refused({**ok, "alpha": 0.001}, 422, "too few labelled successes for alpha 0.001")
+    await refused({**ok, "mode": "episode_max"}, 422, "too few labelled successes")
+    await refused({**ok, "filter": {"robot_id": "arm-1"}}, 422, "exactly one of sessions")
+    await refused({"mode": "pooled"}, 422, "exactly one of sessions")
+    await refused({**ok, "sessions": [good[0], good[0]]}, 422, "distinct")
+    await refused({**ok, "detectors": ["tide"]}, 422, "leave out mode and alpha")
+    await refused({"sessions": good, "alpha_total": 0.1}, 422, "alpha_total goes with detectors")
+    await refused({"sessions": good, "detectors": ["warp"]}, 422, "detectors")
+    await refused({**ok, "alpha": 1.5}, 422, "alpha")
+    await refused({**ok, "alias": "a" * 64}, 422, "alias")
+    await refused({**ok, "extra": 1}, 422, "extra")
+    await refused(
+        {"filter": {"robot_id": "nobody"}, "mode": "pooled", "alpha": 0.05},
+        422,
+        "matches no completed session",
+    )
+    await refused(
+        {"sessions": good, "detectors": ["progress"], "alpha_total": 0.9}, 422, "monitor-mode session"
+    )
+    r = await c.post("/v1/calibrations/bad name/builds", json=ok, headers=AUTH)
+    assert r.status_code in (404, 422)
+    assert (await c.get("/v1/jobs")).json()["jobs"] == []  # no job was created
+    assert (await c.get("/v1/calibrations/fleet/versions")).json() == versions  # nothing stored
+    # A first refusal leaves everything usable: the same request, corrected, succeeds.
+    r = await c.post(url, json=ok, headers=AUTH)
+    assert r.status_code == 202, r.text
+    assert (await wait_job(c, r.headers["location"]))["status"] == "succeeded"
+
+
+async def test_a_truncated_trace_is_left_out_and_the_job_fails_without_storing(tmp_path: Path) -> None:
+    """A session longer than the trace length lost its first steps: not a whole episode, so it
+    never calibrates (the job fails, saying why, and stores nothing)."""
+    store = MemorySessionStore(ttl_s=600, trace_length=25)
+    admin = AdminServer(AdminSettings(data_dir=tmp_path / "admin", auth_token=TOKEN), session_store=store)
+    sg = create_server(SafeguardSettings(port=0, admin_url=admin.url, admin_token=TOKEN), store=store)
+    await sg.start()
+    try:
+        async with aio_channel(sg.address) as ch, httpx.AsyncClient(base_url=admin.url, timeout=60) as c:
+            stub = sg_grpc.SafeguardServiceStub(ch)
+            db = make_db()
+            await upload(c, "checkpoint-dbs", "db", db_files(db, tmp_path / "db"), "production")
+            await upload(c, "calibrations", "fleet", cal_files(placeholder(0.9)), "monitor")
+            sid, _ = await run_episode(stub, steps_of(db, 1, 40), calibration="fleet@monitor", mode=2)
+            await c.put(f"/v1/sessions/history/{sid}/label", json={"label": "success"}, headers=AUTH)
+            r = await c.post(
+                "/v1/calibrations/fleet/builds",
+                json={"sessions": [sid], "alpha": 0.1, "trim": 2},
+                headers=AUTH,
+            )
+            assert r.status_code == 202, r.text
+            job = await wait_job(c, r.headers["location"])
+            assert job["status"] == "failed"
+            assert "holds the last 25 of 40 steps" in job["message"]
+            assert len((await c.get("/v1/calibrations/fleet/versions")).json()["versions"]) == 1
+            with pytest.raises(grpc.aio.AioRpcError):
+                await stub.OpenSession(
+                    sg_pb2.OpenSessionRequest(robot_id="r", checkpoint_db="db", calibration="fleet", mode=1)
+                )
+    finally:
+        await sg.stop(0)
+        admin.stop()
