@@ -60,13 +60,14 @@ class Scoring:
     gate_steps: int
     gate_position: bool
 
-    def key(self) -> tuple[object, ...]:
+    def key(self, *, suite: bool) -> tuple[object, ...]:
+        """What must be equal across a job's sessions (the detector settings only for a suite)."""
         t = self.statistic.tide
-        return (
+        tide = (
             self.policy_digest, tuple(float(x) for x in t.action_scale), t.step_decay, t.ema,
             t.aggregation.value, t.n_execute, t.ensemble_m, self.statistic.chunk_size, self.control_hz,
-            self.margin, self.gate_eps, self.gate_steps, self.gate_position,
         )  # fmt: skip
+        return (*tide, self.margin, self.gate_eps, self.gate_steps, self.gate_position) if suite else tide
 
     def describe(self) -> str:
         t = self.statistic.tide
@@ -216,7 +217,7 @@ def plan_calibration(
     for r in used:
         cal = pinned[r.meta.calibration.version]
         sc = scoring_of(r, cal)
-        scorings.setdefault(sc.key(), (sc, []))[1].append(r.meta.session_id)
+        scorings.setdefault(sc.key(suite=bool(request.detectors)), (sc, []))[1].append(r.meta.session_id)
     if len(scorings) > 1:
         groups = "; ".join(f"{sc.describe()}: {ids[:3]}" for sc, ids in scorings.values())
         raise CalibrationRejected(
