@@ -8,6 +8,7 @@ requests are refused with 4xx and create nothing."""
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -324,7 +325,13 @@ async def test_bad_calibration_requests_are_refused_and_change_nothing(fleet: Fl
     )
     unlabelled.append((await run_episode(stub, steps_of(db, 10, 40), calibration="fleet@monitor", mode=2))[0])
     other.append((await run_episode(stub, steps_of(db, 11, 40), calibration="other@monitor", mode=2))[0])
-    for sid in [*good, *other]:
+    # A guarded session that intervened: a success, but not a plain rollout.
+    await upload(
+        c, "calibrations", "fleet", cal_files(dataclasses.replace(placeholder(0.9), threshold=1e-4)), "guard"
+    )
+    steps = steps_of(db, 12, 40, fail=True)
+    guarded = (await run_episode(stub, steps, calibration="fleet@guard", mode=1))[0]
+    for sid in [*good, *other, guarded]:
         await c.put(f"/v1/sessions/history/{sid}/label", json={"label": "success"}, headers=AUTH)
     await c.put(f"/v1/sessions/history/{bad[0]}/label", json={"label": "failure"}, headers=AUTH)
     versions = (await c.get("/v1/calibrations/fleet/versions")).json()
@@ -364,10 +371,17 @@ async def test_bad_calibration_requests_are_refused_and_change_nothing(fleet: Fl
     assert r.status_code in (404, 422)
     assert (await c.get("/v1/jobs")).json()["jobs"] == []  # no job was created
     assert (await c.get("/v1/calibrations/fleet/versions")).json() == versions  # nothing stored
-    # A first refusal leaves everything usable: the same request, corrected, succeeds.
-    r = await c.post(url, json=ok, headers=AUTH)
+    # A first refusal leaves everything usable: the same request, corrected, succeeds; the
+    # session that intervened is left out, and the job says why.
+    r = await c.post(url, json={**ok, "sessions": [*good, guarded]}, headers=AUTH)
     assert r.status_code == 202, r.text
-    assert (await wait_job(c, r.headers["location"]))["status"] == "succeeded"
+    assert r.json()["request"]["sessions"] == good
+    [left] = r.json()["request"]["left_out"]
+    assert left["session_id"] == guarded
+    assert "not a plain rollout" in left["why"]
+    job = await wait_job(c, r.headers["location"])
+    assert job["status"] == "succeeded", job
+    assert "from 3 successful session(s); 1 left out" in job["message"]
 
 
 async def test_a_truncated_trace_is_left_out_and_the_job_fails_without_storing(tmp_path: Path) -> None:
