@@ -502,17 +502,16 @@ def create_app(settings: AdminSettings, *, session_store: SessionStore | None = 
             else:
                 f = body.filter
                 assert f is not None
-                records = await s.list_history(
-                    HistoryQuery(
-                        f.robot_id,
-                        f.policy_id,
-                        f.calibration,
-                        None,
-                        f.since_unix_ms,
-                        f.until_unix_ms,
-                        f.limit,
-                    )
+                # Every outcome: the labels decide (successes calibrate, failures are reported).
+                query = HistoryQuery(
+                    robot_id=f.robot_id,
+                    policy_id=f.policy_id,
+                    calibration=f.calibration,
+                    since_unix_ms=f.since_unix_ms,
+                    until_unix_ms=f.until_unix_ms,
+                    limit=f.limit,
                 )
+                records = await s.list_history(query)
                 if not records:
                     raise HTTPException(422, "the filter matches no completed session in the history")
         except StoreUnavailable as exc:

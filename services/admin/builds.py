@@ -275,6 +275,7 @@ class BuildRunner:
             CatalogError,
             SessionNotFound,
             StoreUnavailable,
+            TimeoutError,  # the store did not answer a trace read in time
             ValueError,
         ) as exc:
             why = (
