@@ -175,3 +175,26 @@ def test_tune_recovery_tool_writes_its_comparisons(dirs: tuple[Path, Path], tmp_
     assert doc["seeds"] == [500000, 500000]  # tuning seeds, never the evaluation's
     assert {"change", "progress", "tide", "change+progress", "change+progress+tide"} == set(doc["detectors"])
     assert set(doc["variants"]["none"]) == {"plain", "default", "ladder", "per_stage"}
+
+
+def test_rescue_limits_tool_measures_retries_and_the_gate(dirs: tuple[Path, Path], tmp_path: Path) -> None:
+    work, _ = dirs
+    out = tmp_path / "rescue_limits.json"
+    for part in (
+        ["retry", "--episodes", "1"],
+        ["gate", "--episodes", "2", "--calibration-episodes", "2", "--widths", "4", "15"],
+    ):
+        subprocess.run(
+            [sys.executable, "tools/rescue_limits.py", *part, "--model", "pick_place/act",
+             "--work", str(work), "--out", str(out)],
+            check=True,
+        )  # fmt: skip
+    doc = json.loads(out.read_text())["pick_place/act"]
+    assert doc["retry"]["seeds"] == [500000, 500000]  # tuning seeds, never the evaluation's
+    limits = [
+        doc["retry"][k]["step_limit"]
+        for k in ("as_evaluated", "twice_the_limit", "twice_the_limit_redrawn_latent")
+    ]
+    assert limits[1] == limits[2] == 2 * limits[0]
+    assert set(doc["gate"]["gate_widths"]) == {"4", "15"}
+    assert doc["gate"]["calibration_episodes"] == 2

@@ -1,0 +1,273 @@
+"""Why some targets of the recovery evidence are missed: two measurements on tuning seeds only.
+
+Seeds 500000 and up (the tuning range of `tools/tune_recovery.py`): never calibration (300000+),
+baseline-fitting (400000+) or evaluation (100000+) seeds. Writes ``results/rescue_limits.json``.
+
+``retry`` -- are unperturbed failures rescuable by a respawn to the start pose at all? The plain
+policy and the product default run the same seeds three ways: as evaluated; with twice the
+task's step limit in both arms (so time cannot be what stops a retry); and with the step limit
+doubled and, for ACT with a CVAE, a fresh latent drawn from the prior N(0, scale^2 I) for every
+attempt after a respawn (ACT infers with the prior's mean, z = 0, so each retry from the same
+pose would otherwise repeat the same chunks; for the flow head, a fresh initial noise).
+
+``gate`` -- can the change score see a disturbance that comes while a gripper moves? Per
+width of the gripper gate: the threshold the calibration successes give (the largest gated
+per-episode maximum, as the shipped suite's 60 episodes give at its alpha) and how many
+paper-protocol disturbances it catches within 0.5 s. Also the change score while the gate is
+closed: its per-episode maximum on the calibration successes against the largest jump within 5
+steps of each disturbance.
+
+    .venv/bin/python tools/rescue_limits.py retry --model pick_place/act --episodes 20
+    .venv/bin/python tools/rescue_limits.py gate --model handover/act --episodes 12
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+TUNE_SEEDS = 500_000
+
+
+def _latent_policy(policy, scale: float):  # type: ignore[no-untyped-def]
+    """A wrapper of a shipped ACTPolicy whose CVAE latent (or flow noise) can be redrawn."""
+    import torch
+
+    from rewind.policies.act_policy import ACTPolicy
+    from rewind.policies.base import ChunkPolicy, PolicyKind
+
+    assert isinstance(policy, ACTPolicy)
+    model = policy.model
+    cfg = model.cfg
+
+    class Redrawn(ChunkPolicy):
+        def __init__(self) -> None:
+            self.latent: torch.Tensor | None = None
+            self.gen = torch.Generator()
+
+        @property
+        def spec(self):  # type: ignore[no-untyped-def]
+            return policy.spec
+
+        def seed(self, seed: int) -> None:
+            self.gen.manual_seed(seed)
+            self.latent = None
+
+        def redraw(self) -> None:
+            if cfg.kind is PolicyKind.ACT_CVAE:
+                self.latent = scale * torch.randn(1, cfg.latent_dim, generator=self.gen)
+            else:
+                self.latent = torch.randn(cfg.chunk_size, cfg.action_dim, generator=self.gen)
+
+        def predict_chunks(self, batch):  # type: ignore[no-untyped-def]
+            if self.latent is None:
+                return policy.predict_chunks(batch)
+            inputs = policy._inputs(batch)
+            with torch.inference_mode():
+                if cfg.kind is PolicyKind.ACT_CVAE:
+                    b = inputs.state.shape[0]
+                    memory, pos = model.encode(inputs, self.latent.expand(b, -1))
+                    chunk = model._decode(torch.zeros(b, cfg.chunk_size, cfg.d_model), memory, pos)
+                    feature = model.feature(memory)
+                else:
+                    chunk, feature = model.predict(inputs, self.latent)
+                n = policy.normalization.action
+                chunk = chunk * torch.tensor(np.asarray(n.std, np.float32)) + torch.tensor(
+                    np.asarray(n.mean, np.float32)
+                )
+            return chunk.numpy().astype(np.float32), feature.numpy().astype(np.float32)
+
+    return Redrawn()
+
+
+def _session_type():  # type: ignore[no-untyped-def]
+    from rewind.safeguard import SafeguardSession
+
+    class Session(SafeguardSession):
+        """A session that tells the experiment when it starts a respawn."""
+
+        on_respawn = None
+
+        def step(self, chunk, feature, position):  # type: ignore[no-untyped-def]
+            d = super().step(chunk, feature, position)
+            if d.respawn is not None and self.on_respawn is not None:
+                self.on_respawn()
+            return d
+
+    return Session
+
+
+def retry(args: argparse.Namespace) -> dict[str, object]:
+    import torch
+    from rich.console import Console
+    from rich.progress import track
+
+    from rewind.conformal import Calibration
+    from rewind.eval.records import RolloutSet, make_env_for, rollouts
+    from rewind.eval.success import run_safeguarded
+    from rewind.policies import load_policy
+    from rewind.safeguard import SafeguardConfig
+    from rewind.sim.tasks import TASK_TYPES
+    from rewind.templates import CheckpointDB
+
+    torch.set_num_threads(1)
+    console = Console()
+    _Session = _session_type()
+    task = args.model.split("/")[0]
+    pdir = Path("rewind/artifacts") / args.model
+    policy = load_policy(pdir)
+    spec = policy.spec
+    cal = Calibration.load(pdir / "calibration" / "detectors.json")
+    db = CheckpointDB.load(pdir / "recovery_db")
+    seeds = list(range(TUNE_SEEDS, TUNE_SEEDS + args.episodes))
+    task_type = TASK_TYPES[task]
+    base_limit = task_type.max_steps
+    out: dict[str, object] = {"seeds": [seeds[0], seeds[-1]], "step_limit": base_limit}
+    for name, factor, redraw in (("as_evaluated", 1, False), ("twice_the_limit", 2, False),
+                                 ("twice_the_limit_redrawn_latent", 2, True)):  # fmt: skip
+        task_type.max_steps = base_limit * factor
+        try:
+            label = "tune" if factor == 1 else f"tune_limit{base_limit * factor}"
+            plain = {
+                r.meta.seed: r.meta.success
+                for r in rollouts(policy, task, RolloutSet(args.work, spec.digest, None, label), seeds)
+            }
+            arm = _latent_policy(policy, args.latent_scale) if redraw else policy
+
+            session = _Session(SafeguardConfig(control_hz=spec.control_hz), cal, db)
+            session.on_respawn = arm.redraw if redraw else None  # the next attempt samples another mode
+            env = make_env_for(task, policy, None)
+            eps = {}
+            try:
+                for s in track(seeds, description=f"{args.model} {name}"):
+                    if redraw:
+                        arm.seed(s)
+                    eps[s] = run_safeguarded(env, arm, session, seed=s, max_steps=env.spec.max_steps)
+            finally:
+                env.close()
+        finally:
+            task_type.max_steps = base_limit
+        failed = [s for s in seeds if not plain[s]]
+        out[name] = {
+            "step_limit": base_limit * factor,
+            "plain": sum(plain.values()),
+            "rewind": sum(e.success for e in eps.values()),
+            "plain_failures": len(failed),
+            "failures_with_respawn": sum(eps[s].respawns > 0 for s in failed),
+            "rescued": sum(eps[s].success for s in failed),
+            "lost": sum(plain[s] and not eps[s].success for s in seeds),
+            "respawns_per_failure": (float(np.mean([eps[s].respawns for s in failed])) if failed else None),
+        }
+        console.print(name, out[name])
+    if args.latent_scale != 1.0:
+        out["latent_scale"] = args.latent_scale
+    return out
+
+
+def gate(args: argparse.Namespace) -> dict[str, object]:
+    import torch
+    from rich.console import Console
+
+    from rewind.detectors import score_series, steady_mask
+    from rewind.eval.records import CALIBRATION_SEEDS, RolloutSet, rollouts, successful_rollouts
+    from rewind.policies import load_policy
+    from rewind.safeguard import piper_gripper_dims
+    from rewind.sim.perturbations import condition_perturbations
+    from rewind.templates import CheckpointDB
+
+    torch.set_num_threads(1)
+    console = Console()
+    task = args.model.split("/")[0]
+    pdir = Path("rewind/artifacts") / args.model
+    policy = load_policy(pdir)
+    spec = policy.spec
+    hz = spec.control_hz
+    db = CheckpointDB.load(pdir / "recovery_db")
+    grip = piper_gripper_dims(spec.action_size)
+    cal = successful_rollouts(
+        policy, task, RolloutSet(args.work, spec.digest, None, "calibration"), seed_start=CALIBRATION_SEEDS,
+        n_success=args.calibration_episodes, max_tries=20 * args.calibration_episodes,
+    )  # fmt: skip
+    seeds = list(range(TUNE_SEEDS, TUNE_SEEDS + args.episodes))
+    perts = condition_perturbations(task, "paper", seeds)
+    tests = []
+    for pert in dict.fromkeys(perts):
+        ss = [s for s, q in zip(seeds, perts, strict=True) if q == pert]
+        tests += [r for r in rollouts(policy, task, RolloutSet(args.work, spec.digest, pert, "tune"), ss)
+                  if r.meta.perturbation_step is not None]  # fmt: skip
+
+    def changes(r) -> npt.NDArray[np.float64]:  # type: ignore[no-untyped-def]
+        return score_series(r.features, db.templates, control_hz=hz).change
+
+    def mask(r, steps: int) -> npt.NDArray[np.bool_]:  # type: ignore[no-untyped-def]
+        return steady_mask(r.positions, r.actions, grip, eps=1e-3, steps=steps)
+
+    cal_change = [changes(r) for r in cal]
+    test_change = [changes(r) for r in tests]
+    widths: dict[str, object] = {}
+    for steps in args.widths:
+        maxima = [np.nanmax(np.where(mask(r, steps), c, np.nan)[5:]) for r, c in zip(cal, cal_change, strict=True)
+                  if mask(r, steps)[5:].any()]  # fmt: skip
+        thr = float(max(maxima))
+        delays = []
+        for r, c in zip(tests, test_change, strict=True):
+            p = r.meta.perturbation_step
+            hit = np.flatnonzero((np.where(mask(r, steps), c, np.nan) > thr)[p:])
+            delays.append(hit[0] / hz if hit.size else np.inf)
+        d = np.asarray(delays, dtype=np.float64)
+        widths[str(steps)] = {
+            "threshold": thr, "caught": int(np.isfinite(d).sum()), "within_0_5_s": int((d <= 0.5).sum()),
+        }  # fmt: skip
+        console.print(f"gate {steps:2d} steps: {widths[str(steps)]}")
+
+    closed = [np.where(~mask(r, 15), c, np.nan)[5:] for r, c in zip(cal, cal_change, strict=True)]
+    closed_max = np.asarray([np.nanmax(x) for x in closed if np.isfinite(x).any()])
+    jumps = np.asarray([
+        float(np.nanmax(c[r.meta.perturbation_step : r.meta.perturbation_step + 6]))
+        for r, c in zip(tests, test_change, strict=True)
+    ])  # fmt: skip
+    open_at_jump = sum(
+        bool(mask(r, 15)[r.meta.perturbation_step : r.meta.perturbation_step + 6].any()) for r in tests
+    )
+    return {
+        "seeds": [seeds[0], seeds[-1]],
+        "calibration_episodes": len(cal),
+        "disturbances": len(tests),
+        "gate_widths": widths,
+        "gate_open_within_5_steps_of_the_disturbance": int(open_at_jump),
+        "closed_gate_change_calibration_max": (
+            {"median": float(np.median(closed_max)), "max": float(closed_max.max())}
+            if closed_max.size
+            else None
+        ),
+        "disturbance_jump": (
+            {"median": float(np.median(jumps)), "min": float(jumps.min())} if jumps.size else None
+        ),
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("part", choices=("retry", "gate"))
+    p.add_argument("--model", default="pick_place/act", help="<task>/<name> under rewind/artifacts")
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--latent-scale", type=float, default=1.0, help="retry: std of the redrawn latent")
+    p.add_argument("--calibration-episodes", type=int, default=60, help="gate: calibration successes")
+    p.add_argument("--widths", type=int, nargs="+", default=[2, 4, 6, 10, 15], help="gate: widths (steps)")
+    p.add_argument("--work", type=Path, default=Path("runs/eval"))
+    p.add_argument("--out", type=Path, default=Path("results/rescue_limits.json"))
+    args = p.parse_args(argv)
+    result = retry(args) if args.part == "retry" else gate(args)
+    doc = json.loads(args.out.read_text()) if args.out.exists() else {}
+    doc.setdefault(args.model, {})[args.part] = result
+    args.out.write_text(json.dumps(dict(sorted(doc.items())), indent=2, allow_nan=False) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
