@@ -10,6 +10,7 @@ from __future__ import annotations
 import enum
 import json
 import math
+import struct
 from dataclasses import dataclass
 
 OverrideValue = float | int | bool | str
@@ -202,6 +203,60 @@ class TraceEntry:
             allow_nan=False,
         )
 
+    def to_bytes(self) -> bytes:
+        """The compact form the Redis store appends every step (no JSON on the step path):
+        a fixed little-endian header, the similarities as float32, then four length-prefixed
+        UTF-8 strings (reason, detector, respawn slot name, event). `from_stored` reads it back,
+        and the JSON entries written before it."""
+        texts = [t.encode() for t in (self.reason, self.detector, self.respawn_slot_name, self.event)]
+        n = len(self.similarities)
+        return b"".join(
+            (
+                _TRACE_HEAD.pack(
+                    _TRACE_MAGIC,
+                    self.step_index,
+                    int(self.kind),
+                    self.tide,
+                    self.threshold,
+                    self.failing,
+                    self.unix_ms,
+                    self.progress_s,
+                    self.change,
+                    self.respawn_slot,
+                    self.respawn_steps,
+                    self.rung,
+                    n,
+                    *(len(t) for t in texts),
+                ),
+                struct.pack(f"<{n}f", *self.similarities),
+                *texts,
+            )
+        )
+
+    @classmethod
+    def from_stored(cls, data: bytes) -> TraceEntry:
+        """An entry as a store keeps it: `to_bytes` form, or the JSON of older records."""
+        if not data or data[0] != _TRACE_MAGIC:
+            return cls.from_json(data)
+        if len(data) < _TRACE_HEAD.size:
+            raise ValueError(f"trace entry too short ({len(data)} bytes)")
+        (_, step, kind, tide, threshold, failing, unix_ms, progress_s, change, slot, steps, rung,
+         n, *lengths) = _TRACE_HEAD.unpack_from(data)  # fmt: skip
+        off = _TRACE_HEAD.size
+        if len(data) != off + 4 * n + sum(lengths):
+            raise ValueError("trace entry length does not match its header")
+        sims = struct.unpack_from(f"<{n}f", data, off)
+        off += 4 * n
+        texts = []
+        for length in lengths:
+            texts.append(data[off : off + length].decode())
+            off += length
+        reason, detector, slot_name, event = texts
+        return cls(
+            step, TraceKind(kind), tide, threshold, bool(failing), sims, unix_ms, reason, detector,
+            progress_s, change, slot, slot_name, steps, rung, event,
+        )  # fmt: skip
+
     @classmethod
     def from_json(cls, text: str | bytes) -> TraceEntry:
         fields = json.loads(text)
@@ -229,6 +284,13 @@ class TraceEntry:
             int(rung),
             str(event),
         )
+
+
+# The first byte of a binary trace entry: JSON entries (older records) start with "[".
+_TRACE_MAGIC = 0xB1
+# magic, step_index, kind, tide, threshold, failing, unix_ms, progress_s, change, respawn_slot,
+# respawn_steps, rung, number of similarities, then the byte lengths of the four strings.
+_TRACE_HEAD = struct.Struct("<BqBdd?qddiiiHHHHH")
 
 
 def json_number(x: float) -> float | str | None:

@@ -4,7 +4,7 @@ Layout (both keys share the ``{session_id}`` hash tag, so one script touches one
 
     <prefix>:s:{<id>}        hash: meta (JSON), version, epoch, state (core blob), steps, alarms,
                              respawns, holds, max_tide, last_step, updated_ms
-    <prefix>:s:{<id>}:trace  list of TraceEntry JSON, capped
+    <prefix>:s:{<id>}:trace  list of TraceEntry.to_bytes (JSON in records written before), capped
     <prefix>:sessions        sorted set id -> created ms (listing only; members whose hash
                              expired are dropped when listed, and a window of the oldest on
                              every create, so abandoned sessions leave nothing behind)
@@ -15,7 +15,10 @@ Layout (both keys share the ``{session_id}`` hash tag, so one script touches one
                              history keys expire after the age limit
 
 A commit is one EVALSHA round trip: check ``version``, write the step, bump ``version``, refresh
-both TTLs. Redis replication is asynchronous, so a failover can lose acknowledged writes; the
+both TTLs. It travels over the store's own pipelining connection (`services.safeguard.resp`):
+the commits of all sessions issued in one event-loop turn leave in one write. Nothing on the step
+path is JSON: the state is the core's binary blob, the trace entry a packed struct; the meta
+(JSON) is written once, at open. Redis replication is asynchronous, so a failover can lose acknowledged writes; the
 version check makes that visible to the writer (the store went back in time) instead of letting it
 act on an old state. Timeouts are short and there are no client-side retries: a step that cannot
 reach the store must become a HOLD within its deadline, not wait for a reconnect.
@@ -42,6 +45,7 @@ from services.safeguard.model import (
     StoredSession,
     TraceEntry,
 )
+from services.safeguard.resp import RespAddress, RespConnection, RespError, RespScript, RespUnavailable
 from services.safeguard.store import (
     Commit,
     SessionNotFound,
@@ -159,7 +163,10 @@ class RedisSessionStore(SessionStore):
         self._trace_length = trace_length
         self._prefix = prefix
         self._index = f"{prefix}:sessions"
-        self._commit = self._client.register_script(_COMMIT)
+        # The step path (commit, and load when a session must be resumed) goes over its own
+        # pipelining connection (services.safeguard.resp); the rest over redis-py.
+        self._fast = RespConnection(RespAddress.from_url(url), timeout_s=timeout_s)
+        self._commit = RespScript(self._fast, _COMMIT)
         self._create = self._client.register_script(_CREATE)
         self._prune_after = "-inf"  # where the next index window starts (a score, exclusive)
         self._archive = self._client.register_script(_ARCHIVE)
@@ -179,6 +186,14 @@ class RedisSessionStore(SessionStore):
         except (RedisConnectionError, RedisTimeoutError, OSError) as exc:
             raise StoreUnavailable(f"redis unreachable: {exc}") from exc
         except RedisError as exc:
+            raise StoreUnavailable(f"redis error: {exc}") from exc
+
+    async def _fast_call(self, coro: Any) -> Any:
+        try:
+            return await coro
+        except RespUnavailable as exc:
+            raise StoreUnavailable(str(exc)) from exc
+        except RespError as exc:
             raise StoreUnavailable(f"redis error: {exc}") from exc
 
     async def create(self, meta: SessionMeta, state: bytes, *, epoch: int = 1) -> StoredSession:
@@ -231,7 +246,7 @@ class RedisSessionStore(SessionStore):
 
     async def load(self, session_id: str) -> StoredSession:
         h, _ = self._keys(session_id)
-        values = await self._call(self._client.hmget(h, [*_FIELDS, *_FIELDS_TAIL, b"state"]))
+        values = await self._fast_call(self._fast.call("HMGET", h, *_FIELDS, *_FIELDS_TAIL, b"state"))
         if values[0] is None or values[1] is None:
             raise SessionNotFound(session_id)
         return self._record(values[:-1], values[-1] or b"")
@@ -240,7 +255,7 @@ class RedisSessionStore(SessionStore):
         h, t = self._keys(session_id)
         s = commit.summary
         max_tide = s.max_tide if math.isfinite(s.max_tide) else 0.0
-        status, value = await self._call(
+        status, value = await self._fast_call(
             self._commit(
                 keys=[h, t],
                 args=[
@@ -256,7 +271,7 @@ class RedisSessionStore(SessionStore):
                     repr(max_tide),
                     commit.last_step,
                     now_unix_ms(),
-                    "" if commit.trace is None else commit.trace.to_json(),
+                    b"" if commit.trace is None else commit.trace.to_bytes(),
                     self._trace_length,
                 ],
             )
@@ -302,7 +317,7 @@ class RedisSessionStore(SessionStore):
             exists, items = await self._call(pipe.execute())
         if not exists:
             raise SessionNotFound(session_id)
-        return [TraceEntry.from_json(x) for x in items]
+        return [TraceEntry.from_stored(x) for x in items]
 
     async def archive(self, session_id: str) -> StoredSession:
         h, t = self._keys(session_id)
@@ -399,7 +414,7 @@ class RedisSessionStore(SessionStore):
             exists, items = await self._call(pipe.execute())
         if not exists:
             raise SessionNotFound(session_id)
-        return [TraceEntry.from_json(x) for x in items]
+        return [TraceEntry.from_stored(x) for x in items]
 
     async def set_label(self, session_id: str, label: Label | None) -> HistoryRecord:
         hh, _ = self._history_keys(session_id)
@@ -412,6 +427,7 @@ class RedisSessionStore(SessionStore):
         await self._call(self._client.ping())
 
     async def close(self) -> None:
+        await self._fast.close()
         await self._client.aclose()
 
 

@@ -23,9 +23,8 @@ import logging
 import math
 import time
 import uuid
-from collections.abc import AsyncIterator, Awaitable
-from contextlib import asynccontextmanager
-from dataclasses import dataclass, replace
+from collections.abc import Awaitable
+from dataclasses import dataclass
 from typing import TypeVar
 
 import numpy as np
@@ -133,6 +132,39 @@ class _Lock:
     def __init__(self) -> None:
         self.lock = asyncio.Lock()
         self.users = 0
+
+
+class _SessionLock:
+    """``async with``: a session's `_Lock`, created on first use and dropped by its last user.
+    A class rather than an ``asynccontextmanager``: an async generator per step costs more than
+    the lock itself on the 30 Hz path."""
+
+    __slots__ = ("_entry", "_locks", "_session_id")
+
+    def __init__(self, locks: dict[str, _Lock], session_id: str) -> None:
+        self._locks = locks
+        self._session_id = session_id
+        entry = locks.get(session_id)
+        if entry is None:
+            entry = locks[session_id] = _Lock()
+        entry.users += 1
+        self._entry = entry
+
+    async def __aenter__(self) -> None:
+        try:
+            await self._entry.lock.acquire()
+        except BaseException:
+            self._release_user()
+            raise
+
+    async def __aexit__(self, *exc: object) -> None:
+        self._entry.lock.release()
+        self._release_user()
+
+    def _release_user(self) -> None:
+        self._entry.users -= 1
+        if self._entry.users == 0:
+            del self._locks[self._session_id]
 
 
 class _Live:
@@ -538,8 +570,9 @@ class SessionManager:
                     f"the session pinned {live.meta.policy_digest[:12]}", t0, inference_ms,
                 )  # fmt: skip
             chunk, feature = pred.chunk, pred.feature
-        result = await self._advance(live, chunk, feature, position, step_index, t0, inference_ms)
-        return replace(result, chunk=chunk, feature=feature)
+        return await self._advance(
+            live, chunk, feature, position, step_index, t0, inference_ms, with_prediction=True
+        )
 
     async def evaluate(
         self, session_id: str, step_index: int, chunk: F32, feature: F32, proprio: F32
@@ -578,21 +611,10 @@ class SessionManager:
         self._check_order(live, step_index)
         return await self._advance(live, chunk, feature, proprio, step_index, t0, 0.0)
 
-    @asynccontextmanager
-    async def _session_lock(self, session_id: str) -> AsyncIterator[None]:
+    def _session_lock(self, session_id: str) -> _SessionLock:
         """Serializes the calls of one session within this process (replicas race via the CAS).
         The lock lives only while a call holds or awaits it, so unknown ids leave nothing."""
-        entry = self._locks.get(session_id)
-        if entry is None:
-            entry = self._locks[session_id] = _Lock()
-        entry.users += 1
-        try:
-            async with entry.lock:
-                yield
-        finally:
-            entry.users -= 1
-            if entry.users == 0:
-                del self._locks[session_id]
+        return _SessionLock(self._locks, session_id)
 
     @staticmethod
     def _answer(live: _Live, step_index: int, result: StepResult) -> StepResult:
@@ -635,7 +657,10 @@ class SessionManager:
         inference_ms: float,
         *,
         fallback: str = "",
+        with_prediction: bool = False,
     ) -> StepResult:
+        """Step the core, commit, answer; ``with_prediction``: the result carries the chunk and
+        feature (Step: for clients that record episodes)."""
         monitor = live.meta.mode is SessionMode.MONITOR
         sims = self._monitor_sims(live, feature) if monitor else None
         try:
@@ -661,7 +686,12 @@ class SessionManager:
         if hold is not None:
             decision = hold
             live = self._live.get(live.meta.session_id, live)  # re-created at a new epoch
-        return self._answer(live, step_index, self._result(live, decision, t0, inference_ms))
+        result = self._result(live, decision, t0, inference_ms)
+        if with_prediction:
+            result = StepResult(
+                result.decision, result.epoch, result.inference_ms, result.safeguard_us, chunk, feature
+            )
+        return self._answer(live, step_index, result)
 
     async def _service_hold(
         self, live: _Live, position: F32, step_index: int, reason: str, t0: float, inference_ms: float

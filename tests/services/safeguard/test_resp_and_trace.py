@@ -1,0 +1,104 @@
+"""The step path's Redis connection (services.safeguard.resp) against a real redis-server, and the
+binary trace entry the Redis store appends every step."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import signal
+
+import pytest
+
+from services.safeguard.model import TraceEntry, TraceKind
+from services.safeguard.resp import RespAddress, RespConnection, RespError, RespScript, RespUnavailable
+
+
+def test_address_from_url() -> None:
+    a = RespAddress.from_url("redis://user:p%40ss@db.example:6380/3")
+    assert (a.host, a.port, a.db, a.username, a.password, a.tls) == (
+        "db.example",
+        6380,
+        3,
+        "user",
+        "p@ss",
+        False,
+    )
+    assert RespAddress.from_url("rediss://h/0").tls
+    u = RespAddress.from_url("unix:///run/redis.sock?db=2")
+    assert (u.path, u.db) == ("/run/redis.sock", 2)
+    with pytest.raises(ValueError, match="not a redis URL"):
+        RespAddress.from_url("http://h:1")
+
+
+async def test_pipelined_calls_keep_their_replies_in_order(redis_server) -> None:
+    conn = RespConnection(RespAddress.from_url(redis_server.url.replace("/0", "/1")), timeout_s=5)
+    try:
+        # Issued in one turn: they leave in one write and each caller gets its own reply.
+        replies = await asyncio.gather(*(conn.call("INCRBY", "n", i) for i in range(1, 101)))
+        assert replies == [i * (i + 1) // 2 for i in range(1, 101)]
+        assert await conn.call("GET", "n") == b"5050"
+        assert redis_server.client().get("n") is None  # SELECT 1 took effect: db 0 is untouched
+        with pytest.raises(RespError, match="WRONGTYPE"):
+            await conn.call("LPUSH", "n", "x")
+        assert await conn.call("PING") == b"PONG"  # an error reply does not break the connection
+    finally:
+        await conn.close()
+
+
+async def test_script_is_loaded_again_after_a_script_flush(redis_server) -> None:
+    conn = RespConnection(RespAddress.from_url(redis_server.url), timeout_s=5)
+    script = RespScript(conn, "return redis.call('INCRBY', KEYS[1], ARGV[1])")
+    try:
+        assert await script(["c"], [2]) == 2
+        redis_server.client().script_flush()
+        assert await script(["c"], [3]) == 5  # NOSCRIPT -> EVAL: run once, not twice
+    finally:
+        await conn.close()
+
+
+async def test_a_stopped_redis_times_out_and_a_restarted_one_reconnects(redis_server) -> None:
+    conn = RespConnection(RespAddress.from_url(redis_server.url), timeout_s=0.3)
+    try:
+        assert await conn.call("SET", "k", "v") == b"OK"
+        assert redis_server.proc is not None
+        redis_server.proc.send_signal(signal.SIGSTOP)
+        try:
+            with pytest.raises(RespUnavailable, match="did not answer"):
+                await conn.call("GET", "k")
+        finally:
+            redis_server.proc.send_signal(signal.SIGCONT)
+        # The late reply of the timed-out call is dropped; the next call gets its own.
+        assert await conn.call("ECHO", "mine") == b"mine"
+        redis_server.stop()
+        with pytest.raises(RespUnavailable):
+            await conn.call("GET", "k")
+        redis_server.start()
+        assert await conn.call("GET", "k") == b"v"  # persisted, and a fresh connection
+    finally:
+        await conn.close()
+
+
+def test_binary_trace_entry_round_trips_and_json_entries_still_load() -> None:
+    entry = TraceEntry(
+        step_index=41, kind=TraceKind.RESPAWN, tide=math.inf, threshold=0.5, failing=True,
+        similarities=(0.25, math.nan, -1.0), unix_ms=1_700_000_000_123, reason="respawn to \u00e9",
+        detector="tide,change", progress_s=1.5, change=math.nan, respawn_slot=1,
+        respawn_slot_name="grasp", respawn_steps=12, rung=2, event="respawn",
+    )  # fmt: skip
+    data = entry.to_bytes()
+    back = TraceEntry.from_stored(data)
+    for a, b in zip(
+        (*back.similarities, back.tide, back.change),
+        (*entry.similarities, entry.tide, entry.change),
+        strict=True,
+    ):
+        assert a == b or (math.isnan(a) and math.isnan(b))
+    assert (back.step_index, back.kind, back.reason, back.respawn_slot_name, back.event, back.rung) == (
+        41, TraceKind.RESPAWN, "respawn to \u00e9", "grasp", "respawn", 2,
+    )  # fmt: skip
+    assert data[:1] != b"["  # not JSON
+    # Entries written as JSON before the binary form still read back.
+    old = TraceEntry.from_stored(entry.to_json().encode())
+    assert (old.step_index, old.kind, old.reason, old.rung) == (41, TraceKind.RESPAWN, "respawn to \u00e9", 2)
+    with pytest.raises(ValueError, match="length"):
+        TraceEntry.from_stored(data[:-1])
