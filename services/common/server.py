@@ -34,7 +34,7 @@ def server_options(settings: GrpcServiceSettings) -> list[tuple[str, int]]:
         ("grpc.http2.min_recv_ping_interval_without_data_ms", settings.keepalive_min_ping_interval_ms),
         ("grpc.http2.min_ping_interval_without_data_ms", settings.keepalive_min_ping_interval_ms),
         ("grpc.keepalive_permit_without_calls", 1),
-        ("grpc.so_reuseport", 0),
+        ("grpc.so_reuseport", int(settings.reuse_port)),
     ]
 
 

@@ -23,5 +23,8 @@ class GrpcServiceSettings(BaseSettings):
     # The clients ping every 10 s; the server must tolerate that or it sends GOAWAY (too_many_pings).
     keepalive_min_ping_interval_ms: int = Field(default=10_000, gt=0)
     shutdown_grace_s: float = Field(default=5.0, ge=0)
+    # SO_REUSEPORT on the listening socket: several processes serve one port (the safeguard's
+    # workers set it). Off by default, so that a second server on a taken port fails to bind.
+    reuse_port: bool = False
     log_level: str = "INFO"
     log_json: bool = True

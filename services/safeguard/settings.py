@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import SettingsConfigDict
 
 from services.common.settings import GrpcServiceSettings
@@ -27,6 +27,8 @@ class SafeguardSettings(GrpcServiceSettings):
     history_max_sessions / history_max_age_s: a closed session stays in the history, with its
         trace and label, until it is one of more than ``history_max_sessions`` (the oldest go
         first) or older than ``history_max_age_s`` (None: no age limit). 0 sessions: no history.
+    workers: worker processes serving the one port (``SO_REUSEPORT``; see
+        `services.safeguard.workers`); more than 1 needs a shared store (``redis://``).
     """
 
     model_config = SettingsConfigDict(env_prefix="REWIND_SAFEGUARD_", extra="ignore")
@@ -50,6 +52,7 @@ class SafeguardSettings(GrpcServiceSettings):
     # Step deadline when the request says 0, and the most a request may ask for.
     default_deadline_ms: int = Field(default=33, gt=0)
     max_deadline_ms: int = Field(default=2_000, gt=0)
+    workers: int = Field(default=1, ge=1, le=256)
 
     @field_validator("state_url")
     @classmethod
@@ -57,3 +60,12 @@ class SafeguardSettings(GrpcServiceSettings):
         if not (v == "memory://" or v.startswith(("redis://", "rediss://", "unix://"))):
             raise ValueError("state_url must be memory:// or redis://host:port/db")
         return v
+
+    @model_validator(mode="after")
+    def _workers_share_a_store(self) -> SafeguardSettings:
+        if self.workers > 1 and self.state_url == "memory://":
+            raise ValueError(
+                f"workers={self.workers} needs a session store the workers share: set "
+                "REWIND_SAFEGUARD_STATE_URL=redis://host:port/db (the memory store lives in one process)"
+            )
+        return self
