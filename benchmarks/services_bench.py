@@ -1,32 +1,51 @@
 """Service benchmarks -> results/services_bench.json (``python -m benchmarks.services_bench``).
 
 Every server runs as its own process (``python -m services.<name>``) on loopback; the load
-generator runs in this process on the same 2-core machine, so it competes with the servers for
-CPU and the numbers are pessimistic for a deployment where the robot is another machine.
+generator (``--generators`` processes, each an asyncio loop driving its share of the robots) runs
+on the same machine, so it competes with the servers for CPU and the numbers are pessimistic for
+a deployment where the robots are other machines. The 1-minute load average at the start and the
+end is recorded: rerun on a quiet machine for numbers that describe the safeguard alone.
 
-- step: one ``Evaluate`` round trip (chunk + feature in, decision out), memory and Redis stores.
+Per store (memory, Redis) and call style (unary ``Evaluate``, one ``StreamEvaluate`` stream per
+robot), with an Evaluate-only safeguard (no inference target) and synthetic artifacts (K 50, D 14,
+d 128, 4 slots), i.e. the safeguard's own overhead:
+
+- cpu_us_per_decision: CPU time (user + system, the safeguard process and its children, from
+  /proc) over the decisions it made, with ``--cpu-sessions`` robots at 30 Hz. The Redis server's
+  own CPU per decision is recorded beside it (redis_server_cpu_us_per_decision).
+- sessions_30hz: the largest number of robots at 30 Hz each for which at most 0.1% of decisions
+  came later than 33 ms after the robot's tick (the tick, not the send: a load generator that
+  falls behind counts against the result). Found by doubling, then bisecting to 10 robots.
+- workers: the Redis stream figures with 1 and with 2 worker processes on one port.
+- replicas: two safeguard processes on one Redis, each robot's steps alternating between them,
+  against one in-process core fed the same steps: identical decisions, no step lost or twice.
+- step: one ``Evaluate`` round trip at a time (memory p50/p99, Redis p99).
 - tick: one ``Step`` including inference of the shipped default policy (pick_place/act, with its
   shipped checkpoint DB and smoothed calibration), fed real sim observations of the task.
-  step and sessions_30hz use an Evaluate-only safeguard (no inference target) with synthetic
-  artifacts (K 50, D 14, d 128), which is exactly the safeguard's own overhead.
-- sessions_30hz: the largest number of concurrent sessions one safeguard serves over Evaluate at
-  30 Hz each with no reply later than 33 ms, probed in steps of 10 for 3 s each.
-  sessions_30hz_stream: the same with each robot on one StreamEvaluate stream (no per-call setup).
 - inference_batching_speedup_32: throughput with 32 concurrent clients / one request at a time.
+
+``--quick`` is a smoke run (seconds per probe, small counts) that writes wherever ``--out`` says
+and leaves the README alone; the full run writes results/services_bench.json and regenerates the
+README's services table from it.
 """
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import hashlib
 import json
 import logging
+import math
+import multiprocessing as mp
 import os
+import re
 import shutil
 import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -39,15 +58,44 @@ from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
 from rewind.commands.localstack import ServiceProcess, free_port, stage_artifacts, wait_grpc_serving
 from rewind.conformal import Calibration, CalibrationMode
 from rewind.observation import Observation
+from rewind.safeguard import SafeguardConfig, SafeguardSession
 from rewind.templates import CheckpointDB, normalize_rows
 from rewind.tide import TideSettings
 from services.common.channel import aio_channel, sync_channel
 from services.common.convert import encode_observation
-from services.common.tensors import encode_tensor
+from services.common.tensors import decode_tensor, encode_tensor
 
 REPO = Path(__file__).resolve().parents[1]
 log = logging.getLogger("services_bench")
 K, D, FD = 50, 14, 128
+LATE_MS = 33.0
+LATE_FRACTION = 0.001
+STYLES = ("memory_stream", "redis_stream", "memory_unary", "redis_unary")
+
+
+@dataclass(frozen=True)
+class Plan:
+    """How long and how large: the full run, or ``--quick``."""
+
+    cpu_sessions: int = 100
+    cpu_seconds: float = 8.0
+    probe_seconds: float = 4.0
+    probe_start: int = 20
+    probe_cap: int = 1280
+    probe_step: int = 10
+    step_calls: int = 3000
+    tick_observations: int = 650
+    throughput_seconds: float = 4.0
+    replica_robots: int = 4
+    replica_steps: int = 90
+
+    @classmethod
+    def quick(cls) -> Plan:
+        return cls(
+            cpu_sessions=10, cpu_seconds=1.5, probe_seconds=1.0, probe_start=10, probe_cap=20,
+            probe_step=10, step_calls=200, tick_observations=120, throughput_seconds=1.0,
+            replica_robots=2, replica_steps=50,
+        )  # fmt: skip
 
 
 def _percentiles(ms: list[float]) -> tuple[float, float]:
@@ -55,31 +103,67 @@ def _percentiles(ms: list[float]) -> tuple[float, float]:
     return float(np.percentile(a, 50)), float(np.percentile(a, 99))
 
 
-def _spawn(name: str, module: str, env: dict[str, str], log_dir: Path) -> tuple[ServiceProcess, str]:
+def _spawn(
+    name: str, module: str, env: dict[str, str], log_dir: Path, listeners: int = 1
+) -> tuple[ServiceProcess, str]:
     """Start ``python -m module`` with its log in a file (a pipe nobody reads would fill and block
-    the server mid-run) and wait until its health service reports SERVING."""
+    the server mid-run) and wait until its health service reports SERVING (and, for workers,
+    until all ``listeners`` processes listen: connections made before go to the first)."""
     prefix = module.split(".")[-1].upper()
     port = free_port()
     proc = ServiceProcess(name, module, {**env, f"REWIND_{prefix}_PORT": str(port)}, log_dir)
     address = f"127.0.0.1:{port}"
     try:
         wait_grpc_serving(proc, address, timeout_s=120)
+        deadline = time.monotonic() + 120
+        while proc.log_path.read_text().count('"grpc server listening"') < listeners:
+            proc.check_alive()
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{name}: not all {listeners} workers listen (log: {proc.log_path})")
+            time.sleep(0.2)
     except Exception:
         proc.stop()
         raise
     return proc, address
 
 
-def _artifacts(root: Path, digest: str) -> None:
-    cal = Calibration(
-        mode=CalibrationMode.POOLED, alpha=0.01, n_scores=1000, threshold=1e9, trim=0,
-        tide=TideSettings(action_scale=np.ones(D, np.float32)), chunk_size=K, policy_digest=digest,
-    )  # fmt: skip
-    (root / "calibrations" / "cal").mkdir(parents=True)
-    (root / "calibrations" / "cal" / "calibration.json").write_text(cal.to_json() + "\n")
+def tree_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of ``pid`` and its live descendants (workers), from /proc."""
+    tick = os.sysconf("SC_CLK_TCK")
+    stats: dict[int, tuple[int, float]] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            text = Path(f"/proc/{entry}/stat").read_text()
+        except OSError:
+            continue
+        fields = text[text.rindex(")") + 2 :].split()
+        stats[int(entry)] = (int(fields[1]), (int(fields[11]) + int(fields[12])) / tick)
+    total, todo = 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        total += stats.get(p, (0, 0.0))[1]
+        todo += [c for c, (ppid, _) in stats.items() if ppid == p]
+    return total
+
+
+def _artifacts(root: Path, digest: str) -> tuple[Calibration, Calibration, CheckpointDB]:
+    """A never-alarming calibration ("cal": the steady state, for load), one that alarms on the
+    replica episodes' jump ("cal_alarm": respawns, so that equality means something), one DB."""
+    cals = []
+    for name, threshold in (("cal", 1e9), ("cal_alarm", 0.05)):
+        cal = Calibration(
+            mode=CalibrationMode.POOLED, alpha=0.01, n_scores=1000, threshold=threshold, trim=0,
+            tide=TideSettings(action_scale=np.ones(D, np.float32)), chunk_size=K, policy_digest=digest,
+        )  # fmt: skip
+        (root / "calibrations" / name).mkdir(parents=True)
+        (root / "calibrations" / name / "calibration.json").write_text(cal.to_json() + "\n")
+        cals.append(Calibration.from_json(cal.to_json()))  # as the service reads it
     rng = np.random.default_rng(0)
     db = CheckpointDB(tuple(f"slot{i}" for i in range(4)), normalize_rows(rng.normal(size=(4, FD))), digest)
     db.save(root / "checkpoint-dbs" / "db")
+    return cals[0], cals[1], CheckpointDB.load(root / "checkpoint-dbs" / "db")
 
 
 def _eval_requests(sid: str, n: int, offset: int = 0) -> list[sg_pb2.EvaluateRequest]:
@@ -96,9 +180,9 @@ def _eval_requests(sid: str, n: int, offset: int = 0) -> list[sg_pb2.EvaluateReq
     return out
 
 
-def _open(stub: sg_grpc.SafeguardServiceStub) -> str:
+def _open(stub: sg_grpc.SafeguardServiceStub, calibration: str = "cal") -> str:
     req = sg_pb2.OpenSessionRequest(
-        robot_id="bench", checkpoint_db="db", calibration="cal", mode=sg_pb2.SESSION_MODE_GUARD
+        robot_id="bench", checkpoint_db="db", calibration=calibration, mode=sg_pb2.SESSION_MODE_GUARD
     )
     return str(stub.OpenSession(req).session_id)
 
@@ -116,6 +200,275 @@ def bench_step(address: str, n: int = 3000) -> tuple[float, float]:
             stub.Evaluate(r)
             ms.append((time.perf_counter() - t0) * 1000)
     return _percentiles(ms)
+
+
+WARMUP_STEPS = 15  # the first half second of each robot is not timed (connections, caches)
+
+
+def _generator(address: str, robots: int, seconds: float, stream: bool, conn: Any) -> None:
+    """A load-generator process: open ``robots`` sessions, say ready, start at the wall time the
+    parent sends, then send back the lateness of every timed decision (ms after the robot's tick)."""
+    try:
+        asyncio.run(_generate(address, robots, seconds, stream, conn))
+    except Exception as exc:  # the parent reports it; a traceback in a child is lost
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+
+
+async def _generate(address: str, robots: int, seconds: float, stream: bool, conn: Any) -> None:
+    import grpc.aio
+
+    period = 1 / 30
+    n_channels = max(1, min(robots, 16))
+    # One connection per channel (no shared subchannel): with workers, the kernel hands each
+    # connection to one worker, so the robots must not all share one.
+    channels = [
+        grpc.aio.insecure_channel(address, options=[("grpc.use_local_subchannel_pool", 1)])
+        for _ in range(n_channels)
+    ]
+    stubs = [sg_grpc.SafeguardServiceStub(ch) for ch in channels]
+    try:
+        sids = []
+        for i in range(robots):
+            req = sg_pb2.OpenSessionRequest(
+                robot_id=f"r{i}", checkpoint_db="db", calibration="cal", mode=sg_pb2.SESSION_MODE_GUARD
+            )
+            sids.append((await stubs[i % n_channels].OpenSession(req, timeout=30)).session_id)
+        steps = int(seconds * 30) + WARMUP_STEPS
+        # Built before the clock starts so that building them never stalls the event loop mid-run.
+        all_reqs: list[list[Any]] = [_eval_requests(sid, steps) for sid in sids]
+        if stream:
+            all_reqs = [
+                [sg_pb2.StreamEvaluateRequest.FromString(r.SerializeToString()) for r in rs]
+                for rs in all_reqs
+            ]
+        conn.send(("ready",))
+        start_wall = conn.recv()
+        t_start = time.perf_counter() + (start_wall - time.time())
+        late_ms: list[float] = []
+        errors: list[str] = []
+
+        async def robot(i: int, reqs: list[Any]) -> None:
+            stub = stubs[i % n_channels]
+            start = t_start + i * period / robots  # spread the robots over the period
+            call = stub.StreamEvaluate() if stream else None  # type: ignore[call-arg]
+            try:
+                for t, r in enumerate(reqs):
+                    due = start + t * period
+                    delay = due - time.perf_counter()
+                    if delay > 0:
+                        await asyncio.sleep(delay)  # the 30 Hz clock of the simulated robot
+                    if call is None:
+                        await stub.Evaluate(r, timeout=10)
+                    else:
+                        await call.write(r)  # StreamEvaluateRequest mirrors EvaluateRequest
+                        await call.read()
+                    if t >= WARMUP_STEPS:
+                        late_ms.append((time.perf_counter() - due) * 1000)
+                if call is not None:
+                    await call.done_writing()
+            except grpc.aio.AioRpcError as exc:
+                errors.append(f"{exc.code().name}: {exc.details()}")
+
+        await asyncio.gather(*(robot(i, r) for i, r in enumerate(all_reqs)))
+        conn.send(("done", np.asarray(late_ms, dtype=np.float32).tobytes(), robots * steps, errors))
+        for i, sid in enumerate(sids):
+            await stubs[i % n_channels].CloseSession(sg_pb2.CloseSessionRequest(session_id=sid), timeout=30)
+    finally:
+        for ch in channels:
+            await ch.close()
+
+
+@dataclass(frozen=True)
+class Load:
+    """One run of n robots at 30 Hz: lateness of every timed decision (ms after its tick), the
+    decisions made, and the CPU seconds the safeguard (and Redis) spent meanwhile."""
+
+    robots: int
+    late_ms: np.ndarray
+    decisions: int
+    cpu_s: float
+    redis_cpu_s: float
+    errors: list[str]
+
+    @property
+    def ok(self) -> bool:
+        return not self.errors and self.late_fraction <= LATE_FRACTION
+
+    @property
+    def late_fraction(self) -> float:
+        return float(np.mean(self.late_ms > LATE_MS)) if self.late_ms.size else 1.0
+
+    @property
+    def p99_ms(self) -> float:
+        return float(np.percentile(self.late_ms, 99)) if self.late_ms.size else math.nan
+
+
+def run_load(
+    address: str, robots: int, seconds: float, stream: bool, *, server_pid: int, redis_pid: int | None,
+    generators: int,
+) -> Load:  # fmt: skip
+    ctx = mp.get_context("spawn")
+    shares = [robots // generators + (g < robots % generators) for g in range(generators)]
+    pipes, procs = [], []
+    for share in shares:
+        if share == 0:
+            continue
+        parent, child = ctx.Pipe()
+        p = ctx.Process(target=_generator, args=(address, share, seconds, stream, child), daemon=True)
+        p.start()
+        pipes.append(parent)
+        procs.append(p)
+    try:
+        for c in pipes:
+            msg = c.recv()
+            if msg[0] != "ready":
+                raise RuntimeError(f"load generator failed: {msg[1]}")
+        cpu0 = tree_cpu_s(server_pid)
+        redis0 = tree_cpu_s(redis_pid) if redis_pid else 0.0
+        start = time.time() + 0.3
+        for c in pipes:
+            c.send(start)
+        late: list[np.ndarray] = []
+        decisions = 0
+        errors: list[str] = []
+        for c in pipes:
+            msg = c.recv()
+            if msg[0] != "done":
+                raise RuntimeError(f"load generator failed: {msg[1]}")
+            late.append(np.frombuffer(msg[1], dtype=np.float32))
+            decisions += int(msg[2])
+            errors += msg[3]
+        cpu = tree_cpu_s(server_pid) - cpu0
+        redis_cpu = (tree_cpu_s(redis_pid) - redis0) if redis_pid else 0.0
+    finally:
+        for p in procs:
+            p.join(timeout=60)
+            if p.is_alive():
+                p.kill()
+    return Load(robots, np.concatenate(late) if late else np.zeros(0), decisions, cpu, redis_cpu, errors)
+
+
+def largest_served(probe: Any, plan: Plan) -> tuple[int, float]:
+    """The largest robot count ``probe(n) -> Load`` serves (``Load.ok``): doubling from
+    ``probe_start``, then bisecting to ``probe_step``. Returns it and its p99 lateness."""
+    found: dict[int, Load] = {}
+
+    def ok(n: int) -> bool:
+        load = found[n] = probe(n)
+        log.info("  %4d robots: %.3f%% late (p99 %.2f ms after the tick)%s", n, 100 * load.late_fraction,
+                 load.p99_ms, f", errors: {load.errors[:2]}" if load.errors else "")  # fmt: skip
+        return load.ok
+
+    lo, n = 0, plan.probe_start
+    hi = None
+    while n <= plan.probe_cap:
+        if ok(n):
+            lo, n = n, n * 2
+        else:
+            hi = n
+            break
+    if hi is not None:
+        while hi - lo > plan.probe_step:
+            mid = max(plan.probe_step, (lo + hi) // 2 // plan.probe_step * plan.probe_step)
+            if mid <= lo or mid >= hi:
+                break
+            if ok(mid):
+                lo = mid
+            else:
+                hi = mid
+    return lo, (found[lo].p99_ms if lo else math.nan)
+
+
+def _replica_steps(db: CheckpointDB, n: int, jump_at: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Synthetic steps whose chunks agree until ``jump_at``, then shift (a TIDE spike, so the
+    session alarms and respawns); features peak on slot 0 early on."""
+    rng = np.random.default_rng(7)
+    t0 = db.templates[0]
+    out = []
+    for t in range(n):
+        chunk = np.sin((t + np.arange(K))[:, None] / 30.0 + np.arange(D)[None, :]).astype(np.float32)
+        if t >= jump_at:
+            chunk = chunk + 1.0
+        w = max(0.0, 1.0 - abs(t - 5) / 10.0)
+        feature = (w * t0 + (1 - w) * rng.normal(size=FD) * 0.3 + 0.01).astype(np.float32)
+        out.append((chunk, feature, chunk[0].copy()))
+    return out
+
+
+async def check_replicas(
+    addresses: list[str], cal: Calibration, db: CheckpointDB, plan: Plan, redis_url: str
+) -> dict[str, Any]:
+    """Each robot's step t goes to replica (robot + t) % len(addresses); every decision is
+    compared with one in-process core's, and the store's trace must hold every step once."""
+    import grpc.aio
+
+    from services.safeguard.redis_store import RedisSessionStore
+
+    n = plan.replica_steps
+    steps = _replica_steps(db, n, jump_at=2 * n // 3)
+    core = SafeguardSession(SafeguardConfig(), cal, db)
+    ref = [core.step(*s) for s in steps]
+    channels = [
+        grpc.aio.insecure_channel(a, options=[("grpc.use_local_subchannel_pool", 1)]) for a in addresses
+    ]
+    stubs = [sg_grpc.SafeguardServiceStub(ch) for ch in channels]
+    mismatches, errors = 0, []
+    sids: list[str] = []
+    try:
+        for r in range(plan.replica_robots):
+            req = sg_pb2.OpenSessionRequest(
+                robot_id=f"replica{r}",
+                checkpoint_db="db",
+                calibration="cal_alarm",
+                mode=sg_pb2.SESSION_MODE_GUARD,
+            )
+            sids.append((await stubs[r % len(stubs)].OpenSession(req, timeout=30)).session_id)
+
+        async def robot(r: int) -> None:
+            nonlocal mismatches
+            for t, (c, f, p) in enumerate(steps):
+                req = sg_pb2.EvaluateRequest(
+                    session_id=sids[r], step_index=t, chunk=encode_tensor(c), feature=encode_tensor(f),
+                    proprio=encode_tensor(p),
+                )  # fmt: skip
+                try:
+                    d = (await stubs[(r + t) % len(stubs)].Evaluate(req, timeout=30)).decision
+                except grpc.aio.AioRpcError as exc:
+                    errors.append(f"robot {r} step {t}: {exc.code().name}: {exc.details()}")
+                    return
+                want = ref[t]
+                same_tide = (math.isnan(d.tide) and math.isnan(want.tide)) or d.tide == want.tide
+                if (
+                    d.kind != int(want.kind)
+                    or not same_tide
+                    or not np.array_equal(decode_tensor(d.action), want.action)
+                ):
+                    mismatches += 1
+
+        await asyncio.gather(*(robot(r) for r in range(plan.replica_robots)))
+        store = RedisSessionStore(redis_url, ttl_s=60, trace_length=100_000)
+        try:
+            traces = [[e.step_index for e in await store.trace(sid)] for sid in sids]
+            complete = all(t == list(range(n)) for t in traces)
+        finally:
+            await store.close()
+        for sid in sids:
+            await stubs[0].CloseSession(sg_pb2.CloseSessionRequest(session_id=sid), timeout=30)
+    finally:
+        for ch in channels:
+            await ch.close()
+    respawns = sum(x.respawn is not None for x in ref)
+    return {
+        "replicas": len(addresses),
+        "robots": plan.replica_robots,
+        "steps_per_robot": n,
+        "decisions": plan.replica_robots * n,
+        "respawns_per_robot": respawns,
+        "mismatches": mismatches,
+        "errors": errors[:5],
+        "trace_complete": complete,
+        "identical": mismatches == 0 and not errors and complete and respawns > 0,
+    }
 
 
 def _sim_observations(n: int) -> list[Observation]:
@@ -140,7 +493,7 @@ def _sim_observations(n: int) -> list[Observation]:
 
 
 def bench_tick(address: str, observations: list[Observation], db: str, cal: str) -> tuple[float, float]:
-    warmup = 50
+    warmup = min(50, len(observations) // 4)
     with sync_channel(address) as ch:
         stub = sg_grpc.SafeguardServiceStub(ch)
         sid = stub.OpenSession(
@@ -160,78 +513,6 @@ def bench_tick(address: str, observations: list[Observation], db: str, cal: str)
             if t >= warmup:
                 ms.append((time.perf_counter() - t0) * 1000)
     return _percentiles(ms)
-
-
-async def _sessions_at(
-    address: str, n: int, seconds: float = 3.0, stream: bool = False
-) -> tuple[bool, float]:
-    """n robots at 30 Hz for ``seconds``: (no reply later than 33 ms, p99 ms). ``stream``: each robot
-    keeps one StreamEvaluate call open instead of a unary Evaluate per step."""
-    period = 1 / 30
-    async with aio_channel(address) as ch:
-        stub = sg_grpc.SafeguardServiceStub(ch)
-        sids = [
-            (
-                await stub.OpenSession(
-                    sg_pb2.OpenSessionRequest(
-                        robot_id=f"r{i}",
-                        checkpoint_db="db",
-                        calibration="cal",
-                        mode=sg_pb2.SESSION_MODE_GUARD,
-                    )
-                )
-            ).session_id
-            for i in range(n)
-        ]
-        steps = int(seconds * 30)
-        warmup = 15  # the first half second is not counted (connection and cache warm-up)
-        latencies: list[float] = []
-        # Built before the clock starts so that building them never stalls the event loop mid-run.
-        all_reqs: list[list[Any]] = [_eval_requests(sid, steps + warmup) for sid in sids]
-        if stream:
-            all_reqs = [
-                [sg_pb2.StreamEvaluateRequest.FromString(r.SerializeToString()) for r in rs]
-                for rs in all_reqs
-            ]
-        t_start = time.perf_counter() + 0.1
-
-        async def robot(i: int, reqs: list[Any]) -> None:
-            start = t_start + i * period / n  # spread the robots over the period
-            # No request iterator: the robot writes each step when its clock ticks.
-            call = stub.StreamEvaluate() if stream else None  # type: ignore[call-arg]
-            for t, r in enumerate(reqs):
-                due = start + t * period
-                delay = due - time.perf_counter()
-                if delay > 0:
-                    await asyncio.sleep(delay)  # the 30 Hz clock of the simulated robot
-                t0 = time.perf_counter()
-                if call is None:
-                    await stub.Evaluate(r)
-                else:
-                    await call.write(r)  # the same fields: StreamEvaluateRequest mirrors EvaluateRequest
-                    await call.read()
-                if t >= warmup:
-                    latencies.append((time.perf_counter() - t0) * 1000)
-            if call is not None:
-                await call.done_writing()
-
-        await asyncio.gather(*(robot(i, r) for i, r in enumerate(all_reqs)))
-        for s in sids:
-            await stub.CloseSession(sg_pb2.CloseSessionRequest(session_id=s))
-    worst = max(latencies)
-    return worst <= 33.0, float(np.percentile(latencies, 99))
-
-
-def bench_sessions(address: str, stream: bool = False) -> tuple[int, float]:
-    best, best_p99 = 0, float("nan")
-    for n in range(10, 1001, 10):
-        ok, p99 = asyncio.run(_sessions_at(address, n, stream=stream))
-        log.info("%d sessions at 30 Hz over %s: %s (p99 %.2f ms)", n, "StreamEvaluate" if stream else "Evaluate",
-                 "ok" if ok else "missed", p99)  # fmt: skip
-        if not ok:
-            break
-        best, best_p99 = n, p99
-    return best, best_p99
 
 
 async def _inference_throughput(
@@ -257,32 +538,194 @@ async def _inference_throughput(
         return done / (time.perf_counter() - t0)
 
 
-def main() -> int:
+def _start_redis(tmp: Path) -> tuple[subprocess.Popen[bytes], str]:
+    import redis
+
+    port = free_port()
+    (tmp / "redis").mkdir()
+    proc = subprocess.Popen(
+        ["redis-server", "--port", str(port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no",
+         "--dir", str(tmp / "redis")],
+        stdout=subprocess.DEVNULL,
+    )  # fmt: skip
+    client = redis.Redis(port=port, socket_connect_timeout=0.2)
+    deadline = time.monotonic() + 10
+    while True:
+        try:
+            if client.ping():
+                return proc, f"redis://127.0.0.1:{port}/0"
+        except redis.ConnectionError:
+            if time.monotonic() > deadline:
+                proc.kill()
+                raise
+
+
+def measure_store(
+    address: str, pid: int, redis_pid: int | None, store: str, plan: Plan, generators: int,
+    styles: tuple[str, ...] = ("stream", "unary"),
+) -> dict[str, dict[str, Any]]:  # fmt: skip
+    """CPU per decision and the largest robot count served at 30 Hz, per call style."""
+    out: dict[str, dict[str, Any]] = {}
+    for style in styles:
+        stream = style == "stream"
+        key = f"{store}_{style}"
+        load = run_load(address, plan.cpu_sessions, plan.cpu_seconds, stream, server_pid=pid,
+                        redis_pid=redis_pid, generators=generators)  # fmt: skip
+        cpu_us = load.cpu_s / load.decisions * 1e6
+        redis_us = load.redis_cpu_s / load.decisions * 1e6 if redis_pid else None
+        log.info("%s: %.1f us of safeguard CPU per decision (%d robots, %d decisions)%s", key, cpu_us,
+                 plan.cpu_sessions, load.decisions, f", Redis {redis_us:.1f} us" if redis_us else "")  # fmt: skip
+        log.info("%s: largest robot count at 30 Hz with <= %.1f%% late", key, 100 * LATE_FRACTION)
+        n, p99 = largest_served(
+            lambda n, s=stream: run_load(
+                address, n, plan.probe_seconds, s, server_pid=pid, redis_pid=None, generators=generators
+            ),
+            plan,
+        )
+        out[key] = {"cpu_us": cpu_us, "redis_cpu_us": redis_us, "sessions": n, "p99_ms": p99}
+    return out
+
+
+def _r(x: float | None, nd: int = 1) -> float | None:
+    return None if x is None or not math.isfinite(x) else round(x, nd)
+
+
+README_BEGIN = "<!-- services_bench:begin (generated by benchmarks/services_bench.py) -->"
+README_END = "<!-- services_bench:end -->"
+
+
+def readme_table(r: dict[str, Any]) -> str:
+    """The README's services table, from a results/services_bench.json dict."""
+    cpu, ses = r["cpu_us_per_decision"], r["sessions_30hz"]
+
+    def mark(ok: bool) -> str:
+        return "" if ok else " (**missed**)"
+
+    rows = [
+        ("step: `Evaluate` round trip, memory store, p50 / p99", f"{r['step_p50_ms']:.2f} / {r['step_p99_ms']:.2f} ms", "≤ 1 / ≤ 3 ms"),
+        ("step, Redis store, p99", f"{r['step_redis_p99_ms']:.2f} ms", "≤ 5 ms"),
+        ("tick: `Step` with inference of `pick_place/act`, p50 / p99", f"{r['tick_p50_ms']:.1f} / {r['tick_p99_ms']:.1f} ms", "p99 ≤ 15 ms"),
+    ]  # fmt: skip
+    for key, target in (
+        ("memory_stream", 100),
+        ("redis_stream", 150),
+        ("memory_unary", None),
+        ("redis_unary", None),
+    ):
+        store, style = key.split("_")
+        label = f"safeguard CPU per decision, {store} store, {'one stream per robot' if style == 'stream' else 'unary'}"
+        value = f"{cpu[key]:.0f} µs"
+        rows.append((label, value, f"≤ {target} µs{mark(cpu[key] <= target)}" if target else "—"))
+    for key in STYLES:
+        store, style = key.split("_")
+        label = f"robots served at 30 Hz with ≤ 0.1% of decisions > 33 ms, {store}, {style}"
+        target = "≥ 100" + mark(ses[key] >= 100) if key == "redis_stream" else "—"
+        rows.append((label, str(ses[key]), target))
+    w = r["workers"]
+    rows.append((
+        "Redis stream with 1 / 2 workers: robots at 30 Hz; CPU per decision",
+        f"{w['1']['sessions_30hz']} / {w['2']['sessions_30hz']}; {w['1']['cpu_us_per_decision']:.0f} / "
+        f"{w['2']['cpu_us_per_decision']:.0f} µs", "—",
+    ))  # fmt: skip
+    rep = r["replicas"]
+    rows.append((
+        f"{rep['replicas']} replicas on one Redis, steps alternating: decisions equal to one core",
+        f"{'yes' if rep['identical'] else '**no**'} ({rep['decisions']} decisions, {rep['mismatches']} differ)", "yes",
+    ))  # fmt: skip
+    rows.append(("inference throughput, 32 concurrent clients vs one at a time",
+                 f"{r['inference_batching_speedup_32']:.1f}×", "≥ 3×"))  # fmt: skip
+    lines = ["| metric | measured | target |", "|---|---|---|", *(f"| {a} | {b} | {c} |" for a, b, c in rows)]
+    lines.append("")
+    lines.append(
+        f"Load average (1 min) {r['loadavg_1min_at_start']} at the start, {r['loadavg_1min_at_end']} at the end "
+        f"of the run; {r['generators']} load-generator processes on the same {os.cpu_count()} cores."
+    )
+    return "\n".join(lines)
+
+
+def update_readme(path: Path, table: str) -> bool:
+    text = path.read_text()
+    pattern = re.compile(re.escape(README_BEGIN) + r".*?" + re.escape(README_END), re.S)
+    if not pattern.search(text):
+        log.warning("%s has no services_bench markers; table not written", path)
+        return False
+    path.write_text(pattern.sub(lambda _m: f"{README_BEGIN}\n{table}\n{README_END}", text))
+    return True
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m benchmarks.services_bench", description=__doc__.split("\n")[0]
+    )
+    ap.add_argument("--quick", action="store_true", help="a short smoke run (small counts, 1 s probes)")
+    ap.add_argument(
+        "--out", type=Path, default=None, help="results JSON (default results/services_bench.json)"
+    )
+    ap.add_argument("--generators", type=int, default=2, help="load-generator processes (default 2)")
+    ap.add_argument("--no-readme", action="store_true", help="do not regenerate the README's services table")
+    args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     if shutil.which("redis-server") is None:
         log.error("redis-server is required (make setup installs it)")
         return 1
+    plan = Plan.quick() if args.quick else Plan()
+    out = args.out or REPO / "results" / (
+        "services_bench_quick.json" if args.quick else "services_bench.json"
+    )
+    gens = max(1, args.generators)
     tmp = Path(tempfile.mkdtemp(prefix="rewind-bench-"))
     procs: list[ServiceProcess] = []
     logs = tmp / "logs"
     logs.mkdir()
+    redis_proc: subprocess.Popen[bytes] | None = None
+
+    def stop(p: ServiceProcess) -> None:
+        p.stop()
+        procs.remove(p)
+
     try:
         load_start = os.getloadavg()[0]
         # An Evaluate-only safeguard pins the policy digest from the calibration; any digest will do.
-        _artifacts(tmp / "artifacts", hashlib.sha256(b"services-bench").hexdigest())
+        _, cal_alarm, db = _artifacts(tmp / "artifacts", hashlib.sha256(b"services-bench").hexdigest())
         shipped = REPO / "rewind" / "artifacts" / "pick_place" / "act"
         stage_artifacts(shipped, tmp / "artifacts", "shipped", "calibration/smoothed/pooled.json")
-        base = {"REWIND_SAFEGUARD_ARTIFACTS_DIR": str(tmp / "artifacts"),
-                "REWIND_SAFEGUARD_LOG_LEVEL": "INFO"}  # fmt: skip
-        sg, sg_addr = _spawn(
-            "safeguard", "services.safeguard", base, logs
-        )  # Evaluate only: the safeguard's own cost
+        base = {
+            "REWIND_SAFEGUARD_ARTIFACTS_DIR": str(tmp / "artifacts"),
+            "REWIND_SAFEGUARD_LOG_LEVEL": "INFO",
+        }
+        redis_proc, redis_url = _start_redis(tmp)
+        measured: dict[str, dict[str, Any]] = {}
+
+        log.info("== memory store, Evaluate only")
+        sg, addr = _spawn("safeguard-memory", "services.safeguard", base, logs)
         procs.append(sg)
-        step_p50, step_p99 = bench_step(sg_addr)
-        sessions, sessions_p99 = bench_sessions(sg_addr)
-        stream_sessions, stream_p99 = bench_sessions(sg_addr, stream=True)
-        sg.stop()
-        procs.remove(sg)
+        step_p50, step_p99 = bench_step(addr, plan.step_calls)
+        measured |= measure_store(addr, sg.proc.pid, None, "memory", plan, gens)
+        stop(sg)
+
+        log.info("== Redis store, Evaluate only, 1 worker")
+        rbase = {**base, "REWIND_SAFEGUARD_STATE_URL": redis_url}
+        sgr, raddr = _spawn("safeguard-redis", "services.safeguard", rbase, logs)
+        procs.append(sgr)
+        _, step_redis_p99 = bench_step(raddr, plan.step_calls)
+        measured |= measure_store(raddr, sgr.proc.pid, redis_proc.pid, "redis", plan, gens)
+
+        log.info("== two replicas on one Redis")
+        sgr2, raddr2 = _spawn("safeguard-redis-2", "services.safeguard", rbase, logs)
+        procs.append(sgr2)
+        replicas = asyncio.run(check_replicas([raddr, raddr2], cal_alarm, db, plan, redis_url))
+        log.info("replicas: %s", replicas)
+        stop(sgr2)
+        stop(sgr)
+
+        log.info("== Redis store, 2 workers on one port")
+        sgw, waddr = _spawn("safeguard-workers", "services.safeguard", {**rbase, "REWIND_SAFEGUARD_WORKERS": "2"},
+                            logs, listeners=2)  # fmt: skip
+        procs.append(sgw)
+        two = measure_store(waddr, sgw.proc.pid, redis_proc.pid, "redis", plan, gens, styles=("stream",))
+        stop(sgw)
+
+        log.info("== Step with inference")
         inf, inf_addr = _spawn("inference", "services.inference", {
                                "REWIND_INFERENCE_POLICIES": str(shipped), "REWIND_INFERENCE_TORCH_THREADS": "1",
                                "REWIND_INFERENCE_LOG_LEVEL": "INFO"}, logs)  # fmt: skip
@@ -294,83 +737,64 @@ def main() -> int:
             logs,
         )
         procs.append(sgi)
-        observations = _sim_observations(650)
+        observations = _sim_observations(plan.tick_observations)
         tick_p50, tick_p99 = bench_tick(sgi_addr, observations, "shipped", "shipped")
-        one = asyncio.run(_inference_throughput(inf_addr, 1, observations[60]))
-        many = asyncio.run(_inference_throughput(inf_addr, 32, observations[60]))
-        port = str(free_port())
-        (tmp / "redis").mkdir()
-        redis_proc = subprocess.Popen(
-            [
-                "redis-server",
-                "--port",
-                port,
-                "--bind",
-                "127.0.0.1",
-                "--save",
-                "",
-                "--dir",
-                str(tmp / "redis"),
-            ],
-            stdout=subprocess.DEVNULL,
-        )
-        try:
-            _wait_redis(int(port))
-            sgr, sgr_addr = _spawn(
-                "safeguard-redis", "services.safeguard",
-                {**base, "REWIND_SAFEGUARD_STATE_URL": f"redis://127.0.0.1:{port}/0"}, logs,
-            )  # fmt: skip
-            procs.append(sgr)
-            _, step_redis_p99 = bench_step(sgr_addr)
-        finally:
-            redis_proc.terminate()
-            redis_proc.wait(timeout=10)
-        log.info("step %.3f/%.3f ms, redis p99 %.3f ms, tick %.2f/%.2f ms, batching %.1f/s -> %.1f/s",
-                 step_p50, step_p99, step_redis_p99, tick_p50, tick_p99, one, many)  # fmt: skip
+        one = asyncio.run(_inference_throughput(inf_addr, 1, observations[60], plan.throughput_seconds))
+        many = asyncio.run(_inference_throughput(inf_addr, 32, observations[60], plan.throughput_seconds))
+
         result = {
+            "cpu_us_per_decision": {k: _r(measured[k]["cpu_us"]) for k in STYLES},
+            "redis_server_cpu_us_per_decision": {
+                k: _r(measured[k]["redis_cpu_us"]) for k in ("redis_stream", "redis_unary")
+            },
+            "sessions_30hz": {k: measured[k]["sessions"] for k in STYLES},
+            "sessions_30hz_p99_late_ms": {k: _r(measured[k]["p99_ms"], 2) for k in STYLES},
+            "workers": {
+                "1": {
+                    "sessions_30hz": measured["redis_stream"]["sessions"],
+                    "cpu_us_per_decision": _r(measured["redis_stream"]["cpu_us"]),
+                },
+                "2": {
+                    "sessions_30hz": two["redis_stream"]["sessions"],
+                    "cpu_us_per_decision": _r(two["redis_stream"]["cpu_us"]),
+                },
+            },
+            "replicas": replicas,
             "step_p50_ms": round(step_p50, 3),
             "step_p99_ms": round(step_p99, 3),
             "step_redis_p99_ms": round(step_redis_p99, 3),
             "tick_p50_ms": round(tick_p50, 3),
             "tick_p99_ms": round(tick_p99, 3),
-            "sessions_30hz": sessions,
-            "sessions_30hz_p99_ms": round(sessions_p99, 3) if sessions else None,
-            "sessions_30hz_stream": stream_sessions,
-            "sessions_30hz_stream_p99_ms": round(stream_p99, 3) if stream_sessions else None,
             "inference_batching_speedup_32": round(many / one, 2),
+            "quick": args.quick,
+            "generators": gens,
+            "cpu_sessions": plan.cpu_sessions,
             "notes": (
-                "2-core machine; servers are separate processes, the load generator (one asyncio "
-                "process) shares the machine. step/sessions: Evaluate-only safeguard (sessions_30hz_stream: "
-                "one StreamEvaluate stream per robot), synthetic K 50, "
-                "D 14, d 128. tick: Step with inference of the shipped pick_place/act (one torch "
-                "thread) on scripted-expert observations."
+                f"{os.cpu_count()} cores; servers are separate processes on loopback, the load generator "
+                f"({gens} processes) shares the machine. cpu_us_per_decision: user+system CPU of the "
+                f"safeguard process tree / decisions, {plan.cpu_sessions} robots at 30 Hz for "
+                f"{plan.cpu_seconds:g} s. sessions_30hz: the largest robot count (doubling, then bisecting "
+                f"to {plan.probe_step}; {plan.probe_seconds:g} s per probe) with <= 0.1% of decisions later "
+                "than 33 ms after the robot's tick. Evaluate-only safeguard, synthetic K 50, D 14, d 128. "
+                "tick: Step with inference of the shipped pick_place/act (one torch thread) on "
+                "scripted-expert observations."
             ),
             "loadavg_1min_at_start": round(load_start, 2),
             "loadavg_1min_at_end": round(os.getloadavg()[0], 2),
         }
-        out = REPO / "results" / "services_bench.json"
-        out.parent.mkdir(exist_ok=True)
+        out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(result, indent=2) + "\n")
         log.info("wrote %s", out)
+        if not (args.quick or args.no_readme) and update_readme(REPO / "README.md", readme_table(result)):
+            log.info("regenerated the services table in README.md")
         return 0
     finally:
-        for p in procs:
+        for p in list(procs):
             p.stop()
+        if redis_proc is not None:
+            redis_proc.terminate()
+            redis_proc.wait(timeout=10)
         shutil.rmtree(tmp, ignore_errors=True)
-
-
-def _wait_redis(port: int) -> None:
-    import redis
-
-    client = redis.Redis(port=port, socket_connect_timeout=0.2)
-    deadline = time.monotonic() + 10
-    while True:
-        try:
-            if client.ping():
-                return
-        except redis.ConnectionError:
-            if time.monotonic() > deadline:
-                raise
 
 
 if __name__ == "__main__":

@@ -31,6 +31,15 @@ log = logging.getLogger(__name__)
 _MAX_RESTARTS_PER_MINUTE = 5
 
 
+def _exit_with_supervisor() -> None:
+    """In the worker, before it runs: SIGTERM when the supervisor dies, even by SIGKILL, so that
+    no worker outlives it serving a port nobody manages (Linux ``PR_SET_PDEATHSIG``)."""
+    import ctypes
+
+    pr_set_pdeathsig = 1
+    ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
+
+
 def reserve_port(host: str) -> socket.socket:
     """A bound (not listening) ``SO_REUSEPORT`` socket on a free port: it keeps the port while
     the workers bind it too, and never receives a connection itself."""
@@ -68,7 +77,9 @@ def run_workers(settings: SafeguardSettings) -> int:
 
     def start(index: int) -> subprocess.Popen[bytes]:
         return subprocess.Popen(
-            [sys.executable, "-m", "services.safeguard"], env=worker_env(settings, port, index)
+            [sys.executable, "-m", "services.safeguard"],
+            env=worker_env(settings, port, index),
+            preexec_fn=_exit_with_supervisor,
         )
 
     procs: dict[int, subprocess.Popen[bytes]] = {}

@@ -10,6 +10,7 @@ import os
 import subprocess
 import sys
 import urllib.request
+from pathlib import Path
 
 import grpc
 import grpc.aio
@@ -123,12 +124,10 @@ async def test_workers_share_one_port_and_answer_as_one_process(synthetic, redis
         ),
     )
     try:
-
-        async def both_listening() -> bool:
-            return sum(r.get("msg") == "grpc server listening" for r in proc.records) == 2
-
         # Connections made before the second worker listens all go to the first.
-        await until(both_listening, "both workers to listen")
+        await until(lambda: listening(proc, 2), "both workers to listen")
+        worker_pids = workers_of(proc)
+        assert len(worker_pids) == 2
         channels = [channel(proc.address) for _ in range(16)]
         try:
             stubs = [sg_grpc.SafeguardServiceStub(ch) for ch in channels]
@@ -145,6 +144,39 @@ async def test_workers_share_one_port_and_answer_as_one_process(synthetic, redis
         assert proc.stop() == 0  # SIGTERM reaches the workers, which drain and exit
     finally:
         proc.kill()
+    for pid in worker_pids:
+        await until(lambda pid=pid: gone(pid), f"worker {pid} to exit")
+
+
+async def test_workers_exit_when_their_supervisor_is_killed(synthetic, redis_server):
+    proc = ServiceProcess(
+        "services.safeguard", safeguard_env(synthetic, redis_server.url, REWIND_SAFEGUARD_WORKERS="2")
+    )
+    try:
+        await until(lambda: listening(proc, 2), "both workers to listen")
+        pids = workers_of(proc)
+        assert len(pids) == 2
+    finally:
+        proc.kill()  # SIGKILL: the supervisor cannot pass anything on
+    for pid in pids:
+        await until(lambda pid=pid: gone(pid), f"orphaned worker {pid} to exit")
+
+
+def workers_of(proc: ServiceProcess) -> list[int]:
+    started = [r for r in proc.records if r.get("msg") == "safeguard workers started"]
+    return [int(p) for p in started[0]["pids"]] if started else []
+
+
+async def listening(proc: ServiceProcess, n: int) -> bool:
+    return sum(r.get("msg") == "grpc server listening" for r in proc.records) >= n
+
+
+async def gone(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return True
+    return state == "Z"  # exited, not yet reaped by its (dead) parent's reaper
 
 
 async def test_two_replicas_on_one_redis_answer_as_one(synthetic, redis_server):
