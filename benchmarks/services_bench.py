@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import hashlib
 import json
 import logging
@@ -205,6 +206,21 @@ def bench_step(address: str, n: int = 3000) -> tuple[float, float]:
 WARMUP_STEPS = 15  # the first half second of each robot is not timed (connections, caches)
 
 
+async def _open_async(stub: sg_grpc.SafeguardServiceStub, req: sg_pb2.OpenSessionRequest) -> str:
+    """OpenSession, tried again on UNAVAILABLE: on a loaded machine the store can miss its
+    0.25 s timeout once; opening is not what is measured."""
+    import grpc.aio
+
+    for attempt in range(5):
+        try:
+            return str((await stub.OpenSession(req, timeout=30)).session_id)
+        except grpc.aio.AioRpcError as exc:
+            if exc.code() is not grpc.StatusCode.UNAVAILABLE or attempt == 4:
+                raise
+            await asyncio.sleep(0.2)
+    raise AssertionError("unreachable")
+
+
 def _generator(address: str, robots: int, seconds: float, stream: bool, conn: Any) -> None:
     """A load-generator process: open ``robots`` sessions, say ready, start at the wall time the
     parent sends, then send back the lateness of every timed decision (ms after the robot's tick)."""
@@ -215,6 +231,7 @@ def _generator(address: str, robots: int, seconds: float, stream: bool, conn: An
 
 
 async def _generate(address: str, robots: int, seconds: float, stream: bool, conn: Any) -> None:
+    import grpc
     import grpc.aio
 
     period = 1 / 30
@@ -232,7 +249,7 @@ async def _generate(address: str, robots: int, seconds: float, stream: bool, con
             req = sg_pb2.OpenSessionRequest(
                 robot_id=f"r{i}", checkpoint_db="db", calibration="cal", mode=sg_pb2.SESSION_MODE_GUARD
             )
-            sids.append((await stubs[i % n_channels].OpenSession(req, timeout=30)).session_id)
+            sids.append(await _open_async(stubs[i % n_channels], req))
         steps = int(seconds * 30) + WARMUP_STEPS
         # Built before the clock starts so that building them never stalls the event loop mid-run.
         all_reqs: list[list[Any]] = [_eval_requests(sid, steps) for sid in sids]
@@ -272,7 +289,10 @@ async def _generate(address: str, robots: int, seconds: float, stream: bool, con
         await asyncio.gather(*(robot(i, r) for i, r in enumerate(all_reqs)))
         conn.send(("done", np.asarray(late_ms, dtype=np.float32).tobytes(), robots * steps, errors))
         for i, sid in enumerate(sids):
-            await stubs[i % n_channels].CloseSession(sg_pb2.CloseSessionRequest(session_id=sid), timeout=30)
+            with contextlib.suppress(grpc.aio.AioRpcError):  # an abandoned session expires anyway
+                await stubs[i % n_channels].CloseSession(
+                    sg_pb2.CloseSessionRequest(session_id=sid), timeout=30
+                )
     finally:
         for ch in channels:
             await ch.close()
@@ -386,9 +406,10 @@ def _replica_steps(db: CheckpointDB, n: int, jump_at: int) -> list[tuple[np.ndar
     t0 = db.templates[0]
     out = []
     for t in range(n):
-        chunk = np.sin((t + np.arange(K))[:, None] / 30.0 + np.arange(D)[None, :]).astype(np.float32)
+        # Small, slow motions: the respawn back to a checkpoint fits the speed limits.
+        chunk = (0.05 * np.sin((t + np.arange(K))[:, None] / 30.0 + np.arange(D)[None, :])).astype(np.float32)
         if t >= jump_at:
-            chunk = chunk + 1.0
+            chunk = chunk + 0.4
         w = max(0.0, 1.0 - abs(t - 5) / 10.0)
         feature = (w * t0 + (1 - w) * rng.normal(size=FD) * 0.3 + 0.01).astype(np.float32)
         out.append((chunk, feature, chunk[0].copy()))
@@ -400,6 +421,7 @@ async def check_replicas(
 ) -> dict[str, Any]:
     """Each robot's step t goes to replica (robot + t) % len(addresses); every decision is
     compared with one in-process core's, and the store's trace must hold every step once."""
+    import grpc
     import grpc.aio
 
     from services.safeguard.redis_store import RedisSessionStore
@@ -422,7 +444,7 @@ async def check_replicas(
                 calibration="cal_alarm",
                 mode=sg_pb2.SESSION_MODE_GUARD,
             )
-            sids.append((await stubs[r % len(stubs)].OpenSession(req, timeout=30)).session_id)
+            sids.append(await _open_async(stubs[r % len(stubs)], req))
 
         async def robot(r: int) -> None:
             nonlocal mismatches
@@ -453,7 +475,8 @@ async def check_replicas(
         finally:
             await store.close()
         for sid in sids:
-            await stubs[0].CloseSession(sg_pb2.CloseSessionRequest(session_id=sid), timeout=30)
+            with contextlib.suppress(grpc.aio.AioRpcError):
+                await stubs[0].CloseSession(sg_pb2.CloseSessionRequest(session_id=sid), timeout=30)
     finally:
         for ch in channels:
             await ch.close()
@@ -710,13 +733,18 @@ def main(argv: list[str] | None = None) -> int:
         _, step_redis_p99 = bench_step(raddr, plan.step_calls)
         measured |= measure_store(raddr, sgr.proc.pid, redis_proc.pid, "redis", plan, gens)
 
-        log.info("== two replicas on one Redis")
-        sgr2, raddr2 = _spawn("safeguard-redis-2", "services.safeguard", rbase, logs)
-        procs.append(sgr2)
-        replicas = asyncio.run(check_replicas([raddr, raddr2], cal_alarm, db, plan, redis_url))
-        log.info("replicas: %s", replicas)
-        stop(sgr2)
         stop(sgr)
+
+        log.info("== two replicas on one Redis")
+        # The check is of equality, not speed: a store reply later than the default 0.25 s (a
+        # loaded machine) would make a step HOLD, a correct answer but not the reference's.
+        pbase = {**rbase, "REWIND_SAFEGUARD_STORE_TIMEOUT_S": "5"}
+        pair = [_spawn(f"safeguard-replica-{i}", "services.safeguard", pbase, logs) for i in range(2)]
+        procs += [p for p, _ in pair]
+        replicas = asyncio.run(check_replicas([a for _, a in pair], cal_alarm, db, plan, redis_url))
+        log.info("replicas: %s", replicas)
+        for p, _ in pair:
+            stop(p)
 
         log.info("== Redis store, 2 workers on one port")
         sgw, waddr = _spawn("safeguard-workers", "services.safeguard", {**rbase, "REWIND_SAFEGUARD_WORKERS": "2"},

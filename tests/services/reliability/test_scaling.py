@@ -39,6 +39,9 @@ def safeguard_env(setup, redis_url: str, **extra: str) -> dict[str, str]:
         "REWIND_SAFEGUARD_ARTIFACTS_DIR": str(setup.root),
         "REWIND_SAFEGUARD_STATE_URL": redis_url,
         "REWIND_SAFEGUARD_LOG_JSON": "true",
+        # A loaded machine can delay a Redis reply past the default 0.25 s, which makes the step
+        # a HOLD (correct, but not the reference decision these tests compare with).
+        "REWIND_SAFEGUARD_STORE_TIMEOUT_S": "5",
         **extra,
     }
 
