@@ -93,6 +93,8 @@ services:
       REWIND_SAFEGUARD_PORT: "50052"
       REWIND_SAFEGUARD_AUTH_TOKEN: ${REWIND_TOKEN:?set REWIND_TOKEN}
       REWIND_SAFEGUARD_STATE_URL: redis://redis:6379/0
+      # Worker processes on port 50052 (SO_REUSEPORT), sharing sessions in Redis (docs/scaling.md).
+      REWIND_SAFEGUARD_WORKERS: "1"
       REWIND_SAFEGUARD_INFERENCE_TARGET: inference:50051
       REWIND_SAFEGUARD_INFERENCE_TOKEN: ${REWIND_TOKEN:?set REWIND_TOKEN}
       REWIND_SAFEGUARD_ADMIN_URL: http://admin:8000

@@ -47,6 +47,11 @@ spec:
               value: "50052"
             - name: REWIND_SAFEGUARD_METRICS_PORT
               value: "9102"
+            # Worker processes on the one port (SO_REUSEPORT; docs/scaling.md): up to one per core
+            # of the CPU limit, sessions shared in Redis. Worker i serves /metrics on 9102 + i, and
+            # the annotation above scrapes worker 0 only: scale by replicas first.
+            - name: REWIND_SAFEGUARD_WORKERS
+              value: "1"
             - name: REWIND_SAFEGUARD_AUTH_TOKEN
               valueFrom:
                 secretKeyRef:

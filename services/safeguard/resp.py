@@ -103,7 +103,7 @@ class _Pipe(asyncio.Protocol):
                 if self._transport is not None:
                     self._transport.abort()
                 return
-            if reply is False:
+            if reply is False or not waiting:  # (a reply nobody waits for: the pipe failed)
                 return
             fut = waiting.popleft()
             self._sent.popleft()
