@@ -625,9 +625,11 @@ def readme_table(r: dict[str, Any]) -> str:
         return "" if ok else " (**missed**)"
 
     rows = [
-        ("step: `Evaluate` round trip, memory store, p50 / p99", f"{r['step_p50_ms']:.2f} / {r['step_p99_ms']:.2f} ms", "≤ 1 / ≤ 3 ms"),
-        ("step, Redis store, p99", f"{r['step_redis_p99_ms']:.2f} ms", "≤ 5 ms"),
-        ("tick: `Step` with inference of `pick_place/act`, p50 / p99", f"{r['tick_p50_ms']:.1f} / {r['tick_p99_ms']:.1f} ms", "p99 ≤ 15 ms"),
+        ("step: `Evaluate` round trip, memory store, p50 / p99", f"{r['step_p50_ms']:.2f} / {r['step_p99_ms']:.2f} ms",
+         "≤ 1 / ≤ 3 ms" + mark(r["step_p50_ms"] <= 1 and r["step_p99_ms"] <= 3)),
+        ("step, Redis store, p99", f"{r['step_redis_p99_ms']:.2f} ms", "≤ 5 ms" + mark(r["step_redis_p99_ms"] <= 5)),
+        ("tick: `Step` with inference of `pick_place/act`, p50 / p99", f"{r['tick_p50_ms']:.1f} / {r['tick_p99_ms']:.1f} ms",
+         "p99 ≤ 15 ms" + mark(r["tick_p99_ms"] <= 15)),
     ]  # fmt: skip
     for key, target in (
         ("memory_stream", 100),
@@ -656,7 +658,7 @@ def readme_table(r: dict[str, Any]) -> str:
         f"{'yes' if rep['identical'] else '**no**'} ({rep['decisions']} decisions, {rep['mismatches']} differ)", "yes",
     ))  # fmt: skip
     rows.append(("inference throughput, 32 concurrent clients vs one at a time",
-                 f"{r['inference_batching_speedup_32']:.1f}×", "≥ 3×"))  # fmt: skip
+                 f"{r['inference_batching_speedup_32']:.1f}×", "≥ 3×" + mark(r["inference_batching_speedup_32"] >= 3)))  # fmt: skip
     lines = ["| metric | measured | target |", "|---|---|---|", *(f"| {a} | {b} | {c} |" for a, b, c in rows)]
     lines.append("")
     lines.append(
@@ -686,8 +688,16 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--generators", type=int, default=2, help="load-generator processes (default 2)")
     ap.add_argument("--no-readme", action="store_true", help="do not regenerate the README's services table")
+    ap.add_argument("--readme-from", type=Path, default=None, metavar="JSON",
+                    help="only regenerate the README's services table from this results file")  # fmt: skip
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
+    if args.readme_from is not None:
+        return (
+            0
+            if update_readme(REPO / "README.md", readme_table(json.loads(args.readme_from.read_text())))
+            else 1
+        )
     if shutil.which("redis-server") is None:
         log.error("redis-server is required (make setup installs it)")
         return 1
