@@ -82,7 +82,7 @@ class Plan:
     cpu_seconds: float = 8.0
     probe_seconds: float = 4.0
     probe_start: int = 20
-    probe_cap: int = 1280
+    probe_cap: int = 640  # each robot holds its prebuilt requests: ~0.5 MB per 4 s probe
     probe_step: int = 10
     step_calls: int = 3000
     tick_observations: int = 650
