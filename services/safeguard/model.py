@@ -230,6 +230,7 @@ class TraceEntry:
                     self.respawn_slot,
                     self.respawn_steps,
                     self.rung,
+                    _STEADY_CODE[self.steady],
                     n,
                     *(len(t) for t in texts),
                 ),
@@ -246,7 +247,9 @@ class TraceEntry:
         if len(data) < _TRACE_HEAD.size:
             raise ValueError(f"trace entry too short ({len(data)} bytes)")
         (_, step, kind, tide, threshold, failing, unix_ms, progress_s, change, slot, steps, rung,
-         n, *lengths) = _TRACE_HEAD.unpack_from(data)  # fmt: skip
+         steady, n, *lengths) = _TRACE_HEAD.unpack_from(data)  # fmt: skip
+        if steady not in _STEADY_VALUE:
+            raise ValueError(f"trace entry has a bad gate code {steady}")
         off = _TRACE_HEAD.size
         if len(data) != off + 4 * n + sum(lengths):
             raise ValueError("trace entry length does not match its header")
@@ -259,7 +262,7 @@ class TraceEntry:
         reason, detector, slot_name, event = texts
         return cls(
             step, TraceKind(kind), tide, threshold, bool(failing), sims, unix_ms, reason, detector,
-            progress_s, change, slot, slot_name, steps, rung, event,
+            progress_s, change, slot, slot_name, steps, rung, event, _STEADY_VALUE[steady],
         )  # fmt: skip
 
     @classmethod
@@ -296,8 +299,11 @@ class TraceEntry:
 # The first byte of a binary trace entry: JSON entries (older records) start with "[".
 _TRACE_MAGIC = 0xB1
 # magic, step_index, kind, tide, threshold, failing, unix_ms, progress_s, change, respawn_slot,
-# respawn_steps, rung, number of similarities, then the byte lengths of the four strings.
-_TRACE_HEAD = struct.Struct("<BqBdd?qddiiiHHHHH")
+# respawn_steps, rung, the gate (0 closed, 1 open, 2 unknown), number of similarities, then the
+# byte lengths of the four strings.
+_TRACE_HEAD = struct.Struct("<BqBdd?qddiiiBHHHHH")
+_STEADY_CODE: dict[bool | None, int] = {False: 0, True: 1, None: 2}
+_STEADY_VALUE: dict[int, bool | None] = {v: k for k, v in _STEADY_CODE.items()}
 
 
 def json_number(x: float) -> float | str | None:

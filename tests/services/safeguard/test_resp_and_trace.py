@@ -4,6 +4,7 @@ binary trace entry the Redis store appends every step."""
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 import signal
 
@@ -102,3 +103,8 @@ def test_binary_trace_entry_round_trips_and_json_entries_still_load() -> None:
     assert (old.step_index, old.kind, old.reason, old.rung) == (41, TraceKind.RESPAWN, "respawn to \u00e9", 2)
     with pytest.raises(ValueError, match="length"):
         TraceEntry.from_stored(data[:-1])
+    # The change score's gate (open, closed, unknown in entries written before it was kept).
+    for steady in (True, False, None):
+        kept = dataclasses.replace(entry, steady=steady)
+        assert TraceEntry.from_stored(kept.to_bytes()).steady is steady
+        assert TraceEntry.from_stored(kept.to_json().encode()).steady is steady
