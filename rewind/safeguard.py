@@ -9,7 +9,9 @@ target (``respawn_target``: the paper's latest peaked slot, or the recovery ladd
 gripper-open checkpoints, then the start pose), plans a speed-limited joint trajectory to its
 snapshot action, clears the plan, streams the trajectory one row per step, and resumes the
 policy. ``SafeguardConfig.paper()`` is exactly Algorithm 1; ``SafeguardConfig()`` is the product
-default. docs/recovery.md walks through one alarm, step by step.
+default. docs/recovery.md walks through one alarm, step by step. With ``intervene=False`` (the
+service's monitor mode) the session scores, tracks and flags exactly the same way but always
+acts: the policy's own rollout, with every detector's score, is what calibration needs.
 
 The whole mutable state serializes to a compact byte string (fixed header, raw little-endian
 arrays, CRC-32) from which every future decision is bit-identical; no pickle.
@@ -177,6 +179,11 @@ class SafeguardConfig:
         respawn that would take longer (the reported position is implausibly far from the
         target, e.g. a corrupt proprio reading) is not planned: the session holds for a person
         instead, so a trajectory, and the state that carries it, stays bounded.
+    intervene: False observes only (monitor mode): every alarm is reported as in a guarded
+        session (failing, detector, reason, scores, similarities; slots tracked with the DB),
+        but the decision stays ACT with the policy's action: no respawn, no hold, no respawn
+        budget spent. What a session recording episodes for calibration needs: the policy's own
+        rollout, scored by every detector.
 
     Every duration times ``control_hz`` must stay below 2**31 steps (the state's step counters).
     """
@@ -204,6 +211,7 @@ class SafeguardConfig:
     alarm_from_step: int = -1
     retry_jitter_rad: float = 0.0
     max_respawn_s: float = 15.0
+    intervene: bool = True
 
     @classmethod
     def paper(cls, control_hz: float = 30.0, **kw: object) -> SafeguardConfig:
@@ -627,6 +635,12 @@ class SafeguardSession:
             return self._finish(
                 DecisionKind.ACT, action, tide, t, sims, None, "", threshold, False, "", progress_s, change,
                 steady,
+            )  # fmt: skip
+        if not self.config.intervene:
+            why = self._why(fired, tide, threshold, progress_s, change, stage)
+            return self._finish(
+                DecisionKind.ACT, action, tide, t, sims, None, f"{why}; observing only (intervene=false): acting",
+                threshold, True, fired, progress_s, change, steady,
             )  # fmt: skip
         if self._cooldown_left > 0:
             self._cooldown_left -= 1

@@ -307,6 +307,9 @@ class SessionManager:
     def _artifacts(meta: SessionMeta, db: CheckpointDB, cal: Calibration) -> Artifacts:
         try:
             overrides = dict(meta.overrides)
+            if "intervene" in overrides:
+                # One source of truth for whether a session may move the arm on its own: the mode.
+                raise ValueError("intervene is set by the session mode (SESSION_MODE_MONITOR observes only)")
             preset = str(overrides.pop("preset", "default")).strip().lower()
             if preset not in ("default", "paper"):
                 raise ValueError(f"preset must be 'default' or 'paper', got {preset!r}")
@@ -319,16 +322,12 @@ class SessionManager:
     @staticmethod
     def _new_core(meta: SessionMeta, artifacts: Artifacts) -> SafeguardSession:
         config = artifacts.config
-        db: CheckpointDB | None = artifacts.db
         if meta.mode is SessionMode.MONITOR:
-            # Monitor mode detects and reports only: without slots and with no_peak_policy=act the
-            # core can never respawn or hold; similarities are computed beside it (`_monitor_sims`).
-            db = None
-            config = config.with_overrides(
-                {"no_peak_policy": "act", "use_similarity_gates": False, "respawn_target": "latest_peaked"}
-            )
+            # Monitor mode observes only: the core tracks the slots and scores every detector as a
+            # guarded session does, and always acts.
+            config = replace(config, intervene=False)
         try:
-            return SafeguardSession(config, artifacts.calibration, db)
+            return SafeguardSession(config, artifacts.calibration, artifacts.db)
         except ValueError as exc:
             raise SessionError(ErrorKind.INVALID_ARGUMENT, f"session configuration: {exc}") from None
 
@@ -615,15 +614,6 @@ class SessionManager:
                 "(a retried, duplicated or reordered step)",
             )
 
-    def _monitor_sims(self, live: _Live, feature: F32 | None) -> F32:
-        templates = live.artifacts.db.templates
-        if feature is None:
-            return np.full(templates.shape[0], np.nan, dtype=np.float32)
-        norm = float(np.linalg.norm(feature))
-        if not (norm > 0 and math.isfinite(norm)):
-            raise SessionError(ErrorKind.INVALID_ARGUMENT, "feature must be finite and non-zero")
-        return (templates @ (feature / norm)).astype(np.float32)
-
     async def _advance(
         self,
         live: _Live,
@@ -636,20 +626,11 @@ class SessionManager:
         *,
         fallback: str = "",
     ) -> StepResult:
-        monitor = live.meta.mode is SessionMode.MONITOR
-        sims = self._monitor_sims(live, feature) if monitor else None
         try:
             decision = live.core.step(chunk, feature, position)
         except (ValueError, TypeError) as exc:
             # The core validates before it mutates: the session is unchanged.
             raise SessionError(ErrorKind.INVALID_ARGUMENT, str(exc)) from None
-        if sims is not None:
-            decision = Decision(
-                kind=decision.kind, action=decision.action, tide=decision.tide, threshold=decision.threshold,
-                failing=decision.failing, similarities=sims, step_index=decision.step_index,
-                reason=decision.reason, detector=decision.detector, progress_s=decision.progress_s,
-                change=decision.change, steady=decision.steady,
-            )  # fmt: skip
         summary = live.summary.after(
             failing=decision.failing,
             respawn=decision.respawn is not None,

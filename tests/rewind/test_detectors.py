@@ -356,3 +356,66 @@ def test_the_change_score_watches_from_its_own_calibrated_start() -> None:
     assert first_alarm_step(sc, dets, start=8) == (2, "change")
     late = DetectorSet(detset().entries, 0.04, control_hz=HZ, gate_steps=3)
     assert first_alarm_step(sc, late, start=8) == (None, "")
+
+
+# --- observing only (monitor mode) ---------------------------------------------------------------
+def test_observing_only_reports_every_alarm_scores_as_a_guard_and_always_acts() -> None:
+    """``intervene=False``: the same scores, similarities and actions as a guarded session that
+    never alarms, every alarm flagged as a guarded session flags it, and the decision stays ACT
+    (no respawn, no hold even past the respawn budget)."""
+    feats, positions, _ = _trace(40)
+    feats[30] = FA * 3  # a second jump: several alarms in one episode
+    chunks = [chunk(3.0 if t in (9, 33) else 0.0) for t in range(40)]  # TIDE spikes at 9 and 33
+    cal = suite_cal(detset(tide=True))
+    observer = SafeguardSession(cfg(intervene=False, max_respawns=1), cal, db3())
+    quiet = SafeguardSession(cfg(), suite_cal(detset(progress_s=100.0, change=100.0)), db3())
+    guard = SafeguardSession(cfg(), cal, db3())
+    first_guard = None
+    flagged: list[str] = []
+    for t in range(40):
+        d = observer.step(chunks[t], feats[t], positions[t])
+        q = quiet.step(chunks[t], feats[t], positions[t])
+        assert d.kind is DecisionKind.ACT
+        assert d.respawn is None
+        assert not q.failing
+        np.testing.assert_array_equal(d.action, q.action)
+        np.testing.assert_array_equal(d.similarities, q.similarities)
+        for a, b in ((d.tide, q.tide), (d.progress_s, q.progress_s), (d.change, q.change)):
+            assert (math.isnan(a) and math.isnan(b)) or a == b
+        assert d.steady == q.steady
+        assert d.failing == bool(d.detector)
+        if d.failing:
+            assert d.reason.endswith("observing only (intervene=false): acting")
+            flagged.append(d.detector)
+        if first_guard is None:
+            g = guard.step(chunks[t], feats[t], positions[t])
+            if g.kind is not DecisionKind.ACT:
+                first_guard = (t, g.detector)
+                assert d.failing
+                assert d.detector == g.detector  # flagged at the same step, by the same detectors
+                assert g.reason.split(";")[0] == d.reason.split(";")[0]
+    assert first_guard is not None
+    assert {"progress", "change", "tide"} <= {x for f in flagged for x in f.split("+")}
+    assert observer.respawn_count == 0
+
+
+def test_observing_only_is_a_runtime_setting_not_state() -> None:
+    """The session state holds no trace of the setting: the same bytes (format, size) as a guarded
+    session's, and a state restored under it continues bit for bit."""
+    feats, positions, _ = _trace()
+    config = cfg(intervene=False)
+    assert SafeguardConfig().intervene is True
+    assert SafeguardConfig().with_overrides({"intervene": "false"}).intervene is False
+    a = SafeguardSession(config, suite_cal(), db3())
+    b = SafeguardSession(cfg(), suite_cal(), db3())
+    for t in range(15):
+        a.step(chunk(0.0), feats[t], positions[t])
+        b.step(chunk(0.0), feats[t], positions[t])
+    assert len(a.to_bytes()) == len(b.to_bytes())
+    restored = SafeguardSession.from_bytes(a.to_bytes(), config, suite_cal(), db3())
+    for t in range(15, 30):
+        x = a.step(chunk(0.0), feats[t], positions[t])
+        y = restored.step(chunk(0.0), feats[t], positions[t])
+        assert (x.kind, x.failing, x.detector, x.reason) == (y.kind, y.failing, y.detector, y.reason)
+        np.testing.assert_array_equal(x.action, y.action)
+    assert a.to_bytes() == restored.to_bytes()

@@ -4,6 +4,7 @@ test_safeguard_redis.py."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import grpc
@@ -74,7 +75,9 @@ def eval_req(sid: str, t: int, chunk, feature, proprio) -> sg_pb2.EvaluateReques
 
 def reference(setup, steps, mode_monitor=False, control_hz=None):
     cfg = SafeguardConfig() if control_hz is None else SafeguardConfig(control_hz=control_hz)
-    core = SafeguardSession(cfg, setup.calibration, None if mode_monitor else setup.db)
+    if mode_monitor:
+        cfg = dataclasses.replace(cfg, intervene=False)
+    core = SafeguardSession(cfg, setup.calibration, setup.db)
     return [core.step(c, f, p) for c, f, p in steps]
 
 
@@ -178,12 +181,19 @@ async def test_decision_echoes_the_clients_step_index_across_gaps(safeguard, set
 
 
 async def test_monitor_mode_acts_and_counts_alarms(safeguard, setup):
+    """Monitor mode is the core observing only, with the checkpoint DB: every score a guarded
+    session computes (the progress clock and the change score too), alarms flagged, always ACT."""
     opened = await safeguard.OpenSession(open_req(mode=sg_pb2.SESSION_MODE_MONITOR), metadata=MD)
     steps = episode(setup, 60, jump_at=45)
+    ref = reference(setup, steps, mode_monitor=True)
+    assert any(r.failing for r in ref)
     for t, (c, f, p) in enumerate(steps):
         d = (await safeguard.Evaluate(eval_req(opened.session_id, t, c, f, p), metadata=MD)).decision
+        same(d, ref[t])
         assert d.kind == types_pb2.DECISION_KIND_ACT
-        assert len(d.slot_similarities) == setup.db.n_slots
+        assert d.reason == ref[t].reason
+        np.testing.assert_allclose(d.slot_similarities, ref[t].similarities)
+        assert math.isfinite(d.progress_s)  # the progress clock runs: slots are tracked
     info = (
         await safeguard.GetSession(sg_pb2.GetSessionRequest(session_id=opened.session_id), metadata=MD)
     ).session
@@ -209,6 +219,12 @@ async def test_bad_inputs_get_precise_codes_and_change_nothing(safeguard, setup)
     assert await code(safeguard.OpenSession(bad_override, metadata=MD)) == INV
     unknown = open_req(config_overrides=[sg_pb2.ConfigOverride(key="warp_speed", number_value=9)])
     assert await code(safeguard.OpenSession(unknown, metadata=MD)) == INV
+    # Whether a session may intervene is its mode, never a setting beside it.
+    observe = open_req(config_overrides=[sg_pb2.ConfigOverride(key="intervene", bool_value=False)])
+    with pytest.raises(grpc.aio.AioRpcError) as err:
+        await safeguard.OpenSession(observe, metadata=MD)
+    assert err.value.code() == INV
+    assert "set by the session mode" in (err.value.details() or "")
     assert await code(safeguard.OpenSession(open_req())) == grpc.StatusCode.UNAUTHENTICATED
     assert await code(safeguard.OpenSession(open_req(), metadata=auth_metadata("wrong"))) == (
         grpc.StatusCode.UNAUTHENTICATED
