@@ -13,7 +13,10 @@ so the thresholds come from the same library calls (`rewind.conformal.calibrate`
   and reported, never used;
 - only plain rollouts count: a session with a respawn or a hold is left out (its scores after the
   intervention are not the policy's own, and a missed deadline leaves a step unscored), as is one
-  whose trace lost its first steps to the trace length;
+  whose trace lost its first steps to the trace length. Monitor-mode sessions are plain rollouts
+  scored by every detector (the core observes only, with the checkpoint DB), as are guarded ones
+  that never intervened; for the progress clock and the change score every step must have been
+  scored from a feature, as `rewind calibrate --detectors` scores a record;
 - every session must have computed the same statistic: one policy, one TIDE setting (the pinned
   calibrations' statistic), one control rate and one detector scoring setting; the new version
   keeps that statistic, so the safeguard alarms on exactly what was calibrated.
@@ -33,7 +36,7 @@ import numpy as np
 from rewind.conformal import Calibration, CalibrationMode, calibrate, conformal_rank, suite_calibration
 from rewind.detectors import Detector, suite_thresholds
 from services.admin.builds import BuildFailed, BuildRejected
-from services.safeguard.model import HistoryRecord, Label, SessionMode, TraceEntry, TraceKind
+from services.safeguard.model import HistoryRecord, Label, TraceEntry, TraceKind
 
 # calibrate_suite's split of the time_varying band (`rewind.conformal.calibrate`'s default).
 _FIT_FRACTION = 0.5
@@ -196,14 +199,11 @@ def plan_calibration(
     left_out: list[tuple[str, str]] = [
         (r.meta.session_id, "not labelled") for r in records if r.label is None
     ]
-    wants_tracker = any(d is not Detector.TIDE for d in request.detectors)
     used: list[HistoryRecord] = []
     for r in records:
         if r.label is not Label.SUCCESS:
             continue
         why = _intervened(r)
-        if why is None and wants_tracker and r.meta.mode is SessionMode.MONITOR:
-            why = "a monitor-mode session computes TIDE only (no progress clock, no change score)"
         if why is not None:
             left_out.append((r.meta.session_id, why))
         else:
@@ -299,6 +299,8 @@ def calibrate_from_traces(
     source: list[int] = []  # positions in plan.sessions: the request's record names them
     left_out = list(plan.left_out)
     needs_gate = Detector.CHANGE in req.detectors
+    # `rewind calibrate --detectors` scores every step of a record from its feature: so must a trace.
+    needs_tracker = any(d is not Detector.TIDE for d in req.detectors)
     for i, (sid, steps) in enumerate(zip(plan.sessions, plan.steps, strict=True)):
         if should_stop():
             raise BuildFailed("cancelled: the admin is shutting down")
@@ -307,6 +309,11 @@ def calibrate_from_traces(
         why = _complete(trace, steps)
         if why is None and needs_gate and any(e.steady is None for e in trace):
             why = "its trace predates the record of the change score's gripper gate"
+        if why is None and needs_tracker and any(math.isnan(e.progress_s) for e in trace):
+            why = (
+                "its trace lacks the progress clock on some step (no slot tracking there: a feature "
+                "missing, or a monitor-mode session from a safeguard that scored TIDE only)"
+            )
         if why is not None:
             left_out.append((sid, why))
             continue

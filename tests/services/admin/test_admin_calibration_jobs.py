@@ -34,7 +34,7 @@ from services.common.channel import aio_channel
 from services.common.tensors import decode_tensor, encode_tensor
 from services.safeguard.server import create_server
 from services.safeguard.settings import SafeguardSettings
-from services.safeguard.store import MemorySessionStore
+from services.safeguard.store import Commit, MemorySessionStore
 
 TOKEN = "fleet-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -312,6 +312,61 @@ async def test_fleet_suite_calibration_equals_rewind_calibrate_detectors(
     assert fleet_cal == offline
 
 
+async def test_monitor_sessions_calibrate_the_detector_suite_as_rewind_calibrate_detectors(
+    fleet: Fleet, tmp_path: Path
+) -> None:
+    """Monitor-mode sessions under the placeholder (TIDE only, never alarms: what `rewind calibrate
+    --placeholder` writes) score the whole suite; labelled over REST, their suite calibration job
+    equals `rewind calibrate --detectors progress,change` on the same episodes."""
+    c, stub = fleet.http, fleet.stub
+    db = make_db()
+    await upload(c, "calibrations", "fleet", cal_files(placeholder(0.9)), "monitor")
+    rollouts = tmp_path / "rollouts"
+    ids, n_ok = [], 0
+    for i in range(11):
+        fail = i == 4
+        steps = steps_of(db, 500 + i, 40, fail=fail)
+        sid, actions = await run_episode(stub, steps, calibration="fleet@monitor", mode=2)
+        label = "failure" if fail else "success"
+        assert (
+            await c.put(f"/v1/sessions/history/{sid}/label", json={"label": label}, headers=AUTH)
+        ).status_code == 200
+        ids.append(sid)
+        write_rollout(rollouts, record(500 + i if fail else n_ok, steps, actions, not fail))
+        n_ok += not fail
+    # The trace holds the progress clock and the change score on every step, as a guard's does.
+    trace = (await c.get(f"/v1/sessions/history/{ids[0]}")).json()["trace"]
+    assert all(isinstance(x, float) for x in trace["progress_s"])
+    assert trace["change_score"][0] is None
+    assert all(isinstance(x, float) for x in trace["change_score"][1:])
+    assert set(trace["kind"]) == {"ACT"}
+
+    r = await c.post(
+        "/v1/calibrations/fleet/builds",
+        json={"sessions": ids, "detectors": ["progress", "change"], "alpha_total": 0.3, "trim": 5},
+        headers=AUTH,
+    )
+    assert r.status_code == 202, r.text
+    assert r.json()["request"]["left_out"] == []
+    assert r.json()["request"]["failures_reported"] == [ids[4]]
+    job = await wait_job(c, r.headers["location"])
+    assert job["status"] == "succeeded", job
+    fleet_cal = await calibration_file(c, job["version"])
+
+    db.save(tmp_path / "dbdir")
+    out = tmp_path / "offline"
+    argv = ["calibrate", "--rollouts", str(rollouts), "--policy", str(TINY_POLICY), "--trim", "5",
+            "--detectors", "progress,change", "--db", str(tmp_path / "dbdir"), "--alpha-total", "0.3",
+            "--ema", "0.9", "--out", str(out)]  # fmt: skip
+    assert rewind_main(argv) == 0
+    offline = Calibration.load(out / "detectors.json")
+    assert fleet_cal.detectors is not None
+    assert fleet_cal.detectors.names == ("progress", "change")
+    assert [e.n_scores for e in fleet_cal.detectors.entries] == [10, 10]
+    assert all(math.isfinite(e.threshold) and e.threshold > 0 for e in fleet_cal.detectors.entries)
+    assert fleet_cal == offline
+
+
 async def test_bad_calibration_requests_are_refused_and_change_nothing(fleet: Fleet) -> None:
     c, stub = fleet.http, fleet.stub
     db = make_db()
@@ -364,9 +419,6 @@ async def test_bad_calibration_requests_are_refused_and_change_nothing(fleet: Fl
         422,
         "matches no completed session",
     )
-    await refused(
-        {"sessions": good, "detectors": ["progress"], "alpha_total": 0.9}, 422, "monitor-mode session"
-    )
     r = await c.post("/v1/calibrations/bad name/builds", json=ok, headers=AUTH)
     assert r.status_code in (404, 422)
     assert (await c.get("/v1/jobs")).json()["jobs"] == []  # no job was created
@@ -413,6 +465,61 @@ async def test_a_truncated_trace_is_left_out_and_the_job_fails_without_storing(t
                 await stub.OpenSession(
                     sg_pb2.OpenSessionRequest(robot_id="r", checkpoint_db="db", calibration="fleet", mode=1)
                 )
+    finally:
+        await sg.stop(0)
+        admin.stop()
+
+
+async def test_a_monitor_trace_without_the_progress_clock_is_left_out_of_a_suite_job(tmp_path: Path) -> None:
+    """A monitor session recorded by a safeguard that scored TIDE only (its trace has no progress
+    clock) cannot calibrate the suite: the job leaves it out and says why; with nothing else left
+    it fails and stores nothing. A TIDE job still takes it."""
+    store = MemorySessionStore(ttl_s=600, trace_length=1000)
+    admin = AdminServer(AdminSettings(data_dir=tmp_path / "admin", auth_token=TOKEN), session_store=store)
+    sg = create_server(SafeguardSettings(port=0, admin_url=admin.url, admin_token=TOKEN), store=store)
+    await sg.start()
+    try:
+        async with aio_channel(sg.address) as ch, httpx.AsyncClient(base_url=admin.url, timeout=60) as c:
+            stub = sg_grpc.SafeguardServiceStub(ch)
+            db = make_db()
+            await upload(c, "checkpoint-dbs", "db", db_files(db, tmp_path / "db"), "production")
+            version = await upload(c, "calibrations", "fleet", cal_files(placeholder(0.9)), "monitor")
+            ids = [
+                (await run_episode(stub, steps_of(db, 40 + i, 40), calibration="fleet@monitor", mode=2))[0]
+                for i in range(3)
+            ]
+            # What a TIDE-only monitor session left in the history: the same meta, no slot scores.
+            rec = await store.history(ids[0])
+            old = dataclasses.replace(rec.meta, session_id="0" * 32)
+            opened = await store.create(old, b"")
+            at, summary = opened.version, opened.summary
+            for e in await store.history_trace(ids[0]):
+                summary = summary.after(failing=False, respawn=False, hold=False, tide=e.tide)
+                legacy = dataclasses.replace(e, progress_s=math.nan, change=math.nan)
+                at = await store.commit(old.session_id, Commit(at, 1, None, summary, e.step_index, legacy))
+            await store.archive(old.session_id)
+            for sid in [*ids, old.session_id]:
+                r = await c.put(f"/v1/sessions/history/{sid}/label", json={"label": "success"}, headers=AUTH)
+                assert r.status_code == 200, r.text
+            url = "/v1/calibrations/fleet/builds"
+            suite = {"detectors": ["progress"], "alpha_total": 0.5, "trim": 5}
+            r = await c.post(url, json={**suite, "sessions": [*ids, old.session_id]}, headers=AUTH)
+            assert r.status_code == 202, r.text
+            job = await wait_job(c, r.headers["location"])
+            assert job["status"] == "succeeded", job
+            assert "from 3 successful session(s)" in job["message"]
+            assert f"left out {old.session_id}: its trace lacks the progress clock" in job["message"]
+            r = await c.post(url, json={**suite, "sessions": [old.session_id]}, headers=AUTH)
+            assert r.status_code == 202, r.text
+            job = await wait_job(c, r.headers["location"])
+            assert job["status"] == "failed"
+            assert "lacks the progress clock" in job["message"]
+            r = await c.post(url, json={"sessions": [old.session_id], "alpha": 0.1, "trim": 5}, headers=AUTH)
+            assert r.status_code == 202, r.text
+            assert (await wait_job(c, r.headers["location"]))["status"] == "succeeded"
+            versions = (await c.get("/v1/calibrations/fleet/versions")).json()["versions"]
+            assert len(versions) == 3  # the placeholder and two jobs' versions; the failed one stored nothing
+            assert version in {v["version"] for v in versions}
     finally:
         await sg.stop(0)
         admin.stop()
