@@ -516,7 +516,10 @@ def suite_thresholds(
     (progress in s, the change score NaN where the gripper gate blinds it, both already divided
     by their stage's scale when scales are given). The settings are recorded in the set; they
     must be those the scores were computed with. A session's trace holds these series, so the
-    admin calibrates a fleet from its history with this same function."""
+    admin calibrates a fleet from its history with this same function.
+
+    Raises ValueError when a detector has no score in any episode: it is not calibrated rather
+    than given a threshold that never alarms, or one that alarms on everything."""
     names = tuple(Detector(d) for d in detectors)
     if not names:
         raise ValueError("name at least one detector")
@@ -525,9 +528,17 @@ def suite_thresholds(
     alpha = alpha_total / len(names)
     entries = []
     for det in names:
-        maxima = episode_maxima([s[det] for s in scores], change_from if det is Detector.CHANGE else trim)
-        if maxima.size == 0:  # e.g. the change score blinded in every episode: it never alarms
-            maxima = np.zeros(1)
+        start = change_from if det is Detector.CHANGE else trim
+        maxima = episode_maxima([s[det] for s in scores], start)
+        if maxima.size == 0:
+            # No score to bound (e.g. the change score blinded by the gripper gate throughout).
+            # Refused, as an infinite TIDE threshold is: any threshold here would be made up, and
+            # either one silently off (+inf) or one that alarms on every score (0).
+            why = " (e.g. the gripper gate blinded it on every step)" if det is Detector.CHANGE else ""
+            raise ValueError(
+                f"{det.value}: no successful episode has a {det.value} score from step {start} on{why}; "
+                f"nothing to calibrate it on: leave {det.value} out of the detectors"
+            )
         entries.append(fit_threshold(det, maxima, alpha))
     tide_alpha = alpha if Detector.TIDE in names else alpha_total
     tide = fit_threshold(Detector.TIDE, episode_maxima([s[Detector.TIDE] for s in scores], trim), tide_alpha)

@@ -24,7 +24,9 @@ With ``--detectors progress,change`` (any of tide, progress, change) and ``--db`
 checkpoint DB the session will track, e.g. the recovery DB), it writes ``detectors.json``
 instead (and as ``calibration.json``): the product default's detector suite
 (`rewind.detectors`), each detector's threshold a split-conformal bound on the successes'
-per-episode maxima, ``--alpha-total`` split evenly.
+per-episode maxima, ``--alpha-total`` split evenly. A detector that has no score in any success
+(e.g. the change score, blinded by the gripper gate on every step) is refused, as an infinite
+TIDE threshold is, and nothing is written: leave it out of ``--detectors``.
 """
 
 from __future__ import annotations

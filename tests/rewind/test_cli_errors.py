@@ -219,3 +219,39 @@ def test_debug_after_a_nested_command(tmp_path, capsys):
     assert error_line(capsys, argv) == f"rewind eval: error: {missing}: not a checkpoint directory"
     with pytest.raises(CheckpointError, match="not a checkpoint directory"):
         main([*argv, "--debug"])
+
+
+def test_calibrate_refuses_a_detector_without_any_score(tmp_path, capsys):
+    """`--detectors change` on successes whose gripper moved on every step: the change score was
+    blinded throughout, so there is nothing to calibrate it on; one line, nothing written (no
+    threshold of 0 that would alarm on any score)."""
+    from rewind.policies.rollout import ExecutionMode, RolloutMeta, RolloutRecord, write_rollout
+    from rewind.policies.spec import read_spec
+    from rewind.templates import CheckpointDB, normalize_rows
+
+    spec = read_spec(SHIPPED)
+    k, d, fd, n = spec.chunk_size, spec.action_size, spec.feature_dim, 12
+    rng = np.random.default_rng(1)
+    CheckpointDB(("a", "b"), normalize_rows(rng.normal(size=(2, fd))), spec.digest).save(tmp_path / "db")
+    for i in range(4):
+        actions = np.zeros((n, d), np.float32)
+        actions[:, 6] = 0.01 * np.arange(n)  # the gripper command moves every step: the gate stays shut
+        meta = RolloutMeta(
+            episode_index=i, task="t", seed=i, success=True, policy_id=spec.policy_id, policy_digest=spec.digest,
+            mode=ExecutionMode.ENSEMBLE, n_execute=1, control_hz=spec.control_hz, steps=n,
+        )  # fmt: skip
+        write_rollout(
+            tmp_path / "rollouts",
+            RolloutRecord(
+                meta=meta, chunks=rng.normal(size=(n, k, d)).astype(np.float32),
+                features=rng.normal(size=(n, fd)).astype(np.float32), actions=actions, positions=actions.copy(),
+                phases=np.full(n, -1, np.int64), queried=np.ones(n, bool),
+            ),
+        )  # fmt: skip
+    out = tmp_path / "cal"
+    argv = ["calibrate", "--rollouts", str(tmp_path / "rollouts"), "--policy", str(SHIPPED), "--trim", "2",
+            "--detectors", "change", "--db", str(tmp_path / "db"), "--alpha-total", "0.5", "--out", str(out)]  # fmt: skip
+    line = error_line(capsys, argv)
+    assert line.startswith("rewind calibrate: error: change: no successful episode has a change score")
+    assert "leave change out of the detectors" in line
+    assert not out.exists()

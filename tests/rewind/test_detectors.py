@@ -419,3 +419,25 @@ def test_observing_only_is_a_runtime_setting_not_state() -> None:
         assert (x.kind, x.failing, x.detector, x.reason) == (y.kind, y.failing, y.detector, y.reason)
         np.testing.assert_array_equal(x.action, y.action)
     assert a.to_bytes() == restored.to_bytes()
+
+
+def test_a_detector_with_no_score_in_any_episode_is_refused_not_set_to_zero() -> None:
+    """The change score blinded by the gripper gate on every step of every success: no bound to
+    take. Refused with the reason (a threshold of 0 would alarm on any score, +inf never)."""
+    feats, positions, actions = _trace()
+    moving = actions.copy()
+    moving[:, 2] = 0.05 + 0.01 * np.arange(feats.shape[0])  # the gripper command moves every step
+    recs = [SuiteRecord(np.full(30, 0.01), feats, positions, moving) for _ in range(4)]
+    kw = {"alpha_total": 0.5, "trim": 2, "control_hz": HZ, "gripper_dims": (2,), "gate_steps": 3}
+    with pytest.raises(ValueError, match=r"change: no successful episode has a change score from step 5 on"):
+        calibrate_suite(recs, db3().templates, ("progress", "change"), **kw)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"progress: .* from step 40 on"):
+        calibrate_suite(recs, db3().templates, ("progress",), **{**kw, "trim": 40})  # type: ignore[arg-type]
+    # The same episodes calibrate progress alone; change, with a steady gripper, gets a real bound.
+    dset, _ = calibrate_suite(recs, db3().templates, ("progress",), **kw)  # type: ignore[arg-type]
+    assert dset.threshold(Detector.PROGRESS) > 0
+    steady = [SuiteRecord(r.tide, r.features, r.positions, actions) for r in recs]
+    dset, _ = calibrate_suite(steady, db3().templates, ("change",), **kw)  # type: ignore[arg-type]
+    assert dset.threshold(Detector.CHANGE) == pytest.approx(
+        max(float(np.nanmax(score_series(feats, db3().templates, control_hz=HZ).change[5:])), 0.0)
+    )
