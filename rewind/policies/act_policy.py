@@ -13,6 +13,7 @@ from rewind.observation import Observation
 from rewind.policies.base import ChunkPolicy, PolicyKind, PolicySpec
 from rewind.policies.checkpoint import PolicyMetadata, load_checkpoint
 from rewind.policies.configuration_act import ACTConfig
+from rewind.policies.inference_act import ACTInferencePlan, weights_version
 from rewind.policies.modeling_act import ACTInputs, ACTModel
 from rewind.policies.normalization import Normalization
 
@@ -24,7 +25,8 @@ def flow_noise(cfg: ACTConfig) -> torch.Tensor:
 
 
 class ACTPolicy(ChunkPolicy):
-    """Inference wrapper. Thread-compatible (no mutable state), not thread-safe across devices."""
+    """Inference wrapper. Thread-compatible (its only state is the inference plan, rebuilt when the
+    weights are written), not thread-safe across devices."""
 
     def __init__(
         self,
@@ -65,6 +67,9 @@ class ACTPolicy(ChunkPolicy):
         self._env_mean = t(env.mean) if env is not None else None
         self._env_std = t(env.std) if env is not None else None
         self._noise = flow_noise(cfg).to(self._device) if cfg.kind is PolicyKind.ACT_FLOW else None
+        self._params = list(self._model.parameters())
+        self._plan_version = weights_version(self._params)
+        self._plan = ACTInferencePlan(self._model)
 
     @classmethod
     def load(cls, path: str | Path, *, device: str | torch.device = "cpu") -> ACTPolicy:
@@ -112,8 +117,11 @@ class ACTPolicy(ChunkPolicy):
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
         """Chunks (B, K, D) float32 in real action units and features (B, d) float32."""
         inputs = self._inputs(batch)
+        version = weights_version(self._params)
+        if version != self._plan_version:  # someone wrote the weights: the folded copy is stale
+            self._plan, self._plan_version = ACTInferencePlan(self._model), version
         with torch.inference_mode():
-            chunk, feature = self._model.predict(inputs, self._noise)
+            chunk, feature = self._plan(inputs, self._noise)
             chunk = chunk * self._action_std + self._action_mean
         return (
             chunk.to("cpu", torch.float32).numpy(),

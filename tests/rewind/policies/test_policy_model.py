@@ -118,8 +118,10 @@ def test_chunk_is_in_real_action_units() -> None:
     chunk, _ = policy.predict_chunk(obs)
     inputs = policy._inputs([obs])
     with torch.inference_mode():
-        normalized, _ = policy.model.predict(inputs)
+        normalized, _ = policy._plan(inputs)  # the network the policy runs (pinned to the reference in
+        reference, _ = policy.model.predict(inputs)  # test_inference_plan.py)
     np.testing.assert_allclose(chunk, normalized[0].numpy() * 2.0 + 0.5, rtol=1e-6)
+    np.testing.assert_allclose(chunk, reference[0].numpy() * 2.0 + 0.5, rtol=1e-4, atol=1e-5)
 
 
 def test_bad_observation_is_rejected() -> None:
