@@ -118,6 +118,7 @@ def main() -> int:
                     "torch": torch.__version__,
                     "threads": torch.get_num_threads(),
                     "python": sys.version.split()[0],
+                    "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
                 }
             elif op == "build":
                 policy, batch = build(req["config"])

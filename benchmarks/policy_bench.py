@@ -10,7 +10,8 @@ interpreter (``benchmarks/lerobot_peer.py`` run by the ``.lerobot-venv`` that to
 builds; JSON lines only) on its network call alone (``predict_action_chunk`` on an already
 normalized batch), so the peer is not charged for anything Rewind's figure leaves out. The two
 sides alternate every two calls (Rewind first in even rounds, LeRobot first in odd ones), so
-both see the same load on a shared machine; the load average is recorded before and after.
+both see the same load on a shared machine; the load average is recorded before and after, and
+both run with ``OMP_WAIT_POLICY=PASSIVE`` unless the environment says otherwise.
 ``ratio`` = ``rewind_ms / lerobot_ms``; the target is at most 0.8 everywhere.
 
 LeRobot's ACT refuses an input with neither images nor ``environment_state``, so the state
@@ -21,10 +22,16 @@ small CNN backbone), an entry says ``peer_measured: false`` and why; no constant
 
 from __future__ import annotations
 
+import os
+
+# Both sides' OpenMP threads sleep instead of spinning while they wait for work (read by libgomp
+# when torch loads, so set before the import; the LeRobot side inherits it). On a shared machine a
+# spinning thread burns the time slice the thread it waits for needs; the setting is recorded.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import argparse
 import contextlib
 import json
-import os
 import platform
 import subprocess
 import sys
@@ -205,9 +212,9 @@ def _time_ms(policy: ChunkPolicy, obs: list[Observation], iters: int) -> list[fl
 
 
 def _time_budget_ms(policy: ChunkPolicy, obs: list[Observation], budget_s: float) -> list[float]:
-    """At least 5 calls, then more until ``budget_s`` has passed (at most 200)."""
+    """At least 3 calls, then more until ``budget_s`` has passed (at most 200)."""
     start = time.perf_counter()
-    times = _time_ms(policy, obs, 5)
+    times = _time_ms(policy, obs, 3)
     while len(times) < 200 and time.perf_counter() - start < budget_s:
         times += _time_ms(policy, obs, 1)
     return times
@@ -285,7 +292,6 @@ def bench_case(
         out["peer_not_measured_because"] = why or "the peer returned no timings"
     for b in (8, 32):
         obs = _observations(policy, b)
-        _time_ms(policy, obs, 1)
         out[f"batch{b}_p50_ms"] = _stats(_time_budget_ms(policy, obs, timing.batched_s))["p50"]
     return out
 
@@ -312,7 +318,7 @@ def main(argv: list[str] | None = None) -> int:
     timing = (
         Timing(case_s=1.0, min_rounds=3, max_rounds=50, batched_s=0.2)
         if args.quick
-        else Timing(case_s=20.0, min_rounds=25, max_rounds=400, batched_s=2.0)
+        else Timing(case_s=10.0, min_rounds=15, max_rounds=400, batched_s=1.0)
     )
     console = Console(stderr=True)
 
@@ -328,6 +334,10 @@ def main(argv: list[str] | None = None) -> int:
     meta: dict[str, Any] = {
         "command": " ".join(["python -m benchmarks.policy_bench", *(sys.argv[1:] if argv is None else argv)]),
         "threads": {"rewind": torch.get_num_threads(), "lerobot": peer.info["threads"] if peer else None},
+        "omp_wait_policy": {
+            "rewind": os.environ.get("OMP_WAIT_POLICY"),
+            "lerobot": peer.info.get("omp_wait_policy") if peer else None,
+        },
         "batch": 1,
         "torch": torch.__version__,
         "lerobot": peer.info["lerobot"] if peer else None,

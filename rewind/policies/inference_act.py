@@ -101,9 +101,8 @@ class _LayerNorm:
     def __call__(self, x: Tensor) -> Tensor:
         if x.numel() > _INLINE_NUMEL:
             return F.layer_norm(x, self.shape, self.weight, self.bias, self.eps)
-        xc = x - x.mean(-1, keepdim=True)
-        var = xc.square().mean(-1, keepdim=True)
-        return torch.addcmul(self.bias, xc * torch.rsqrt(var + self.eps), self.weight)
+        var, mean = torch.var_mean(x, -1, correction=0, keepdim=True)
+        return torch.addcmul(self.bias, (x - mean) * (var + self.eps).rsqrt_(), self.weight)
 
 
 # Below this many elements an elementwise or reduction kernel runs on the calling thread (ATen's
