@@ -16,9 +16,14 @@ arithmetic:
   memory's cross-attention keys and values are computed once per call, not once per step.
 - Linear layers run on oneDNN with their weights reordered once (``torch.ops.mkldnn``, what
   PyTorch's own inductor uses for frozen CPU graphs), with the FFN's ReLU and the residual adds
-  fused into the products. For a handful of tokens oneDNN stays on one thread where the default
-  BLAS path splits a matrix-vector product across threads, which costs milliseconds when the
-  cores are shared. Without oneDNN (or off the CPU) plain ``F.linear`` does the same arithmetic.
+  fused into the products; on this project's CPU the reordered products were faster than the
+  default BLAS path at every shape tried (a 3-token 512 -> 3200 product about 0.2 against 0.7 ms
+  on one thread). Without oneDNN (or off the CPU) plain ``F.linear`` does the same arithmetic.
+- Attention, softmax and layer norm over a few tokens are written as matrix products and
+  elementwise ops, which stay on the calling thread; ATen's softmax and layer norm kernels, and
+  its fused attention kernel (dozens of times per call), open a parallel region even for three
+  rows, and each region can wait a scheduler slice for its other thread when the cores are
+  shared (tools/omp_regions.py counts them).
 - The ResNet's batch norms (fixed statistics in eval mode) are folded into the convolutions, and
   its ReLUs run in place.
 
