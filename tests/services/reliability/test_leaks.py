@@ -61,7 +61,13 @@ async def test_abandoned_sessions_and_unknown_ids_leave_rss_and_redis_flat(tmp_p
 
             async def abandon_one() -> None:
                 sid = (await stub.OpenSession(open_req)).session_id
-                await stub.Evaluate(evaluate(sid))
+                try:
+                    await stub.Evaluate(evaluate(sid))
+                except grpc.aio.AioRpcError as exc:
+                    # On a loaded machine the session can outlive its 1 s TTL between the two
+                    # calls; expired before its first step, it is abandoned all the same.
+                    if exc.code() != grpc.StatusCode.NOT_FOUND:
+                        raise
 
             async def abandon(n: int) -> None:
                 for start in range(0, n, 16):  # 16 at a time: older ones expire meanwhile
