@@ -241,9 +241,21 @@ def gate(args: argparse.Namespace) -> dict[str, object]:
         "gate_widths": widths,
         "gate_open_within_5_steps_of_the_disturbance": int(open_at_jump),
         "closed_gate_change_calibration_max": (
-            {"median": float(np.median(closed_max)), "max": float(closed_max.max())}
+            {
+                "median": float(np.median(closed_max)),
+                "q95": float(np.quantile(closed_max, 0.95)),
+                "max": float(closed_max.max()),
+            }
             if closed_max.size
             else None
+        ),
+        # What a bound of its own for gate-closed steps would catch at once (within 5 steps), at
+        # the successes' 95th percentile (a 5% false-alarm share for that class) and at their max.
+        "disturbances_above_closed_q95": (
+            int((jumps > np.quantile(closed_max, 0.95)).sum()) if closed_max.size and jumps.size else None
+        ),
+        "disturbances_above_closed_max": (
+            int((jumps > closed_max.max()).sum()) if closed_max.size and jumps.size else None
         ),
         "disturbance_jump": (
             {"median": float(np.median(jumps)), "min": float(jumps.min())} if jumps.size else None
