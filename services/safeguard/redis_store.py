@@ -310,10 +310,13 @@ class RedisSessionStore(SessionStore):
         return out
 
     async def trace(self, session_id: str, limit: int = 1000) -> list[TraceEntry]:
-        h, t = self._keys(session_id)
+        return await self._read_trace(session_id, *self._keys(session_id), limit)
+
+    async def _read_trace(self, session_id: str, record: str, trace: str, limit: int) -> list[TraceEntry]:
+        """The last ``limit`` entries of a trace list, if its record (live or history) exists."""
         async with self._client.pipeline(transaction=False) as pipe:
-            pipe.exists(h)
-            pipe.lrange(t, -max(limit, 1), -1)
+            pipe.exists(record)
+            pipe.lrange(trace, -max(limit, 1), -1)
             exists, items = await self._call(pipe.execute())
         if not exists:
             raise SessionNotFound(session_id)
@@ -407,14 +410,7 @@ class RedisSessionStore(SessionStore):
         return self._history_record(values)
 
     async def history_trace(self, session_id: str, limit: int = 100_000) -> list[TraceEntry]:
-        hh, ht = self._history_keys(session_id)
-        async with self._client.pipeline(transaction=False) as pipe:
-            pipe.exists(hh)
-            pipe.lrange(ht, -max(limit, 1), -1)
-            exists, items = await self._call(pipe.execute())
-        if not exists:
-            raise SessionNotFound(session_id)
-        return [TraceEntry.from_stored(x) for x in items]
+        return await self._read_trace(session_id, *self._history_keys(session_id), limit)
 
     async def set_label(self, session_id: str, label: Label | None) -> HistoryRecord:
         hh, _ = self._history_keys(session_id)

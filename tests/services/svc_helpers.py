@@ -98,3 +98,37 @@ def episode(setup: Setup, steps: int, *, seed: int = 0, jump_at: int | None = No
         proprio = chunk[0].copy()
         out.append((chunk, feature, proprio))
     return out
+
+
+def evaluate_request(sid: str, t: int, step):  # type: ignore[no-untyped-def]
+    """The EvaluateRequest of step ``t`` of an `episode` (chunk, feature, proprio)."""
+    from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
+    from services.common.tensors import encode_tensor
+
+    c, f, p = step
+    return sg_pb2.EvaluateRequest(
+        session_id=sid,
+        step_index=t,
+        chunk=encode_tensor(c),
+        feature=encode_tensor(f),
+        proprio=encode_tensor(p),
+    )
+
+
+def reference(setup: Setup, steps):  # type: ignore[no-untyped-def]
+    """What one in-process core decides on the same steps (the default configuration)."""
+    from rewind.safeguard import SafeguardConfig, SafeguardSession
+
+    core = SafeguardSession(SafeguardConfig(), setup.calibration, setup.db)
+    return [core.step(*s) for s in steps]
+
+
+def assert_same(d, ref, *, similarities: bool = False) -> None:  # type: ignore[no-untyped-def]
+    """A wire Decision equals a core decision: kind, action, TIDE (and the slot similarities)."""
+    from services.common.tensors import decode_tensor
+
+    assert d.kind == int(ref.kind), d.reason
+    np.testing.assert_array_equal(decode_tensor(d.action), ref.action)
+    assert (np.isnan(d.tide) and np.isnan(ref.tide)) or d.tide == ref.tide
+    if similarities:
+        np.testing.assert_array_equal(np.asarray(d.slot_similarities, np.float32), ref.similarities)

@@ -21,7 +21,7 @@ import grpc.aio
 import numpy as np
 import pytest
 from reliability_helpers import ServiceProcess, bytes_queued_to, until
-from svc_helpers import TINY_POLICY, episode, local_setup
+from svc_helpers import TINY_POLICY, assert_same, episode, evaluate_request, local_setup
 
 from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
 from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
@@ -31,7 +31,7 @@ from rewind.policies import read_spec
 from rewind.safeguard import SafeguardConfig, SafeguardSession
 from services.common.channel import aio_channel
 from services.common.convert import encode_observation
-from services.common.tensors import decode_tensor, encode_tensor
+from services.common.tensors import decode_tensor
 from services.safeguard.server import create_server
 from services.safeguard.settings import SafeguardSettings
 
@@ -70,23 +70,6 @@ def observation(spec, t: int) -> types_pb2.Observation:
     images = {c.name: rng.integers(0, 255, (c.height, c.width, 3), dtype=np.uint8) for c in spec.cameras}
     obs = Observation(state=state, environment_state=None, images=images, step_index=t, timestamp_ns=t)
     return encode_observation(obs)
-
-
-def ev(sid: str, t: int, step) -> sg_pb2.EvaluateRequest:
-    c, f, p = step
-    return sg_pb2.EvaluateRequest(
-        session_id=sid,
-        step_index=t,
-        chunk=encode_tensor(c),
-        feature=encode_tensor(f),
-        proprio=encode_tensor(p),
-    )
-
-
-def assert_same(d: types_pb2.Decision, ref) -> None:
-    assert d.kind == int(ref.kind), d.reason
-    np.testing.assert_array_equal(decode_tensor(d.action), ref.action)
-    assert (math.isnan(d.tide) and math.isnan(ref.tide)) or d.tide == ref.tide
 
 
 def inference_process() -> ServiceProcess:
@@ -192,7 +175,7 @@ async def test_redis_kill9_and_restart_holds_then_resumes_identically(synthetic,
             stub = sg_grpc.SafeguardServiceStub(ch)
             sid = (await stub.OpenSession(open_req())).session_id
             for t in range(10):
-                assert_same((await stub.Evaluate(ev(sid, t, steps[t]))).decision, ref[t])
+                assert_same((await stub.Evaluate(evaluate_request(sid, t, steps[t]))).decision, ref[t])
             client = redis_server.client()
             client.save()  # everything acknowledged is on disk
             client.close()
@@ -202,14 +185,14 @@ async def test_redis_kill9_and_restart_holds_then_resumes_identically(synthetic,
             redis_server.proc = None
             for t in range(10, 13):
                 t0 = time.monotonic()
-                d = (await stub.Evaluate(ev(sid, t, steps[t]))).decision
+                d = (await stub.Evaluate(evaluate_request(sid, t, steps[t]))).decision
                 assert d.kind == HOLD
                 assert d.reason.startswith("UNAVAILABLE")
                 assert time.monotonic() - t0 < 0.2 * 2 + SLACK_S  # two store timeouts at most
             redis_server.start()
             # The held steps did not advance the session: the next inputs continue where it was.
             for t, ref_t in zip(range(13, 30), range(10, 27), strict=True):
-                d = (await stub.Evaluate(ev(sid, t, steps[ref_t]))).decision
+                d = (await stub.Evaluate(evaluate_request(sid, t, steps[ref_t]))).decision
                 assert_same(d, ref[ref_t])
                 assert d.session_epoch == 1
     finally:
@@ -233,7 +216,7 @@ async def test_safeguard_kill9_mid_respawn_resumes_identically(synthetic, redis_
             stub = sg_grpc.SafeguardServiceStub(ch)
             sid = (await stub.OpenSession(open_req())).session_id
             for t in range(stop_at):
-                assert_same((await stub.Evaluate(ev(sid, t, steps[t]))).decision, ref[t])
+                assert_same((await stub.Evaluate(evaluate_request(sid, t, steps[t]))).decision, ref[t])
     finally:
         proc.kill()  # SIGKILL: no shutdown path runs
     proc = safeguard_process(setup, redis_server.url)
@@ -242,10 +225,10 @@ async def test_safeguard_kill9_mid_respawn_resumes_identically(synthetic, redis_
             stub = sg_grpc.SafeguardServiceStub(ch)
             # A replay of the last answered step is refused, not answered again.
             with pytest.raises(grpc.aio.AioRpcError) as err:
-                await stub.Evaluate(ev(sid, stop_at - 1, steps[stop_at - 1]))
+                await stub.Evaluate(evaluate_request(sid, stop_at - 1, steps[stop_at - 1]))
             assert err.value.code() == grpc.StatusCode.ABORTED
             for t in range(stop_at, 70):
-                d = (await stub.Evaluate(ev(sid, t, steps[t]))).decision
+                d = (await stub.Evaluate(evaluate_request(sid, t, steps[t]))).decision
                 assert_same(d, ref[t])
                 assert d.session_epoch == 1
     finally:
@@ -316,7 +299,8 @@ async def test_a_robots_steps_landing_on_either_replica_get_one_replicas_decisio
                     # The same step delivered to both at once (a retry through the balancer):
                     # exactly one decision, the other is refused, and nothing is replayed.
                     results = await asyncio.gather(
-                        *(stub.Evaluate(ev(sid, t, steps[t])) for stub in stubs), return_exceptions=True
+                        *(stub.Evaluate(evaluate_request(sid, t, steps[t])) for stub in stubs),
+                        return_exceptions=True,
                     )
                     answers = [r for r in results if not isinstance(r, BaseException)]
                     refused = [r for r in results if isinstance(r, grpc.aio.AioRpcError)]
@@ -325,7 +309,7 @@ async def test_a_robots_steps_landing_on_either_replica_get_one_replicas_decisio
                     assert_same(answers[0].decision, ref[t])
                     continue
                 stub = stubs[rng.randrange(2)]
-                assert_same((await stub.Evaluate(ev(sid, t, steps[t]))).decision, ref[t])
+                assert_same((await stub.Evaluate(evaluate_request(sid, t, steps[t]))).decision, ref[t])
             info = (await stubs[1].GetSession(sg_pb2.GetSessionRequest(session_id=sid))).session
             assert info.summary.steps == 70
             assert info.summary.respawns == sum(r.respawn is not None for r in ref)

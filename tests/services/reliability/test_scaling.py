@@ -14,15 +14,12 @@ from pathlib import Path
 
 import grpc
 import grpc.aio
-import numpy as np
 import pytest
 from reliability_helpers import REPO, ServiceProcess, until
-from svc_helpers import episode, local_setup
+from svc_helpers import assert_same, episode, evaluate_request, local_setup, reference
 
 from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
 from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
-from rewind.safeguard import SafeguardConfig, SafeguardSession
-from services.common.tensors import decode_tensor, encode_tensor
 from services.safeguard.redis_store import RedisSessionStore
 
 STEPS = 60
@@ -52,28 +49,6 @@ def channel(address: str) -> grpc.aio.Channel:
     return grpc.aio.insecure_channel(address, options=[("grpc.use_local_subchannel_pool", 1)])
 
 
-def request(sid: str, t: int, step) -> sg_pb2.EvaluateRequest:
-    c, f, p = step
-    return sg_pb2.EvaluateRequest(
-        session_id=sid,
-        step_index=t,
-        chunk=encode_tensor(c),
-        feature=encode_tensor(f),
-        proprio=encode_tensor(p),
-    )
-
-
-def reference(setup, steps):
-    core = SafeguardSession(SafeguardConfig(), setup.calibration, setup.db)
-    return [core.step(*s) for s in steps]
-
-
-def assert_same(d, ref) -> None:
-    assert d.kind == int(ref.kind), d.reason
-    np.testing.assert_array_equal(decode_tensor(d.action), ref.action)
-    assert (np.isnan(d.tide) and np.isnan(ref.tide)) or d.tide == ref.tide
-
-
 async def drive(stubs, setup, robots: int) -> list[str]:
     """``robots`` sessions of STEPS steps each, step t of robot r sent over stub (r + t) % n: a
     robot's consecutive steps land on different connections. Checks every decision."""
@@ -83,7 +58,9 @@ async def drive(stubs, setup, robots: int) -> list[str]:
 
     async def robot(r: int) -> None:
         for t in range(STEPS):
-            reply = await stubs[(r + t) % len(stubs)].Evaluate(request(sids[r], t, steps[t]), timeout=30)
+            reply = await stubs[(r + t) % len(stubs)].Evaluate(
+                evaluate_request(sids[r], t, steps[t]), timeout=30
+            )
             assert_same(reply.decision, ref[t])
 
     await asyncio.gather(*(robot(r) for r in range(robots)))
