@@ -8,8 +8,10 @@ requests are refused with 4xx and create nothing."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import math
+from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -151,17 +153,17 @@ async def calibration_file(c: httpx.AsyncClient, version: str) -> Calibration:
     return Calibration.from_json(r.text)
 
 
-@pytest.fixture(params=["redis", "memory"])
-async def fleet(request, tmp_path: Path):
-    store = None
-    if request.param == "redis":
-        redis_server = request.getfixturevalue("redis_server")
-        admin = AdminServer(
-            AdminSettings(data_dir=tmp_path / "admin", state_url=redis_server.url, auth_token=TOKEN)
-        )
-        state_url = redis_server.url
+@contextlib.asynccontextmanager
+async def servers(
+    tmp_path: Path, *, store: MemorySessionStore | None = None, redis_url: str | None = None
+) -> AsyncIterator[Fleet]:
+    """An admin and a safeguard on one session store (Redis at ``redis_url``, else ``store`` in
+    process), the checkpoint DB ``db`` uploaded as production."""
+    if redis_url is not None:
+        admin = AdminServer(AdminSettings(data_dir=tmp_path / "admin", state_url=redis_url, auth_token=TOKEN))
+        state_url = redis_url
     else:
-        store = MemorySessionStore(ttl_s=600, trace_length=18_000)
+        assert store is not None
         admin = AdminServer(AdminSettings(data_dir=tmp_path / "admin", auth_token=TOKEN), session_store=store)
         state_url = "memory://"
     sg = create_server(
@@ -175,6 +177,16 @@ async def fleet(request, tmp_path: Path):
     finally:
         await sg.stop(0)
         admin.stop()
+
+
+@pytest.fixture(params=["redis", "memory"])
+async def fleet(request, tmp_path: Path):
+    if request.param == "redis":
+        async with servers(tmp_path, redis_url=request.getfixturevalue("redis_server").url) as f:
+            yield f
+    else:
+        async with servers(tmp_path, store=MemorySessionStore(ttl_s=600, trace_length=18_000)) as f:
+            yield f
 
 
 async def test_fleet_calibration_equals_rewind_calibrate(fleet: Fleet, tmp_path: Path) -> None:
@@ -440,34 +452,25 @@ async def test_a_truncated_trace_is_left_out_and_the_job_fails_without_storing(t
     """A session longer than the trace length lost its first steps: not a whole episode, so it
     never calibrates (the job fails, saying why, and stores nothing)."""
     store = MemorySessionStore(ttl_s=600, trace_length=25)
-    admin = AdminServer(AdminSettings(data_dir=tmp_path / "admin", auth_token=TOKEN), session_store=store)
-    sg = create_server(SafeguardSettings(port=0, admin_url=admin.url, admin_token=TOKEN), store=store)
-    await sg.start()
-    try:
-        async with aio_channel(sg.address) as ch, httpx.AsyncClient(base_url=admin.url, timeout=60) as c:
-            stub = sg_grpc.SafeguardServiceStub(ch)
-            db = make_db()
-            await upload(c, "checkpoint-dbs", "db", db_files(db, tmp_path / "db"), "production")
-            await upload(c, "calibrations", "fleet", cal_files(placeholder(0.9)), "monitor")
-            sid, _ = await run_episode(stub, steps_of(db, 1, 40), calibration="fleet@monitor", mode=2)
-            await c.put(f"/v1/sessions/history/{sid}/label", json={"label": "success"}, headers=AUTH)
-            r = await c.post(
-                "/v1/calibrations/fleet/builds",
-                json={"sessions": [sid], "alpha": 0.1, "trim": 2},
-                headers=AUTH,
+    async with servers(tmp_path, store=store) as f:
+        stub, c, db = f.stub, f.http, make_db()
+        await upload(c, "calibrations", "fleet", cal_files(placeholder(0.9)), "monitor")
+        sid, _ = await run_episode(stub, steps_of(db, 1, 40), calibration="fleet@monitor", mode=2)
+        await c.put(f"/v1/sessions/history/{sid}/label", json={"label": "success"}, headers=AUTH)
+        r = await c.post(
+            "/v1/calibrations/fleet/builds",
+            json={"sessions": [sid], "alpha": 0.1, "trim": 2},
+            headers=AUTH,
+        )
+        assert r.status_code == 202, r.text
+        job = await wait_job(c, r.headers["location"])
+        assert job["status"] == "failed"
+        assert "holds the last 25 of 40 steps" in job["message"]
+        assert len((await c.get("/v1/calibrations/fleet/versions")).json()["versions"]) == 1
+        with pytest.raises(grpc.aio.AioRpcError):
+            await stub.OpenSession(
+                sg_pb2.OpenSessionRequest(robot_id="r", checkpoint_db="db", calibration="fleet", mode=1)
             )
-            assert r.status_code == 202, r.text
-            job = await wait_job(c, r.headers["location"])
-            assert job["status"] == "failed"
-            assert "holds the last 25 of 40 steps" in job["message"]
-            assert len((await c.get("/v1/calibrations/fleet/versions")).json()["versions"]) == 1
-            with pytest.raises(grpc.aio.AioRpcError):
-                await stub.OpenSession(
-                    sg_pb2.OpenSessionRequest(robot_id="r", checkpoint_db="db", calibration="fleet", mode=1)
-                )
-    finally:
-        await sg.stop(0)
-        admin.stop()
 
 
 async def test_a_monitor_trace_without_the_progress_clock_is_left_out_of_a_suite_job(tmp_path: Path) -> None:
@@ -475,51 +478,42 @@ async def test_a_monitor_trace_without_the_progress_clock_is_left_out_of_a_suite
     clock) cannot calibrate the suite: the job leaves it out and says why; with nothing else left
     it fails and stores nothing. A TIDE job still takes it."""
     store = MemorySessionStore(ttl_s=600, trace_length=1000)
-    admin = AdminServer(AdminSettings(data_dir=tmp_path / "admin", auth_token=TOKEN), session_store=store)
-    sg = create_server(SafeguardSettings(port=0, admin_url=admin.url, admin_token=TOKEN), store=store)
-    await sg.start()
-    try:
-        async with aio_channel(sg.address) as ch, httpx.AsyncClient(base_url=admin.url, timeout=60) as c:
-            stub = sg_grpc.SafeguardServiceStub(ch)
-            db = make_db()
-            await upload(c, "checkpoint-dbs", "db", db_files(db, tmp_path / "db"), "production")
-            version = await upload(c, "calibrations", "fleet", cal_files(placeholder(0.9)), "monitor")
-            ids = [
-                (await run_episode(stub, steps_of(db, 40 + i, 40), calibration="fleet@monitor", mode=2))[0]
-                for i in range(3)
-            ]
-            # What a TIDE-only monitor session left in the history: the same meta, no slot scores.
-            rec = await store.history(ids[0])
-            old = dataclasses.replace(rec.meta, session_id="0" * 32)
-            opened = await store.create(old, b"")
-            at, summary = opened.version, opened.summary
-            for e in await store.history_trace(ids[0]):
-                summary = summary.after(failing=False, respawn=False, hold=False, tide=e.tide)
-                legacy = dataclasses.replace(e, progress_s=math.nan, change=math.nan)
-                at = await store.commit(old.session_id, Commit(at, 1, None, summary, e.step_index, legacy))
-            await store.archive(old.session_id)
-            for sid in [*ids, old.session_id]:
-                r = await c.put(f"/v1/sessions/history/{sid}/label", json={"label": "success"}, headers=AUTH)
-                assert r.status_code == 200, r.text
-            url = "/v1/calibrations/fleet/builds"
-            suite = {"detectors": ["progress"], "alpha_total": 0.5, "trim": 5}
-            r = await c.post(url, json={**suite, "sessions": [*ids, old.session_id]}, headers=AUTH)
-            assert r.status_code == 202, r.text
-            job = await wait_job(c, r.headers["location"])
-            assert job["status"] == "succeeded", job
-            assert "from 3 successful session(s)" in job["message"]
-            assert f"left out {old.session_id}: its trace lacks the progress clock" in job["message"]
-            r = await c.post(url, json={**suite, "sessions": [old.session_id]}, headers=AUTH)
-            assert r.status_code == 202, r.text
-            job = await wait_job(c, r.headers["location"])
-            assert job["status"] == "failed"
-            assert "lacks the progress clock" in job["message"]
-            r = await c.post(url, json={"sessions": [old.session_id], "alpha": 0.1, "trim": 5}, headers=AUTH)
-            assert r.status_code == 202, r.text
-            assert (await wait_job(c, r.headers["location"]))["status"] == "succeeded"
-            versions = (await c.get("/v1/calibrations/fleet/versions")).json()["versions"]
-            assert len(versions) == 3  # the placeholder and two jobs' versions; the failed one stored nothing
-            assert version in {v["version"] for v in versions}
-    finally:
-        await sg.stop(0)
-        admin.stop()
+    async with servers(tmp_path, store=store) as f:
+        stub, c, db = f.stub, f.http, make_db()
+        version = await upload(c, "calibrations", "fleet", cal_files(placeholder(0.9)), "monitor")
+        ids = [
+            (await run_episode(stub, steps_of(db, 40 + i, 40), calibration="fleet@monitor", mode=2))[0]
+            for i in range(3)
+        ]
+        # What a TIDE-only monitor session left in the history: the same meta, no slot scores.
+        rec = await store.history(ids[0])
+        old = dataclasses.replace(rec.meta, session_id="0" * 32)
+        opened = await store.create(old, b"")
+        at, summary = opened.version, opened.summary
+        for e in await store.history_trace(ids[0]):
+            summary = summary.after(failing=False, respawn=False, hold=False, tide=e.tide)
+            legacy = dataclasses.replace(e, progress_s=math.nan, change=math.nan)
+            at = await store.commit(old.session_id, Commit(at, 1, None, summary, e.step_index, legacy))
+        await store.archive(old.session_id)
+        for sid in [*ids, old.session_id]:
+            r = await c.put(f"/v1/sessions/history/{sid}/label", json={"label": "success"}, headers=AUTH)
+            assert r.status_code == 200, r.text
+        url = "/v1/calibrations/fleet/builds"
+        suite = {"detectors": ["progress"], "alpha_total": 0.5, "trim": 5}
+        r = await c.post(url, json={**suite, "sessions": [*ids, old.session_id]}, headers=AUTH)
+        assert r.status_code == 202, r.text
+        job = await wait_job(c, r.headers["location"])
+        assert job["status"] == "succeeded", job
+        assert "from 3 successful session(s)" in job["message"]
+        assert f"left out {old.session_id}: its trace lacks the progress clock" in job["message"]
+        r = await c.post(url, json={**suite, "sessions": [old.session_id]}, headers=AUTH)
+        assert r.status_code == 202, r.text
+        job = await wait_job(c, r.headers["location"])
+        assert job["status"] == "failed"
+        assert "lacks the progress clock" in job["message"]
+        r = await c.post(url, json={"sessions": [old.session_id], "alpha": 0.1, "trim": 5}, headers=AUTH)
+        assert r.status_code == 202, r.text
+        assert (await wait_job(c, r.headers["location"]))["status"] == "succeeded"
+        versions = (await c.get("/v1/calibrations/fleet/versions")).json()["versions"]
+        assert len(versions) == 3  # the placeholder and two jobs' versions; the failed one stored nothing
+        assert version in {v["version"] for v in versions}
