@@ -211,8 +211,8 @@ def gate(args: argparse.Namespace) -> dict[str, object]:
     test_change = [changes(r) for r in tests]
     widths: dict[str, object] = {}
     for steps in args.widths:
-        maxima = [np.nanmax(np.where(mask(r, steps), c, np.nan)[5:]) for r, c in zip(cal, cal_change, strict=True)
-                  if mask(r, steps)[5:].any()]  # fmt: skip
+        gated = [np.where(mask(r, steps), c, np.nan)[5:] for r, c in zip(cal, cal_change, strict=True)]
+        maxima = [np.nanmax(g) for g in gated if np.isfinite(g).any()]
         thr = float(max(maxima))
         delays = []
         for r, c in zip(tests, test_change, strict=True):
