@@ -15,7 +15,7 @@ from pydantic import ValidationError
 from services.common.logging import configure_logging
 from services.safeguard.server import create_server
 from services.safeguard.settings import SafeguardSettings
-from services.safeguard.workers import run_workers
+from services.safeguard.workers import exit_with_supervisor, run_workers
 
 
 async def _serve(settings: SafeguardSettings) -> None:
@@ -42,6 +42,7 @@ def _settings() -> SafeguardSettings:
 def main() -> None:
     settings = _settings()
     configure_logging(settings.log_level, json_format=settings.log_json)
+    exit_with_supervisor()  # a worker of a supervisor: dies with it (a no-op otherwise)
     if settings.workers > 1:
         raise SystemExit(run_workers(settings))
     asyncio.run(_serve(settings))

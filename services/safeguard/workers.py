@@ -31,13 +31,27 @@ log = logging.getLogger(__name__)
 _MAX_RESTARTS_PER_MINUTE = 5
 
 
-def _exit_with_supervisor() -> None:
-    """In the worker, before it runs: SIGTERM when the supervisor dies, even by SIGKILL, so that
-    no worker outlives it serving a port nobody manages (Linux ``PR_SET_PDEATHSIG``)."""
+# Set by the supervisor in each worker's environment: the supervisor's pid.
+SUPERVISOR_PID_ENV = "_REWIND_SAFEGUARD_SUPERVISOR_PID"
+
+
+def exit_with_supervisor() -> None:
+    """In a worker, first thing after it starts: SIGTERM when the supervisor dies, even by SIGKILL,
+    so that no worker outlives it serving a port nobody manages (Linux ``PR_SET_PDEATHSIG``).
+
+    The worker arms this itself rather than through ``Popen(preexec_fn=...)``: Python code between
+    fork and exec in a process with threads (gRPC's) can deadlock or abort the child. A supervisor
+    that died before the worker armed it is seen as a changed parent, and the worker exits."""
+    supervisor = os.environ.get(SUPERVISOR_PID_ENV)
+    if supervisor is None:
+        return
     import ctypes
 
     pr_set_pdeathsig = 1
     ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
+    if os.getppid() != int(supervisor):
+        log.error("safeguard worker: its supervisor is gone; exiting")
+        raise SystemExit(1)
 
 
 def reserve_port(host: str) -> socket.socket:
@@ -55,6 +69,7 @@ def worker_env(settings: SafeguardSettings, port: int, index: int) -> dict[str, 
     env["REWIND_SAFEGUARD_WORKERS"] = "1"
     env["REWIND_SAFEGUARD_PORT"] = str(port)
     env["REWIND_SAFEGUARD_REUSE_PORT"] = "true"
+    env[SUPERVISOR_PID_ENV] = str(os.getpid())
     if settings.metrics_port is not None:
         env["REWIND_SAFEGUARD_METRICS_PORT"] = str(
             settings.metrics_port + index if settings.metrics_port else 0
@@ -79,7 +94,6 @@ def run_workers(settings: SafeguardSettings) -> int:
         return subprocess.Popen(
             [sys.executable, "-m", "services.safeguard"],
             env=worker_env(settings, port, index),
-            preexec_fn=_exit_with_supervisor,
         )
 
     procs: dict[int, subprocess.Popen[bytes]] = {}

@@ -36,27 +36,34 @@ class LoopThread:
         self.loop.close()
 
 
-def _die_with_parent() -> None:
-    """In the child: SIGKILL it when the test process dies, even by pytest-timeout's os._exit
-    (no service outlives a test run)."""
-    import ctypes
-
-    pr_set_pdeathsig = 1
-    ctypes.CDLL("libc.so.6", use_errno=True).prctl(pr_set_pdeathsig, signal.SIGKILL)
+# The child arms its own death signal, after exec: ``Popen(preexec_fn=...)`` runs Python between
+# fork and exec, which in this multi-threaded test process (gRPC's threads) can abort the child
+# (CI once saw one die by SIGABRT before it started). A parent that died before the child armed it is
+# seen as a changed parent pid.
+_BOOT = (
+    "import ctypes, os, runpy, signal, sys; "
+    "ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL); "  # PR_SET_PDEATHSIG
+    "os.getppid() == int(sys.argv[2]) or os._exit(3); "
+    "module = sys.argv[1]; del sys.argv[1:3]; "
+    "runpy.run_module(module, run_name='__main__', alter_sys=True)"
+)
 
 
 class ServiceProcess:
     """``python -m services.<name>`` with JSON logs; ``address`` from its "grpc server listening"
-    record (the port is 0: the OS picks). ``stop()`` SIGTERMs, ``kill()`` SIGKILLs."""
+    record (the port is 0: the OS picks). ``stop()`` SIGTERMs, ``kill()`` SIGKILLs. The child is
+    SIGKILLed when the test process dies, even by pytest-timeout's ``os._exit``: no service outlives
+    a test run."""
 
     def __init__(self, module: str, env: dict[str, str]) -> None:
         self.module = module
         full = {**os.environ, **env}
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", module], cwd=REPO, env=full, stderr=subprocess.PIPE, text=True,
-            preexec_fn=_die_with_parent,
+            [sys.executable, "-c", _BOOT, module, str(os.getpid())], cwd=REPO, env=full,
+            stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
         self.records: list[dict[str, Any]] = []
+        self.other_lines: list[str] = []  # what it printed that is not a JSON log record
         self.address = self._wait_listening()
 
     def _wait_listening(self) -> str:
@@ -65,12 +72,15 @@ class ServiceProcess:
             try:
                 record = json.loads(line)
             except json.JSONDecodeError:
+                self.other_lines.append(line.rstrip())
                 continue
             self.records.append(record)
             if record.get("msg") == "grpc server listening":
                 threading.Thread(target=self._drain, daemon=True).start()
                 return str(record["address"])
-        raise RuntimeError(f"{self.module} exited with {self.proc.wait()} before listening")
+        said = "\n".join(self.other_lines[-30:])
+        code = self.proc.wait()
+        raise RuntimeError(f"{self.module} exited with {code} before listening; it printed:\n{said}")
 
     def _drain(self) -> None:
         # Keep reading: a full pipe would block the service on its next log line.
