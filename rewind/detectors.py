@@ -15,6 +15,12 @@ flagged by any of them with probability <= alpha_total.
 - ``change``: the cosine distance between consecutive encoder features, 1 - cos(f_t, f_{t-1}).
   An object teleported, pushed or taken away moves the feature in one step by far more than the
   robot's own motion does, so a disturbance is caught within a step or two.
+- ``grip``: how far a gripper's measured position moved in one step (m, the largest over the
+  grippers) while no gripper command has moved within its own, shorter gate window. A held object that is
+  pulled out or slips lets the fingers close under a constant command; an object pushed into
+  open fingers moves them. A policy's feature may barely see it (a camera policy: the cube taken
+  from the hand changes a few pixels), the fingers do. Blind, like ``change``, while a gripper is
+  commanded to move: the robot's own grasps move the fingers by design.
 
 ``DetectorState`` is the online part (a few scalars and the previous unit feature), used alike
 by `rewind.safeguard.SafeguardSession` online and by the evaluation offline
@@ -40,10 +46,13 @@ class Detector(StrEnum):
     TIDE = "tide"
     PROGRESS = "progress"
     CHANGE = "change"
+    GRIP = "grip"
 
 
 # When several detectors fire on one step, the decision names them in this order.
-DETECTOR_ORDER = (Detector.CHANGE, Detector.PROGRESS, Detector.TIDE)
+DETECTOR_ORDER = (Detector.CHANGE, Detector.GRIP, Detector.PROGRESS, Detector.TIDE)
+# Detectors watched from ``change_from`` on (a short startup transient) rather than the trim.
+EARLY_DETECTORS = frozenset({Detector.CHANGE, Detector.GRIP})
 
 
 @dataclass(frozen=True, slots=True)
@@ -81,13 +90,17 @@ class DetectorSet:
 
     alpha_total: the episode-level false-alarm budget split across ``entries``.
     progress_margin: similarity gain that counts as progress. control_hz: converts steps to s.
-    gate_eps / gate_steps: the change score is blind while any gripper has moved by more than
-        gate_eps (m) within the last gate_steps steps: the robot's own grasps and releases move
-        the feature as much as a disturbance does. gate_position: the measured gripper position
+    gate_eps / gate_steps: the change and grip scores are blind while any gripper has moved by
+        more than gate_eps (m) within the last gate_steps steps: the robot's own grasps and
+        releases move the feature (and the fingers) as much as a disturbance does.
+        grip_gate_steps: the grip score's window, shorter: the fingers settle within a few steps
+        of their command's last move, while the feature keeps moving longer; a short window lets
+        it see an object pulled out right after the grasp. gate_position: the measured gripper
+        position
         counts as well as the command (off: the command alone, so a gripper forced open by
         something else is a disturbance, not the robot's doing).
-    change_from: the first step the change score was calibrated on and may alarm (-1: the
-        calibration's trim, as the other detectors). Its startup transient is a few steps, so it
+    change_from: the first step the change and grip scores were calibrated on and may alarm (-1:
+        the calibration's trim, as the other detectors). Its startup transient is a few steps, so it
         can watch the approach that the progress clock's trim still hides.
     progress_scale / change_scale: (S,) per-stage scales, or () for none. The stage is the slot
         whose similarity made the latest progress (the checkpoint being approached); a score is
@@ -106,6 +119,7 @@ class DetectorSet:
     change_from: int = -1
     progress_scale: tuple[float, ...] = ()
     change_scale: tuple[float, ...] = ()
+    grip_gate_steps: int = 4
 
     def __post_init__(self) -> None:
         for name in ("progress_scale", "change_scale"):
@@ -123,8 +137,11 @@ class DetectorSet:
             raise ValueError("progress_margin must be finite and >= 0")
         if not (math.isfinite(self.control_hz) and self.control_hz > 0):
             raise ValueError("control_hz must be finite and > 0")
-        if not (math.isfinite(self.gate_eps) and self.gate_eps >= 0) or self.gate_steps < 0:
-            raise ValueError("gate_eps and gate_steps must be >= 0")
+        if (
+            not (math.isfinite(self.gate_eps) and self.gate_eps >= 0)
+            or min(self.gate_steps, self.grip_gate_steps) < 0
+        ):
+            raise ValueError("gate_eps, gate_steps and grip_gate_steps must be >= 0")
         if self.change_from < -1:
             raise ValueError("change_from must be >= -1")
 
@@ -150,6 +167,7 @@ class DetectorSet:
             "change_from": self.change_from,
             "progress_scale": list(self.progress_scale),
             "change_scale": list(self.change_scale),
+            "grip_gate_steps": self.grip_gate_steps,
             "entries": [
                 {
                     "detector": e.detector.value,
@@ -194,6 +212,7 @@ class DetectorSet:
                 change_from=int(doc.get("change_from", -1)),
                 progress_scale=tuple(float(x) for x in doc.get("progress_scale", ())),
                 change_scale=tuple(float(x) for x in doc.get("change_scale", ())),
+                grip_gate_steps=int(doc.get("grip_gate_steps", 4)),
             )
         except (KeyError, TypeError) as exc:
             raise ValueError(f"malformed detectors: {exc!r}") from exc
@@ -326,6 +345,22 @@ def steady_mask(
     return out
 
 
+def grip_series(positions: npt.ArrayLike, steady: npt.NDArray[np.bool_], gripper_dims: Sequence[int]) -> F64:
+    """(T,) the grip score: the largest one-step move of any gripper's measured position (m), NaN
+    at step 0, where the gate is closed (``steady`` False) and without a gripper; as
+    `SafeguardSession` scores it online."""
+    pos = np.asarray(positions, dtype=np.float32)
+    t_total = pos.shape[0]
+    out = np.full(t_total, np.nan)
+    idx = np.asarray(gripper_dims, dtype=np.intp)
+    if idx.size == 0 or t_total < 2:
+        return out
+    # The float32 positions' differences in float64, as the session takes them online.
+    moved = np.abs(pos[1:, idx].astype(np.float64) - pos[:-1, idx].astype(np.float64)).max(axis=1)
+    out[1:] = np.where(steady[1:], moved, np.nan)
+    return out
+
+
 def score_series(
     features: npt.ArrayLike, templates: F32, *, control_hz: float, margin: float = 1e-3
 ) -> ScoreSeries:
@@ -381,10 +416,11 @@ def suite_scores(
     gate_position: bool = False,
     progress_scale: Sequence[float] = (),
     change_scale: Sequence[float] = (),
+    grip_gate_steps: int = 4,
 ) -> dict[Detector, F64]:
     """Per-step score of every detector on one plain rollout, as the online session alarms on
     them: progress and change divided by their stage's scale (when scales are given), the change
-    score NaN where the gripper gate blinds it."""
+    and grip scores NaN where the gripper gate blinds them."""
     s = score_series(record.features, templates, control_hz=control_hz, margin=margin)
     steady = steady_mask(
         record.positions,
@@ -395,13 +431,18 @@ def suite_scores(
         use_position=gate_position,
     )
     change = np.where(steady, s.change, np.nan)
+    grip_steady = steady_mask(
+        record.positions, record.actions, gripper_dims, eps=gate_eps, steps=grip_gate_steps,
+        use_position=gate_position,
+    )  # fmt: skip
+    grip = grip_series(record.positions, grip_steady, gripper_dims)
     prog = s.progress_s
     if progress_scale:
         prog = prog / np.asarray(progress_scale)[s.stage]
     if change_scale:
         change = change / np.asarray(change_scale)[s.stage]
     return {Detector.TIDE: np.asarray(record.tide, dtype=np.float64), Detector.PROGRESS: prog,
-            Detector.CHANGE: change}  # fmt: skip
+            Detector.CHANGE: change, Detector.GRIP: grip}  # fmt: skip
 
 
 def stage_scales(
@@ -435,6 +476,7 @@ def calibrate_suite(
     gate_steps: int = 15,
     gate_position: bool = False,
     change_from: int = 5,
+    grip_gate_steps: int = 4,
     per_stage: bool = False,
     fit_fraction: float = 0.5,
     progress_floor_s: float = 0.5,
@@ -486,13 +528,13 @@ def calibrate_suite(
     scores = [
         suite_scores(r, templates, control_hz=control_hz, gripper_dims=gripper_dims, margin=margin,
                      gate_eps=gate_eps, gate_steps=gate_steps, gate_position=gate_position,
-                     progress_scale=p_scale, change_scale=c_scale)
+                     progress_scale=p_scale, change_scale=c_scale, grip_gate_steps=grip_gate_steps)
         for r in records
     ]  # fmt: skip
     return suite_thresholds(
         scores, names, alpha_total=alpha_total, trim=trim, control_hz=control_hz, margin=margin,
         gate_eps=gate_eps, gate_steps=gate_steps, gate_position=gate_position, change_from=change_from,
-        progress_scale=p_scale, change_scale=c_scale,
+        progress_scale=p_scale, change_scale=c_scale, grip_gate_steps=grip_gate_steps,
     )  # fmt: skip
 
 
@@ -510,6 +552,7 @@ def suite_thresholds(
     change_from: int = 5,
     progress_scale: Sequence[float] = (),
     change_scale: Sequence[float] = (),
+    grip_gate_steps: int = 4,
 ) -> tuple[DetectorSet, DetectorThreshold]:
     """The thresholds step of `calibrate_suite`, from per-step scores already computed: one
     mapping per successful episode, each detector's (T,) series as the session alarms on it
@@ -528,13 +571,13 @@ def suite_thresholds(
     alpha = alpha_total / len(names)
     entries = []
     for det in names:
-        start = change_from if det is Detector.CHANGE else trim
+        start = change_from if det in EARLY_DETECTORS else trim
         maxima = episode_maxima([s[det] for s in scores], start)
         if maxima.size == 0:
             # No score to bound (e.g. the change score blinded by the gripper gate throughout).
             # Refused, as an infinite TIDE threshold is: any threshold here would be made up, and
             # either one silently off (+inf) or one that alarms on every score (0).
-            why = " (e.g. the gripper gate blinded it on every step)" if det is Detector.CHANGE else ""
+            why = " (e.g. the gripper gate blinded it on every step)" if det in EARLY_DETECTORS else ""
             raise ValueError(
                 f"{det.value}: no successful episode has a {det.value} score from step {start} on{why}; "
                 f"nothing to calibrate it on: leave {det.value} out of the detectors"
@@ -544,7 +587,7 @@ def suite_thresholds(
     tide = fit_threshold(Detector.TIDE, episode_maxima([s[Detector.TIDE] for s in scores], trim), tide_alpha)
     dset = DetectorSet(
         tuple(entries), alpha_total, margin, control_hz, gate_eps, gate_steps, gate_position, change_from,
-        tuple(progress_scale), tuple(change_scale),
+        tuple(progress_scale), tuple(change_scale), grip_gate_steps,
     )  # fmt: skip
     return dset, tide
 
@@ -584,7 +627,7 @@ def first_alarm_step(
             with np.errstate(invalid="ignore"):
                 f = scores[det][:t_total] > thresholds.threshold(det)
             first = (
-                thresholds.change_from if det is Detector.CHANGE and thresholds.change_from >= 0 else start
+                thresholds.change_from if det in EARLY_DETECTORS and thresholds.change_from >= 0 else start
             )
             f[:first] = False
             fired.append(f)

@@ -103,13 +103,16 @@ class Decision:
     step_index: 0-based control step within the episode.
     respawn: the plan, only on the step a respawn starts.
     reason: human-readable explanation ("" when nothing to say).
-    detector: which detectors fired this step, "+"-joined in the order change, progress, tide
-        ("" when none did).
+    detector: which detectors fired this step, "+"-joined in the order change, grip, progress,
+        tide ("" when none did).
     progress_s: seconds since the last slot progress (NaN without a DB or during a trajectory).
     change: the sudden-change score 1 - cos(f_t, f_{t-1}) (NaN when undefined).
     steady: the change score's gripper gate was open this step (no gripper moved within the
         calibration's gate window), i.e. ``change`` could alarm; what calibrating the change
         detector from a session's trace needs (False where the gate was not evaluated).
+    grip: the grip score, the largest one-step move of a gripper's measured position (m) while
+        no gripper command moved within the grip gate's window (NaN otherwise, or without a
+        previous position).
     """
 
     kind: DecisionKind
@@ -125,6 +128,7 @@ class Decision:
     progress_s: float = math.nan
     change: float = math.nan
     steady: bool = False
+    grip: float = math.nan
 
     def __post_init__(self) -> None:
         if self.kind is DecisionKind.UNSPECIFIED:
@@ -452,6 +456,8 @@ class SafeguardSession:
         s_count = max(1, self.n_slots)
         p_thr = math.inf if dets is None or self.n_slots == 0 else dets.threshold(Detector.PROGRESS)
         c_thr = math.inf if dets is None or self.n_slots == 0 else dets.threshold(Detector.CHANGE)
+        # The grip score needs no checkpoint DB: only the gripper's position and command.
+        self._grip_limit = math.inf if dets is None else dets.threshold(Detector.GRIP)
         p_scale = (
             np.ones(s_count) if dets is None or not dets.progress_scale else np.asarray(dets.progress_scale)
         )
@@ -468,6 +474,7 @@ class SafeguardSession:
         self._gate_eps = 1e-3 if dets is None else dets.gate_eps
         self._gate_steps = 15 if dets is None else dets.gate_steps
         self._gate_position = False if dets is None else dets.gate_position
+        self._grip_gate_steps = 4 if dets is None else dets.grip_gate_steps
         self._alarm_from = calibration.trim if config.alarm_from_step < 0 else config.alarm_from_step
         self._change_from = self._alarm_from
         if config.alarm_from_step < 0 and dets is not None and dets.change_from >= 0:
@@ -476,6 +483,7 @@ class SafeguardSession:
         self._grip = [int(i) for i in gripper]  # a list: scalar loops and fancy indexing alike
         self._prev_grip_pos: F32 = np.zeros(len(self._grip), dtype=np.float32)
         self._prev_grip_act: F32 = np.zeros(len(self._grip), dtype=np.float32)
+        self._grip_score = math.nan  # this step's, set by _note_motion
         self._max_step: F64 = max_step
         self._nan_sims: F32 = np.full(self.n_slots, np.nan, dtype=np.float32)
         self._nan_sims.setflags(write=False)
@@ -565,6 +573,7 @@ class SafeguardSession:
         if not self._has_start:
             self._start[...] = position
             self._has_start = True
+        self._grip_score = math.nan  # scored by _note_motion, on the steps that call it
 
         if self._phase is _Phase.HOLD:
             return self._finish(
@@ -623,6 +632,8 @@ class SafeguardSession:
         stage = self._det.stage
         if t >= self._change_from and change > self._change_limit[stage] and steady:
             fired = Detector.CHANGE.value
+        if t >= self._change_from and self._grip_score > self._grip_limit:  # NaN unless steady
+            fired = f"{fired}+{Detector.GRIP.value}" if fired else Detector.GRIP.value
         if t >= self._alarm_from:
             if progress_steps > self._progress_limit[stage]:
                 fired = f"{fired}+{Detector.PROGRESS.value}" if fired else Detector.PROGRESS.value
@@ -692,6 +703,10 @@ class SafeguardSession:
         for name in fired.split("+"):
             if name == Detector.CHANGE.value:
                 parts.append(f"change {change:.4g} > {self._change_limit[stage]:.4g}{where}")
+            elif name == Detector.GRIP.value:
+                parts.append(
+                    f"gripper moved {self._grip_score * 1000:.3g} mm in a step > {self._grip_limit * 1000:.3g} mm"
+                )
             elif name == Detector.PROGRESS.value:
                 limit = self._progress_limit[stage] / self.config.control_hz
                 parts.append(f"no progress for {progress_s:.2f} s > {limit:.2f} s{where}")
@@ -700,26 +715,31 @@ class SafeguardSession:
         return "; ".join(parts)
 
     def _note_motion(self, t: int, position: F32, action: F32) -> bool:
-        """Record gripper motion at step t; whether no gripper moved within the gate window.
+        """Record gripper motion at step t; whether no gripper moved within the gate window. Sets
+        the grip score (the largest one-step move of a gripper's position; NaN unless its own
+        gate window saw no command move and a previous position is known).
 
         Scalar Python for the one or two grippers of an arm: no array temporaries on the hot path.
         """
         prev_act, prev_pos = self._prev_grip_act, self._prev_grip_pos
         eps, check = self._gate_eps, self._has_prev_grip
         moved = False
+        grip = math.nan
         for j, i in enumerate(self._grip):
             a, p = float(action[i]), float(position[i])
-            if check and (
-                abs(a - float(prev_act[j])) > eps
-                or (self._gate_position and abs(p - float(prev_pos[j])) > eps)
-            ):
-                moved = True
+            if check:
+                dp = abs(p - float(prev_pos[j]))
+                if abs(a - float(prev_act[j])) > eps or (self._gate_position and dp > eps):
+                    moved = True
+                if not dp <= grip:  # the first gripper, or a larger move
+                    grip = dp
             prev_act[j] = a
             prev_pos[j] = p
         if self._grip:
             self._has_prev_grip = True
         if moved:
             self._last_motion = t
+        self._grip_score = grip if t - self._last_motion > self._grip_gate_steps else math.nan
         return t - self._last_motion > self._gate_steps
 
     def _start_target(self, t: int, fired: str) -> F32:
@@ -794,6 +814,7 @@ class SafeguardSession:
             progress_s=progress_s,
             change=change,
             steady=steady,
+            grip=self._grip_score,
         )
 
     def _respawn(

@@ -73,6 +73,7 @@ def main() -> int:
             SuiteRecord(tide_series(r.chunks, cal.tide), r.features, r.positions, r.actions), db.templates,
             control_hz=spec.control_hz, gripper_dims=piper_gripper_dims(spec.action_size),
             gate_eps=cal.detectors.gate_eps, gate_steps=cal.detectors.gate_steps, gate_position=cal.detectors.gate_position,
+            grip_gate_steps=cal.detectors.grip_gate_steps,
         )
         for r in test
     ]  # fmt: skip
@@ -81,10 +82,12 @@ def main() -> int:
     entries.setdefault(
         Detector.TIDE, DetectorThreshold(Detector.TIDE, cal.threshold, cal.alpha, cal.n_scores, cal.alpha)
     )
-    combos = [(d,) for d in DETECTOR_ORDER] + [
+    combos = [(d,) for d in DETECTOR_ORDER if d in entries] + [
         (Detector.CHANGE, Detector.PROGRESS),
         (Detector.CHANGE, Detector.PROGRESS, Detector.TIDE),
     ]
+    if Detector.GRIP in entries:  # a suite that holds it: with and without it
+        combos.append((Detector.CHANGE, Detector.GRIP, Detector.PROGRESS))
     det_rows = {}
     for combo in combos:
         dset = DetectorSet(tuple(entries[d] for d in combo), 0.05, control_hz=spec.control_hz)

@@ -96,7 +96,7 @@ class EpisodeRecord:
             "phases": np.asarray(self.phases, dtype=np.int64),
             "progress_s": np.asarray(self.progress_s, dtype=np.float64),
             "change": np.asarray(self.change, dtype=np.float64),
-            # which detector fired, per step: 0 none, bit 1 change, bit 2 progress, bit 4 tide
+            # which detector fired, per step: 0 none, bit 1 change, bit 2 progress, bit 4 tide, bit 8 grip
             "detector_bits": np.asarray([_detector_bits(d) for d in self.detectors], dtype=np.int8),
         }
 
@@ -106,7 +106,7 @@ class EpisodeRecord:
         (directory / f"{name}.json").write_text(json.dumps(self.summary(), indent=2))
 
 
-_DETECTOR_BITS = {"change": 1, "progress": 2, "tide": 4}
+_DETECTOR_BITS = {"change": 1, "progress": 2, "tide": 4, "grip": 8}
 
 
 def _detector_bits(names: str) -> int:

@@ -20,7 +20,7 @@ safeguard whose ``REWIND_SAFEGUARD_ARTIFACTS_DIR`` is ``<artifacts>`` (it reads
 threshold is infinite, for the monitor-mode sessions that record a robot's first episodes
 (a session needs a calibration to open; this one never alarms).
 
-With ``--detectors progress,change`` (any of tide, progress, change) and ``--db`` (the
+With ``--detectors progress,change`` (any of tide, progress, change, grip) and ``--db`` (the
 checkpoint DB the session will track, e.g. the recovery DB), it writes ``detectors.json``
 instead (and as ``calibration.json``): the product default's detector suite
 (`rewind.detectors`), each detector's threshold a split-conformal bound on the successes'
@@ -69,7 +69,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="directory for <mode>.json and calibration.json (e.g. artifacts/calibrations/NAME)",
     )
     parser.add_argument(
-        "--detectors", default=None, help="write detectors.json for these (tide,progress,change)"
+        "--detectors", default=None, help="write detectors.json for these (tide,progress,change,grip)"
     )
     parser.add_argument(
         "--db", type=Path, default=None, help="--detectors: the checkpoint DB the session tracks"

@@ -65,7 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     q = sub.add_parser("suite", parents=[common, pol], help="calibrate the product default's detector suite")
     q.add_argument("--calibration-episodes", type=int, default=60, help="successes from CALIBRATION_SEEDS")
-    q.add_argument("--detectors", default="progress,change")
+    q.add_argument("--detectors", default="progress,change,grip")
     q.add_argument("--alpha-total", type=float, default=0.05)
     q.add_argument("--trim", type=int, default=30)
     q.add_argument("--db", type=Path, default=None, help="default: <policy>/recovery_db")
@@ -129,6 +129,26 @@ def _merge(path: Path, key: str, value: object) -> None:
     doc = json.loads(path.read_text()) if path.exists() else {}
     doc[key] = value
     path.write_text(json.dumps(dict(sorted(doc.items())), indent=2, allow_nan=False) + "\n")
+
+
+def _keep_other_arms(path: Path, key: str, entry: dict[str, object], arms: Sequence[str]) -> None:
+    """A row re-run for some arms (``--arms``) keeps the other arms' results of the earlier run,
+    when that run had the same seeds and the same plain-policy outcome (so the arms still compare
+    on the same episodes); they are named in ``kept_from_earlier_run``. Otherwise they are dropped."""
+    if not path.exists():
+        return
+    prev = json.loads(path.read_text()).get(key)
+    if (
+        not isinstance(prev, dict)
+        or prev.get("seeds") != entry["seeds"]
+        or prev.get("baseline") != entry["baseline"]
+    ):
+        return
+    kept = [a for a in ARMS if a not in arms and a in prev]
+    for a in kept:
+        entry[a] = prev[a]
+    if kept:
+        entry["kept_from_earlier_run"] = kept
 
 
 def _clean(x: float | None) -> float | None:
@@ -624,6 +644,7 @@ def _success(args: argparse.Namespace) -> int:
                 pick = next((e for e in eps if e.respawns and e.success), None)
                 if pick is not None:
                     example = (cond, pick)
+        _keep_other_arms(args.out / "success.json", f"{key}/{cond}", entry, arms)
         _merge(args.out / "success.json", f"{key}/{cond}", entry)
     lines += [
         "",

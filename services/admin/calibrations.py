@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rewind.conformal import Calibration, CalibrationMode, calibrate, conformal_rank, suite_calibration
-from rewind.detectors import Detector, suite_thresholds
+from rewind.detectors import EARLY_DETECTORS, Detector, suite_thresholds
 from services.admin.builds import BuildFailed, BuildRejected
 from services.safeguard.model import HistoryRecord, Label, TraceEntry, TraceKind
 
@@ -62,6 +62,7 @@ class Scoring:
     gate_eps: float
     gate_steps: int
     gate_position: bool
+    grip_gate_steps: int = 4
 
     def key(self, *, suite: bool) -> tuple[object, ...]:
         """What must be equal across a job's sessions (the detector settings only for a suite)."""
@@ -70,7 +71,8 @@ class Scoring:
             self.policy_digest, tuple(float(x) for x in t.action_scale), t.step_decay, t.ema,
             t.aggregation.value, t.n_execute, t.ensemble_m, self.statistic.chunk_size, self.control_hz,
         )  # fmt: skip
-        return (*tide, self.margin, self.gate_eps, self.gate_steps, self.gate_position) if suite else tide
+        suite_key = (self.margin, self.gate_eps, self.gate_steps, self.gate_position, self.grip_gate_steps)
+        return (*tide, *suite_key) if suite else tide
 
     def describe(self) -> str:
         t = self.statistic.tide
@@ -92,6 +94,7 @@ def scoring_of(rec: HistoryRecord, pinned: Calibration) -> Scoring:
         gate_eps=1e-3 if dets is None else dets.gate_eps,
         gate_steps=15 if dets is None else dets.gate_steps,
         gate_position=False if dets is None else dets.gate_position,
+        grip_gate_steps=4 if dets is None else dets.grip_gate_steps,
     )
 
 
@@ -298,7 +301,7 @@ def calibrate_from_traces(
     used: list[str] = []
     source: list[int] = []  # positions in plan.sessions: the request's record names them
     left_out = list(plan.left_out)
-    needs_gate = Detector.CHANGE in req.detectors
+    needs_gate = Detector.CHANGE in req.detectors or Detector.GRIP in req.detectors
     # `rewind calibrate --detectors` scores every step of a record from its feature: so must a trace.
     needs_tracker = any(d is not Detector.TIDE for d in req.detectors)
     for i, (sid, steps) in enumerate(zip(plan.sessions, plan.steps, strict=True)):
@@ -324,6 +327,8 @@ def calibrate_from_traces(
             s[Detector.CHANGE] = np.array(
                 [e.change if e.steady else math.nan for e in trace], dtype=np.float64
             )
+            # NaN wherever the gate was closed already (and in traces from before it was kept).
+            s[Detector.GRIP] = np.array([e.grip for e in trace], dtype=np.float64)
         series.append(s)
         used.append(sid)
         source.append(i)
@@ -348,7 +353,7 @@ def calibrate_from_traces(
             assert req.alpha_total is not None
             alpha = req.per_score_alpha
             for det in req.detectors:
-                start = req.change_from if det is Detector.CHANGE else req.trim
+                start = req.change_from if det in EARLY_DETECTORS else req.trim
                 n_det = sum(bool(np.isfinite(s[det][start:]).any()) for s in series)
                 if n_det == 0:
                     raise BuildFailed(
@@ -363,6 +368,7 @@ def calibrate_from_traces(
                 series, req.detectors, alpha_total=req.alpha_total, trim=req.trim,
                 control_hz=sc.control_hz, margin=sc.margin, gate_eps=sc.gate_eps,
                 gate_steps=sc.gate_steps, gate_position=sc.gate_position, change_from=req.change_from,
+                grip_gate_steps=sc.grip_gate_steps,
             )  # fmt: skip
             cal = suite_calibration(
                 dset,

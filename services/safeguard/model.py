@@ -163,6 +163,8 @@ class TraceEntry:
     steady: whether the change score's gripper gate was open (the change score could alarm):
         a fleet calibration of the change detector scores only such steps. None in entries
         written before it was kept.
+    grip: the grip score this step (NaN where undefined, and in entries written before it was
+        kept).
     """
 
     step_index: int
@@ -182,6 +184,7 @@ class TraceEntry:
     rung: int = 0
     event: str = ""
     steady: bool | None = None
+    grip: float = math.nan
 
     def to_json(self) -> str:
         return json.dumps(
@@ -203,6 +206,7 @@ class TraceEntry:
                 self.rung,
                 self.event,
                 self.steady,
+                json_number(self.grip),
             ],
             separators=(",", ":"),
             allow_nan=False,
@@ -227,6 +231,7 @@ class TraceEntry:
                     self.unix_ms,
                     self.progress_s,
                     self.change,
+                    self.grip,
                     self.respawn_slot,
                     self.respawn_steps,
                     self.rung,
@@ -242,15 +247,21 @@ class TraceEntry:
     @classmethod
     def from_stored(cls, data: bytes) -> TraceEntry:
         """An entry as a store keeps it: `to_bytes` form, or the JSON of older records."""
-        if not data or data[0] != _TRACE_MAGIC:
+        if not data or data[0] not in _TRACE_HEADS:
             return cls.from_json(data)
-        if len(data) < _TRACE_HEAD.size:
+        head = _TRACE_HEADS[data[0]]
+        if len(data) < head.size:
             raise ValueError(f"trace entry too short ({len(data)} bytes)")
-        (_, step, kind, tide, threshold, failing, unix_ms, progress_s, change, slot, steps, rung,
-         steady, n, *lengths) = _TRACE_HEAD.unpack_from(data)  # fmt: skip
+        if data[0] == _TRACE_MAGIC:
+            (_, step, kind, tide, threshold, failing, unix_ms, progress_s, change, grip, slot, steps,
+             rung, steady, n, *lengths) = head.unpack_from(data)  # fmt: skip
+        else:  # written before the grip score was kept
+            (_, step, kind, tide, threshold, failing, unix_ms, progress_s, change, slot, steps, rung,
+             steady, n, *lengths) = head.unpack_from(data)  # fmt: skip
+            grip = math.nan
         if steady not in _STEADY_VALUE:
             raise ValueError(f"trace entry has a bad gate code {steady}")
-        off = _TRACE_HEAD.size
+        off = head.size
         if len(data) != off + 4 * n + sum(lengths):
             raise ValueError("trace entry length does not match its header")
         sims = struct.unpack_from(f"<{n}f", data, off)
@@ -262,7 +273,7 @@ class TraceEntry:
         reason, detector, slot_name, event = texts
         return cls(
             step, TraceKind(kind), tide, threshold, bool(failing), sims, unix_ms, reason, detector,
-            progress_s, change, slot, slot_name, steps, rung, event, _STEADY_VALUE[steady],
+            progress_s, change, slot, slot_name, steps, rung, event, _STEADY_VALUE[steady], grip,
         )  # fmt: skip
 
     @classmethod
@@ -275,6 +286,7 @@ class TraceEntry:
             fields[9:16] if len(fields) >= 16 else (None, None, -2, "", 0, 0, "")
         )
         steady = fields[16] if len(fields) > 16 else None  # entries written before the gate was kept
+        grip = fields[17] if len(fields) > 17 else None  # ... and before the grip score was
         return cls(
             int(step),
             TraceKind(int(kind)),
@@ -293,15 +305,19 @@ class TraceEntry:
             int(rung),
             str(event),
             None if steady is None else bool(steady),
+            _unnum(grip),
         )
 
 
 # The first byte of a binary trace entry: JSON entries (older records) start with "[".
-_TRACE_MAGIC = 0xB1
-# magic, step_index, kind, tide, threshold, failing, unix_ms, progress_s, change, respawn_slot,
-# respawn_steps, rung, the gate (0 closed, 1 open, 2 unknown), number of similarities, then the
-# byte lengths of the four strings.
-_TRACE_HEAD = struct.Struct("<BqBdd?qddiiiBHHHHH")
+_TRACE_MAGIC = 0xB2
+# magic, step_index, kind, tide, threshold, failing, unix_ms, progress_s, change, grip,
+# respawn_slot, respawn_steps, rung, the gate (0 closed, 1 open, 2 unknown), number of
+# similarities, then the byte lengths of the four strings.
+_TRACE_HEAD = struct.Struct("<BqBdd?qdddiiiBHHHHH")
+# Entries written before the grip score was kept: the same without it (read, never written).
+_TRACE_MAGIC_V1 = 0xB1
+_TRACE_HEADS = {_TRACE_MAGIC: _TRACE_HEAD, _TRACE_MAGIC_V1: struct.Struct("<BqBdd?qddiiiBHHHHH")}
 _STEADY_CODE: dict[bool | None, int] = {False: 0, True: 1, None: 2}
 _STEADY_VALUE: dict[int, bool | None] = {v: k for k, v in _STEADY_CODE.items()}
 
@@ -378,6 +394,7 @@ def event_fields(entry: TraceEntry, session_id: str) -> dict[str, object]:
         "threshold": json_number(entry.threshold),
         "progress_s": json_number(entry.progress_s),
         "change_score": json_number(entry.change),
+        "grip_score": json_number(entry.grip),
         "target_slot": entry.respawn_slot if entry.respawn_slot > -2 else None,
         "target_slot_name": entry.respawn_slot_name or None,
         "trajectory_steps": entry.respawn_steps or None,

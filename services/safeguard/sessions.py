@@ -729,6 +729,7 @@ class SessionManager:
             rung=live.core.ladder_rung if plan is not None else 0,
             event=self._event(live, decision, fallback),
             steady=decision.steady,
+            grip=decision.grip,
         )
         commit = Commit(live.version, live.epoch, state, summary, step_index, trace)
         try:

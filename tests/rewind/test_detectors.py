@@ -16,6 +16,7 @@ from rewind.detectors import (
     calibrate_suite,
     first_alarm_step,
     fit_threshold,
+    grip_series,
     score_series,
     steady_mask,
     suite_scores,
@@ -159,6 +160,88 @@ def test_the_decision_says_whether_the_gate_was_open_as_the_offline_mask() -> No
     assert steady == offline.tolist()
     assert not all(steady)
     assert any(steady)
+
+
+def _with_grip(dets: DetectorSet, grip_m: float) -> DetectorSet:
+    g = DetectorThreshold(Detector.GRIP, grip_m, 0.02, 40, 0.02)
+    return DetectorSet((*dets.entries, g), dets.alpha_total, control_hz=HZ, gate_steps=3, grip_gate_steps=2)
+
+
+def _grip_run() -> tuple[list[float], list[float]]:
+    """Commanded gripper and measured gripper per step: the robot closes the gripper at steps 4..7
+    (the command moves; the fingers follow and stop on the object at 0.03 m), then holds; at
+    step 16 the object is pulled out and the fingers close further under the same command."""
+    command = [0.05] * 4 + [0.04, 0.03, 0.02, 0.0] + [0.0] * 22
+    measured = [0.05] * 4 + [0.045, 0.035, 0.03, 0.03] + [0.03] * 8 + [0.012, 0.002] + [0.0] * 12
+    return command, measured
+
+
+def test_the_grip_score_matches_offline_and_sees_the_object_pulled_from_the_hand() -> None:
+    feats, _, _ = _trace()
+    command, measured = _grip_run()
+    dets = _with_grip(detset(progress_s=100.0, change=100.0), 1.0)  # never alarms: raw scores
+    s = SafeguardSession(cfg(), suite_cal(dets), db3())
+    online, executed = [], []
+    for t in range(feats.shape[0]):
+        d = s.step(chunk(0.0, g=command[t]), feats[t], pos(0.0, g=measured[t]))
+        assert d.kind is DecisionKind.ACT
+        online.append(d.grip)
+        executed.append(d.action)
+    positions = np.stack([pos(0.0, g=m) for m in measured])
+    steady = steady_mask(positions, np.stack(executed), (2,), eps=1e-3, steps=2)  # the grip gate's window
+    offline = grip_series(positions, steady, (2,))
+    np.testing.assert_array_equal(np.isnan(offline), np.isnan(online))
+    np.testing.assert_allclose(offline, online, equal_nan=True)
+    # The robot's own closing (the executed command moves at 4..10, the grip gate stays shut 2
+    # more steps) is not scored; nor is step 0 (no previous position).
+    assert np.isnan(online[4:13]).all()
+    assert math.isnan(online[0])
+    assert not np.isnan(online[13:]).any()
+    assert online[16] == pytest.approx(0.018, abs=1e-6)  # the object pulled out: 18 mm at once
+    assert np.nanmax(np.delete(np.asarray(online), [16, 17, 18])) < 1e-6  # nothing else moved
+    # Offline and online name the same first alarm.
+    rec = SuiteRecord(np.zeros(feats.shape[0]), feats, positions, np.stack(executed))
+    sc = suite_scores(rec, db3().templates, control_hz=HZ, gripper_dims=(2,), gate_steps=3, grip_gate_steps=2)
+    np.testing.assert_allclose(sc[Detector.GRIP], offline, equal_nan=True)
+    t, which = first_alarm_step(sc, _with_grip(detset(progress_s=100.0, change=100.0), 0.005), start=0)
+    assert (t, which) == (16, "grip")
+
+
+def test_grip_alarms_on_the_step_the_fingers_move_under_a_steady_command() -> None:
+    feats, _, _ = _trace()
+    command, measured = _grip_run()
+    s = SafeguardSession(cfg(), suite_cal(_with_grip(detset(progress_s=100.0, change=100.0), 0.005)), db3())
+    for t in range(16):
+        d = s.step(chunk(0.0, g=command[t]), feats[t], pos(0.0, g=measured[t]))
+        assert d.kind is DecisionKind.ACT, (t, d.reason)
+    d = s.step(chunk(0.0, g=command[16]), feats[16], pos(0.0, g=measured[16]))
+    assert d.kind is DecisionKind.RESPAWN
+    assert d.detector == "grip"
+    assert "gripper moved 18 mm in a step > 5 mm" in d.reason
+    # The same finger motion while the gripper is being commanded is the robot's own grasp.
+    s = SafeguardSession(cfg(), suite_cal(_with_grip(detset(progress_s=100.0, change=100.0), 0.005)), db3())
+    for t in range(8):
+        d = s.step(chunk(0.0, g=command[t]), feats[t], pos(0.0, g=measured[t]))
+        assert d.kind is DecisionKind.ACT, (t, d.reason)
+        assert math.isnan(d.grip) == (t == 0 or t >= 4)
+
+
+def test_a_calibration_with_grip_round_trips_and_older_files_still_load(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    feats, _, _ = _trace()
+    command, measured = _grip_run()
+    positions = np.stack([pos(0.0, g=m) for m in measured])
+    actions = np.stack([pos(0.0, g=c) for c in command])
+    recs = [SuiteRecord(np.zeros(feats.shape[0]), feats, positions, actions)] * 3
+    dset, _ = calibrate_suite(
+        recs, db3().templates, ["progress", "change", "grip"], alpha_total=0.06, trim=0, control_hz=HZ,
+        gripper_dims=(2,), gate_steps=3, grip_gate_steps=2,
+    )  # fmt: skip
+    assert dset.grip_gate_steps == 2
+    assert dset.names == ("progress", "change", "grip")
+    assert dset.threshold(Detector.GRIP) == pytest.approx(0.018, abs=1e-6)  # the largest of 3
+    back = DetectorSet.from_dict(json.loads(dset.to_json()))
+    assert back == dset
+    assert detset().threshold(Detector.GRIP) == math.inf  # a suite without it never grip-alarms
 
 
 def test_calibrate_suite_and_json_round_trip(tmp_path) -> None:  # type: ignore[no-untyped-def]

@@ -279,6 +279,7 @@ class Decision(_message.Message):
     DETECTOR_FIELD_NUMBER: _builtins.int
     PROGRESS_S_FIELD_NUMBER: _builtins.int
     CHANGE_SCORE_FIELD_NUMBER: _builtins.int
+    GRIP_SCORE_FIELD_NUMBER: _builtins.int
     kind: Global___DecisionKind.ValueType
     tide: _builtins.float
     """TIDE of this step in the policy's normalized action space. NaN where it is undefined: at
@@ -299,15 +300,22 @@ class Decision(_message.Message):
     reason: _builtins.str
     """Why a HOLD or RESPAWN happened; empty for a plain ACT."""
     detector: _builtins.str
-    """Which detectors fired this step, "+"-joined in the order "change", "progress", "tide"
-    (e.g. "change+progress"); empty when none did. "change": the step-to-step jump of the encoder
-    feature beyond its calibrated bound (a disturbance); "progress": too long since any checkpoint
-    slot's similarity last reached a new high (a stall); "tide": the paper's chunk disagreement.
+    """Which detectors fired this step, "+"-joined in the order "change", "grip", "progress",
+    "tide" (e.g. "change+progress"); empty when none did. "change": the step-to-step jump of the
+    encoder feature beyond its calibrated bound (a disturbance); "grip": a gripper's measured
+    position moved in one step beyond its calibrated bound while no gripper command moved (a held
+    object pulled out or slipping); "progress": too long since any checkpoint slot's similarity
+    last reached a new high (a stall); "tide": the paper's chunk disagreement.
     """
     progress_s: _builtins.float
     """Seconds since the last slot progress (NaN without a checkpoint DB or during a trajectory)."""
     change_score: _builtins.float
     """The sudden-change score 1 - cos(f_t, f_{t-1}) (NaN when the previous step had no feature)."""
+    grip_score: _builtins.float
+    """The grip score: the largest one-step move (m) of a gripper's measured position while the
+    gripper gate is open (no gripper command moved within the calibration's window). NaN while
+    the gate is closed, on the first step, and on steps that score nothing (a HOLD).
+    """
     @_builtins.property
     def action(self) -> Global___Tensor:
         """(D,) float32 action to execute now (for HOLD: the current position)."""
@@ -343,10 +351,11 @@ class Decision(_message.Message):
         detector: _builtins.str = ...,
         progress_s: _builtins.float = ...,
         change_score: _builtins.float = ...,
+        grip_score: _builtins.float = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["action", b"action", "respawn", b"respawn", "timings", b"timings"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["action", b"action", "change_score", b"change_score", "detector", b"detector", "failing", b"failing", "kind", b"kind", "progress_s", b"progress_s", "reason", b"reason", "respawn", b"respawn", "session_epoch", b"session_epoch", "slot_similarities", b"slot_similarities", "step_index", b"step_index", "threshold", b"threshold", "tide", b"tide", "timings", b"timings"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["action", b"action", "change_score", b"change_score", "detector", b"detector", "failing", b"failing", "grip_score", b"grip_score", "kind", b"kind", "progress_s", b"progress_s", "reason", b"reason", "respawn", b"respawn", "session_epoch", b"session_epoch", "slot_similarities", b"slot_similarities", "step_index", b"step_index", "threshold", b"threshold", "tide", b"tide", "timings", b"timings"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 

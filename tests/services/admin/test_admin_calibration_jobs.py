@@ -322,6 +322,17 @@ async def test_fleet_suite_calibration_equals_rewind_calibrate_detectors(
     assert offline.detectors is not None
     assert [e.n_scores for e in fleet_cal.detectors.entries] == [10, 10, 10]
     assert fleet_cal == offline
+    # This policy's actions have no gripper (3 values), so the traces hold no grip score: a suite
+    # asking for it fails with the reason, and stores nothing.
+    r = await c.post(
+        "/v1/calibrations/fleet/builds",
+        json={"sessions": ids, "detectors": ["progress", "grip"], "alpha_total": 0.3, "trim": 5},
+        headers=AUTH,
+    )
+    assert r.status_code == 202, r.text
+    job = await wait_job(c, r.headers["location"])
+    assert job["status"] == "failed", job
+    assert "no grip score" in job["message"], job
 
 
 async def test_monitor_sessions_calibrate_the_detector_suite_as_rewind_calibrate_detectors(

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import json
 import math
 import signal
 
@@ -108,3 +109,33 @@ def test_binary_trace_entry_round_trips_and_json_entries_still_load() -> None:
         kept = dataclasses.replace(entry, steady=steady)
         assert TraceEntry.from_stored(kept.to_bytes()).steady is steady
         assert TraceEntry.from_stored(kept.to_json().encode()).steady is steady
+
+
+def test_the_grip_score_is_kept_and_entries_written_before_it_still_load() -> None:
+    import struct
+
+    entry = TraceEntry(
+        step_index=7, kind=TraceKind.ACT, tide=0.1, threshold=0.5, failing=True, similarities=(0.5,),
+        unix_ms=1_700_000_000_000, reason="gripper moved", detector="grip", progress_s=0.2, change=0.01,
+        steady=True, grip=0.018,
+    )  # fmt: skip
+    assert TraceEntry.from_stored(entry.to_bytes()).grip == 0.018
+    assert TraceEntry.from_stored(entry.to_json().encode()).grip == 0.018
+    nan = dataclasses.replace(entry, grip=math.nan)
+    assert math.isnan(TraceEntry.from_stored(nan.to_bytes()).grip)
+    assert math.isnan(TraceEntry.from_stored(nan.to_json().encode()).grip)
+    # A binary entry of the layout before the grip score (magic 0xB1): everything else reads
+    # back, the grip score is unknown (NaN).
+    texts = [t.encode() for t in (entry.reason, entry.detector, "", "")]
+    head = struct.pack(
+        "<BqBdd?qddiiiBHHHHH", 0xB1, 7, 1, 0.1, 0.5, True, 1_700_000_000_000, 0.2, 0.01, -2, 0, 0, 1, 1,
+        *(len(t) for t in texts),
+    )  # fmt: skip
+    old = TraceEntry.from_stored(head + struct.pack("<f", 0.5) + b"".join(texts))
+    assert (old.step_index, old.detector, old.change, old.steady, old.similarities) == (
+        7, "grip", 0.01, True, (0.5,),
+    )  # fmt: skip
+    assert math.isnan(old.grip)
+    # A JSON entry from before the grip score: 17 fields.
+    fields = json.loads(entry.to_json())[:17]
+    assert math.isnan(TraceEntry.from_stored(json.dumps(fields).encode()).grip)

@@ -87,7 +87,12 @@ def same(decision: types_pb2.Decision, ref) -> None:
     assert (math.isnan(decision.tide) and math.isnan(ref.tide)) or decision.tide == ref.tide
     assert decision.failing == ref.failing
     assert decision.detector == ref.detector  # which detector fired travels on the wire
-    for wire, core in ((decision.progress_s, ref.progress_s), (decision.change_score, ref.change)):
+    scores = (
+        (decision.progress_s, ref.progress_s),
+        (decision.change_score, ref.change),
+        (decision.grip_score, ref.grip),
+    )
+    for wire, core in scores:
         assert (math.isnan(wire) and math.isnan(core)) or wire == pytest.approx(core)
     assert decision.step_index == ref.step_index  # the tests step 0, 1, 2, ...: the core's count too
 
@@ -124,6 +129,34 @@ async def test_evaluate_lifecycle_matches_the_core(safeguard, setup):
     with pytest.raises(grpc.aio.AioRpcError) as err:
         await safeguard.GetSession(sg_pb2.GetSessionRequest(session_id=opened.session_id), metadata=MD)
     assert err.value.code() == grpc.StatusCode.NOT_FOUND
+
+
+async def test_the_grip_score_travels_on_the_wire(tmp_path):
+    """A 7-dim arm (its gripper at index 6): the grip score the core computes reaches the client,
+    NaN while the gate is closed, the fingers' one-step move once the command holds still."""
+    arm = local_setup(tmp_path / "arm", DIGEST, chunk_size=8, action_dim=7, feature_dim=12)
+    server = create_server(SafeguardSettings(port=0, artifacts_dir=arm.root, auth_token=TOKEN))
+    await server.start()
+    steps = []
+    for t, (c, f, p) in enumerate(episode(arm, 40)):
+        c[:, 6] = 0.02  # the gripper command holds still
+        p[6] = 0.02 if t < 30 else 0.005  # the fingers close on nothing at step 30
+        steps.append((c, f, p))
+    ref = reference(arm, steps)
+    try:
+        async with aio_channel(server.address) as ch:
+            stub = sg_grpc.SafeguardServiceStub(ch)
+            sid = (await stub.OpenSession(open_req(), metadata=MD)).session_id
+            grips = []
+            for t, (c, f, p) in enumerate(steps):
+                d = (await stub.Evaluate(eval_req(sid, t, c, f, p), metadata=MD)).decision
+                same(d, ref[t])
+                grips.append(d.grip_score)
+    finally:
+        await server.stop(0)
+    assert grips[30] == pytest.approx(0.015)
+    assert math.isnan(grips[0])  # no previous position yet
+    assert all(g == 0.0 for g in grips[1:30])  # the command never moved: the gate is open
 
 
 def stream_req(sid: str, t: int, chunk, feature, proprio) -> sg_pb2.StreamEvaluateRequest:
