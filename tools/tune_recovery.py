@@ -1,8 +1,9 @@
 """Design comparisons for the product default, on tuning seeds only (500000 and up).
 
 Two parts: which detectors (balanced accuracy of every subset on unperturbed tuning rollouts),
-and which variant of the default (respawn target, change gate, per-stage scales, retry jitter)
-rescues most, per condition.
+and which variant of the default (respawn target, change gate, per-stage scales, retry jitter,
+the grip detector left out or given the change score's longer gate window) rescues most, per
+condition.
 
 These seeds are never used to calibrate, fit baselines or evaluate (`rewind.eval.records`): this
 script is where the default's choices (respawn target, detector set) were measured, and it writes
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -113,30 +115,36 @@ def main() -> int:
         n_success=n_cal, max_tries=20 * n_cal,
     )  # fmt: skip
     names = list(cal.detectors.names)
+    shipped = cal.detectors
 
-    def recalibrated(**kw: bool) -> Calibration:
+    def recalibrated(detectors: list[str] | None = None, **kw: bool | int) -> Calibration:
         return suite_calibration(
             cal_set,
             db,
             spec,
-            names,
-            alpha_total=cal.detectors.alpha_total,
+            names if detectors is None else detectors,
+            alpha_total=shipped.alpha_total,
             trim=cal.trim,
             tide=cal.tide,
-            **kw,
+            **kw,  # type: ignore[arg-type]
         )
 
-    variants: dict[str, tuple[Calibration, dict[str, object]]] = {
-        "default": (cal, {}),
-        "ladder": (cal, {"respawn_target": "ladder"}),
-        "gate_position": (recalibrated(gate_position=True), {}),
-        "per_stage": (recalibrated(per_stage=True), {}),
-        "retry_jitter": (cal, {"retry_jitter_rad": 0.1}),
+    # Each variant's calibration is made on first use (a recalibration takes a while).
+    variants: dict[str, tuple[Callable[[], Calibration], dict[str, object]]] = {
+        "default": (lambda: cal, {}),
+        "ladder": (lambda: cal, {"respawn_target": "ladder"}),
+        "gate_position": (lambda: recalibrated(gate_position=True), {}),
+        "per_stage": (lambda: recalibrated(per_stage=True), {}),
+        "retry_jitter": (lambda: cal, {"retry_jitter_rad": 0.1}),
     }
+    if "grip" in names:  # the grip detector left out, or with the change score's longer gate window
+        variants["no_grip"] = (lambda: recalibrated([n for n in names if n != "grip"]), {})
+        variants["grip_gate_15"] = (lambda: recalibrated(grip_gate_steps=shipped.gate_steps), {})
     chosen = [v.strip() for v in args.variants.split(",") if v.strip()]
     unknown = set(chosen) - set(variants)
     if unknown:
         raise SystemExit(f"--variants: unknown {sorted(unknown)}; have {sorted(variants)}")
+    made: dict[str, Calibration] = {}
     succ: dict[str, dict[str, object]] = {}
     for cond in [c.strip() for c in args.conditions.split(",") if c.strip()]:
         perts = condition_perturbations(task, cond, seeds)
@@ -149,7 +157,8 @@ def main() -> int:
                 plain[s] = r.meta.success
         row: dict[str, object] = {"plain": sum(plain.values())}
         for name in chosen:
-            vcal, over = variants[name]
+            make, over = variants[name]
+            vcal = made[name] if name in made else made.setdefault(name, make())
             config = SafeguardConfig(control_hz=spec.control_hz, **over)  # type: ignore[arg-type]
             session = SafeguardSession(config, vcal, db)
             eps = {}

@@ -235,6 +235,7 @@ def suite_calibration(
     tide: TideSettings,
     per_stage: bool = False,
     gate_position: bool = False,
+    grip_gate_steps: int = 4,
 ) -> Calibration:
     """A `Calibration` holding the detector suite, from successful rollout records (every step
     queried) and the checkpoint DB the session will track."""
@@ -249,6 +250,7 @@ def suite_calibration(
     dset, tide_thr = calibrate_suite(
         recs, db.templates, detectors, alpha_total=alpha_total, trim=trim, control_hz=spec.control_hz,
         gripper_dims=piper_gripper_dims(spec.action_size), per_stage=per_stage, gate_position=gate_position,
+        grip_gate_steps=grip_gate_steps,
     )  # fmt: skip
     return holding(
         dset,

@@ -131,6 +131,14 @@ def _merge(path: Path, key: str, value: object) -> None:
     path.write_text(json.dumps(dict(sorted(doc.items())), indent=2, allow_nan=False) + "\n")
 
 
+def _suite_names(path: Path) -> str:
+    """The detectors of a suite calibration, "+"-joined ("" for a TIDE-only calibration)."""
+    from rewind.conformal import Calibration
+
+    dets = Calibration.load(path).detectors
+    return "" if dets is None else "+".join(dets.names)
+
+
 def _keep_other_arms(path: Path, key: str, entry: dict[str, object], arms: Sequence[str]) -> None:
     """A row re-run for some arms (``--arms``) keeps the other arms' results of the earlier run,
     when that run had the same seeds and the same plain-policy outcome (so the arms still compare
@@ -268,10 +276,12 @@ def _detection(args: argparse.Namespace) -> int:
         cal, test, fit, tide=tide, chunk_size=spec.chunk_size, settings=settings, methods=methods
     )
     outcomes.update(_product_detection(args, policy, cal, test, tide, settings, outcomes))
-    entry = {
+    entry: dict[str, dict[str, object]] = {
         m: {k: _clean(v) if isinstance(v, float) else v for k, v in o.result.to_dict().items()}
         for m, o in outcomes.items()
     }
+    if "rewind" in entry:  # which detectors the product default's suite held in this run
+        entry["rewind"]["detectors"] = _suite_names(args.policy / "calibration" / "detectors.json")
     _merge(args.out / "detection.json", key, entry)
     n_fail = sum(not r.meta.success for r in test)
     lines = [
@@ -626,6 +636,9 @@ def _success(args: argparse.Namespace) -> int:
                 arm_entry["perturbation_fired"] = sum(1 for e in eps if e.perturbation_step is not None)
             entry[arm] = arm_entry
             if arm == "rewind":
+                arm_entry["detectors"] = (
+                    "+".join(session.calibration.detectors.names) if session.calibration.detectors else ""
+                )
                 entry["rescued"], entry["lost"] = rescued, lost
                 if cond != "none":
                     entry["median_alarm_delay_s"] = delay

@@ -34,8 +34,9 @@ measured, none is typed in. Per-policy details (thresholds, seeds, counts) are i
 `detection_*.md`, `success_*.md` and `ablations_*.md` files beside this one.
 
 **Two configurations, side by side.** `rewind` is the product default: the detector suite of
-each model's `calibration/detectors.json` (the progress clock and the sudden-change score,
-split-conformal on 60 successful rollouts, episode-level budget 0.05), respawns to the start
+each model's `calibration/detectors.json` (the progress clock, the sudden-change score and, in
+the suites calibrated since it exists, the grip score; split-conformal on 60 successful
+rollouts, episode-level budget 0.05), respawns to the start
 pose, tracker on the model's `recovery_db` (docs/recovery.md). `paper` / `paper_mode` is the
 paper's Algorithm 1 exactly: raw TIDE with a per-step conformal threshold (alpha 0.001), the
 latest peaked slot's snapshot, slot data kept, on the heuristic `checkpoint_db`.
@@ -115,6 +116,43 @@ def detection_section(det: dict[str, dict[str, object]]) -> list[str]:
             _f(r.get("mean_detection_delay_s")) if isinstance(r := row.get(m), dict) else "-" for m in methods
         ]
         lines.append(f"| {key} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
+
+
+# Every suite calibrated before the grip detector existed held these two (the entries written
+# then do not name their detectors).
+_SUITE_BEFORE_GRIP = "progress+change"
+
+
+def suite_section(det: dict[str, dict[str, object]], succ: dict[str, dict[str, object]]) -> list[str]:
+    """Which detectors the product default's suite held in each row's run, and which rows keep an
+    arm from an earlier run (``--arms``, same seeds and plain outcomes)."""
+    keys = sorted({*det, *(k.rsplit("/", 1)[0] for k in succ)})
+    if not keys:
+        return []
+    lines = [
+        "## The product default's suite per row",
+        "",
+        "Each row ran with the detectors its model's `calibration/detectors.json` held at the time "
+        "(docs/recovery.md); `*` marks a row whose `paper_mode` arm was kept from an earlier run on "
+        "the same seeds, with the same plain-policy outcomes.",
+        "",
+        "| task/policy | detection | unperturbed | hard suite | paper protocol |",
+        "|---|---|---|---|---|",
+    ]
+
+    def names(entry: object) -> str:
+        if not isinstance(entry, dict):
+            return "-"
+        return str(entry.get("detectors", _SUITE_BEFORE_GRIP)).replace("+", ", ")
+
+    for key in keys:
+        cells = [key, names(det.get(key, {}).get("rewind"))]
+        for cond in ("none", "perturb", "paper"):
+            row = succ.get(f"{key}/{cond}", {})
+            kept = "*" if "paper_mode" in row.get("kept_from_earlier_run", ()) else ""  # type: ignore[operator]
+            cells.append(names(row.get("rewind")) + kept)
+        lines.append("| " + " | ".join(cells) + " |")
     return [*lines, ""]
 
 
@@ -300,7 +338,10 @@ def write_readme(out: Path) -> Path:
     succ = _load(out / "success.json")
     (out / "figures").mkdir(parents=True, exist_ok=True)
     plot_success_bars(succ, out / "figures" / "success_bars.png")
-    parts = [HEADER, *targets_section(det, succ), *detection_section(det), *success_section(succ)]
+    parts = [
+        HEADER, *targets_section(det, succ), *suite_section(det, succ), *detection_section(det),
+        *success_section(succ),
+    ]  # fmt: skip
     parts += ["## Timing (paper Table IV)", ""]
     timing = out / "timing.md"
     parts += [
