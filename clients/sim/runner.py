@@ -53,7 +53,7 @@ class EpisodeRecord:
     detectors: list[str] = field(default_factory=list)
     success: bool = False
     perturbed_at_step: int | None = None
-    alarms: int = 0
+    alarms: int = 0  # onsets of flagged stretches (a step flagged after one that was not)
     respawns: int = 0
     holds: int = 0
     link_failures: int = 0
@@ -217,7 +217,10 @@ def run_episode(
         record.change.append(decision.change_score if decision is not None else float("nan"))
         record.detectors.append(decision.detector if decision is not None else "")
         record.tick_ms.append(tick_ms)
-        record.alarms += int(decision is not None and decision.failing)
+        # An alarm is the onset of a flagged stretch: a monitor session's stall stays flagged on
+        # every step until it ends, which is one alarm, not one per step.
+        failing = record.failing[-1]
+        record.alarms += int(failing and not (len(record.failing) > 1 and record.failing[-2]))
         record.holds += int(kind == KIND_HOLD)
         if decision is not None and decision.HasField("respawn"):
             record.respawns += 1

@@ -80,7 +80,9 @@ def test_live_view_follows_a_disturbed_episode_into_the_history(view):
         wait_for(driver, "a respawn marker", lambda d: markers(d, "#tide-plot g.marker.respawn"))
         alarms = markers(driver, "#tide-plot g.marker.alarm")
         assert alarms, "a respawn without its alarm marker"
-        assert all(a["detector"] in ("change", "progress", "tide") or "+" in a["detector"] for a in alarms)
+        assert all(
+            a["detector"] in ("change", "grip", "progress", "tide") or "+" in a["detector"] for a in alarms
+        )
         assert markers(driver, "#sims-plot g.marker.respawn")
         legend = driver.find_element("id", "sims-plot").text
         assert "grasped_1" in legend  # slot lines carry their names

@@ -10,6 +10,7 @@ import subprocess
 import sys
 from contextlib import ExitStack
 
+import numpy as np
 import pytest
 
 from rewind.commands.localstack import (
@@ -88,6 +89,10 @@ def test_perturbation_is_detected_and_the_arm_respawns(stack):
     monitor = _run_client(address, root / "monitor", "--monitor")
     assert monitor["respawns"] == 0
     assert monitor["alarms"] >= 1
+    # Alarms count the onsets of flagged stretches, not the flagged steps.
+    failing = np.load(root / "monitor" / f"episode_{SEED:06d}.npz", allow_pickle=False)["failing"]
+    onsets = int(failing[0]) + int(np.count_nonzero(failing[1:] & ~failing[:-1]))
+    assert monitor["alarms"] == onsets
     assert not monitor["success"]  # the policy alone does not recover from this knock
 
     summaries, report = write_demo_report(

@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from rewind.cli import main
+from rewind.conformal import Calibration
 
 POLICY = Path("rewind/artifacts/pick_place/act")
 KEYS = {"tpr", "tnr", "balanced_accuracy", "n_success", "n_failure", "mean_detection_delay_s"}
@@ -162,19 +163,26 @@ def test_timing_and_report(dirs: tuple[Path, Path]) -> None:
 def test_tune_recovery_tool_writes_its_comparisons(dirs: tuple[Path, Path], tmp_path: Path) -> None:
     work, _ = dirs
     out = tmp_path / "tuning.json"
+    shipped = Calibration.load(Path("rewind/artifacts/pick_place/act/calibration/detectors.json")).detectors
+    assert shipped is not None
+    grip = "grip" in shipped.names  # a suite with the grip detector: also compared without it
+    variants = ["default", "ladder", "per_stage", *(["no_grip"] if grip else [])]
     subprocess.run(
         [
             sys.executable, "tools/tune_recovery.py", "--model", "pick_place/act", "--episodes", "1",
             "--detection-episodes", "2", "--calibration-episodes", "2", "--conditions", "none",
-            "--variants", "default,ladder,per_stage",
+            "--variants", ",".join(variants),
             "--work", str(work), "--out", str(out),
         ],
         check=True,
     )  # fmt: skip
     doc = json.loads(out.read_text())["pick_place/act"]
     assert doc["seeds"] == [500000, 500000]  # tuning seeds, never the evaluation's
-    assert {"change", "progress", "tide", "change+progress", "change+progress+tide"} == set(doc["detectors"])
-    assert set(doc["variants"]["none"]) == {"plain", "default", "ladder", "per_stage"}
+    combos = {"change", "progress", "tide", "change+progress", "change+progress+tide"}
+    if grip:
+        combos |= {"grip", "change+grip+progress"}
+    assert combos == set(doc["detectors"])
+    assert set(doc["variants"]["none"]) == {"plain", *variants}
 
 
 def test_rescue_limits_tool_measures_retries_and_the_gate(dirs: tuple[Path, Path], tmp_path: Path) -> None:
