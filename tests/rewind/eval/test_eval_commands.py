@@ -54,9 +54,13 @@ def test_detection_writes_every_method(dirs: tuple[Path, Path]) -> None:
         "clustering",
         "mahalanobis",
     }
-    for r in row.values():
-        assert set(r) == KEYS
+    for name, r in row.items():
+        # The product default's entry also names the detectors its suite held.
+        assert set(r) == (KEYS | {"detectors"} if name == "rewind" else KEYS)
         assert r["n_success"] + r["n_failure"] == 3
+    shipped = Calibration.load(POLICY / "calibration" / "detectors.json").detectors
+    assert shipped is not None
+    assert row["rewind"]["detectors"] == "+".join(shipped.names)
     assert (out / "figures" / "tide_pick_place_act.png").stat().st_size > 0
     assert "| `tide` |" in (out / "detection_pick_place_act.md").read_text()
     assert "| `rewind` |" in (out / "detection_pick_place_act.md").read_text()
@@ -77,7 +81,7 @@ def test_suite_calibration_commands(dirs: tuple[Path, Path], tmp_path: Path) -> 
     )  # fmt: skip
     cal = Calibration.load(tmp_path / "suite.json")
     assert cal.detectors is not None
-    assert cal.detectors.names == ("progress", "change")
+    assert cal.detectors.names == ("progress", "change", "grip")  # the default suite
     assert all(e.n_scores == 2 for e in cal.detectors.entries)
     assert (POLICY / "calibration" / "detectors.json").read_bytes() == shipped
     records = RolloutSet(work, read_spec(POLICY).digest, None, "calibration").directory
@@ -114,6 +118,23 @@ def test_success_and_ablations(dirs: tuple[Path, Path]) -> None:
             assert "perturbations" in cell
     # the paper suite alternates its two pick_place perturbations by seed
     assert doc["pick_place/act/paper"]["perturbations"] == {"reset_cube": 1, "nudge_cube": 1}
+    # Re-running one arm on the same seeds keeps the other arm's result, and says so.
+    _run(
+        "success", "--task", "pick_place", "--policy", str(POLICY), "--episodes", "2",
+        "--conditions", "none", "--arms", "rewind", "--work", str(work), "--out", str(out),
+    )  # fmt: skip
+    again = json.loads((out / "success.json").read_text())["pick_place/act/none"]
+    assert again["paper_mode"] == doc["pick_place/act/none"]["paper_mode"]
+    assert again["kept_from_earlier_run"] == ["paper_mode"]
+    assert again["rewind"] == doc["pick_place/act/none"]["rewind"]  # deterministic: the same outcome
+    # On other seeds nothing is kept: the arms would not compare on the same episodes.
+    _run(
+        "success", "--task", "pick_place", "--policy", str(POLICY), "--episodes", "1",
+        "--conditions", "none", "--arms", "rewind", "--work", str(work), "--out", str(out),
+    )  # fmt: skip
+    other = json.loads((out / "success.json").read_text())["pick_place/act/none"]
+    assert "paper_mode" not in other
+    assert "kept_from_earlier_run" not in other
     _run(
         "ablations", "--task", "pick_place", "--policy", str(POLICY), "--episodes", "1",
         "--only", "peak_gap_s,respawn_target", "--work", str(work), "--out", str(out),
