@@ -321,11 +321,14 @@ def test_run_ticks_at_the_configured_rate_and_holds_when_stopped(rig, make_loop)
     loop = make_loop([rig.arm], decide, config=config)
     stats = loop.run(max_ticks=12)
     assert stats.ticks == 12
-    elapsed = stamps[-1] - stamps[0]
-    # Monotonic deadlines: 11 periods of 33.3 ms, never faster; generous upper bound for a busy CI host.
-    assert elapsed >= 11 * config.period_s - 0.005
-    assert elapsed < 11 * config.period_s * 3
     assert stats.acts + sum(stats.holds.values()) == 12
+    # A tick that holds on stale feedback (a busy host) asks for no decision, so the stamps are
+    # of some ticks, not all: the first and the last are at least (n - 1) periods apart.
+    assert len(stamps) >= 2
+    elapsed = stamps[-1] - stamps[0]
+    # Monotonic deadlines: periods of 33.3 ms, never faster; generous upper bound for a busy CI host.
+    assert elapsed >= (len(stamps) - 1) * config.period_s - 0.005
+    assert elapsed < 11 * config.period_s * 3
 
 
 def test_a_disabled_motor_or_arm_error_holds_without_asking_for_a_decision(rig, make_loop):
