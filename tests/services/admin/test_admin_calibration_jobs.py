@@ -147,6 +147,13 @@ async def wait_job(c: httpx.AsyncClient, location: str) -> dict:
         await asyncio.sleep(0.05)
 
 
+async def start_job(c: httpx.AsyncClient, body: dict) -> tuple[dict, dict]:
+    """POST a calibration build of ``fleet`` (202 expected); (the accepted job, the finished job)."""
+    r = await c.post("/v1/calibrations/fleet/builds", json=body, headers=AUTH)
+    assert r.status_code == 202, r.text
+    return r.json(), await wait_job(c, r.headers["location"])
+
+
 async def calibration_file(c: httpx.AsyncClient, version: str) -> Calibration:
     r = await c.get(f"/v1/calibrations/fleet/versions/{version}/files/calibration.json")
     assert r.status_code == 200
@@ -215,15 +222,11 @@ async def test_fleet_calibration_equals_rewind_calibrate(fleet: Fleet, tmp_path:
     assert all(isinstance(x, float) for x in ep["trace"]["tide"][1:])
 
     before = (await c.get("/v1/calibrations/fleet/versions")).json()["versions"]
-    r = await c.post(
-        "/v1/calibrations/fleet/builds",
-        json={"sessions": ids, "mode": "pooled", "alpha": 0.01, "trim": 5, "alias": "production"},
-        headers=AUTH,
+    accepted, job = await start_job(
+        c, {"sessions": ids, "mode": "pooled", "alpha": 0.01, "trim": 5, "alias": "production"}
     )
-    assert r.status_code == 202, r.text
-    assert r.json()["kind"] == "calibration-build"
-    assert r.json()["request"]["failures_reported"] == [ids[3], ids[8]]
-    job = await wait_job(c, r.headers["location"])
+    assert accepted["kind"] == "calibration-build"
+    assert accepted["request"]["failures_reported"] == [ids[3], ids[8]]
     assert job["status"] == "succeeded", job
     assert "from 10 successful session(s)" in job["message"]
     assert "2 labelled failure(s) reported, not used" in job["message"]
@@ -251,13 +254,9 @@ async def test_fleet_calibration_equals_rewind_calibrate(fleet: Fleet, tmp_path:
     assert opened.calibration.version == job["version"]
 
     # By filter, episode_max: the same successes; a second new version, the first one kept.
-    r = await c.post(
-        "/v1/calibrations/fleet/builds",
-        json={"filter": {"robot_id": "arm-1"}, "mode": "episode_max", "alpha": 0.1, "trim": 5},
-        headers=AUTH,
+    _, job2 = await start_job(
+        c, {"filter": {"robot_id": "arm-1"}, "mode": "episode_max", "alpha": 0.1, "trim": 5}
     )
-    assert r.status_code == 202, r.text
-    job2 = await wait_job(c, r.headers["location"])
     assert job2["status"] == "succeeded", job2
     assert job2["version"] != job["version"]
     per_episode = await calibration_file(c, job2["version"])
@@ -267,13 +266,7 @@ async def test_fleet_calibration_equals_rewind_calibrate(fleet: Fleet, tmp_path:
     assert (await c.get("/v1/calibrations/fleet/versions/production")).json()["version"] == job["version"]
 
     # time_varying (FAIL-Detect's band) from the same sessions equals the CLI's too.
-    r = await c.post(
-        "/v1/calibrations/fleet/builds",
-        json={"sessions": ids, "mode": "time_varying", "alpha": 0.2, "trim": 5},
-        headers=AUTH,
-    )
-    assert r.status_code == 202, r.text
-    job3 = await wait_job(c, r.headers["location"])
+    _, job3 = await start_job(c, {"sessions": ids, "mode": "time_varying", "alpha": 0.2, "trim": 5})
     assert job3["status"] == "succeeded", job3
     argv = ["calibrate", "--rollouts", str(rollouts), "--policy", str(TINY_POLICY), "--alpha", "0.2",
             "--trim", "5", "--ema", "0.9", "--modes", "time_varying", "--out", str(tmp_path / "band")]  # fmt: skip
@@ -301,13 +294,9 @@ async def test_fleet_suite_calibration_equals_rewind_calibrate_detectors(
         ).status_code == 200
         ids.append(sid)
         write_rollout(rollouts, record(i, steps, actions, True))
-    r = await c.post(
-        "/v1/calibrations/fleet/builds",
-        json={"sessions": ids, "detectors": ["tide", "progress", "change"], "alpha_total": 0.3, "trim": 5},
-        headers=AUTH,
+    _, job = await start_job(
+        c, {"sessions": ids, "detectors": ["tide", "progress", "change"], "alpha_total": 0.3, "trim": 5}
     )
-    assert r.status_code == 202, r.text
-    job = await wait_job(c, r.headers["location"])
     assert job["status"] == "succeeded", job
     fleet_cal = await calibration_file(c, job["version"])
 
@@ -324,13 +313,9 @@ async def test_fleet_suite_calibration_equals_rewind_calibrate_detectors(
     assert fleet_cal == offline
     # This policy's actions have no gripper (3 values), so the traces hold no grip score: a suite
     # asking for it fails with the reason, and stores nothing.
-    r = await c.post(
-        "/v1/calibrations/fleet/builds",
-        json={"sessions": ids, "detectors": ["progress", "grip"], "alpha_total": 0.3, "trim": 5},
-        headers=AUTH,
+    _, job = await start_job(
+        c, {"sessions": ids, "detectors": ["progress", "grip"], "alpha_total": 0.3, "trim": 5}
     )
-    assert r.status_code == 202, r.text
-    job = await wait_job(c, r.headers["location"])
     assert job["status"] == "failed", job
     assert "no grip score" in job["message"], job
 
@@ -364,15 +349,11 @@ async def test_monitor_sessions_calibrate_the_detector_suite_as_rewind_calibrate
     assert all(isinstance(x, float) for x in trace["change_score"][1:])
     assert set(trace["kind"]) == {"ACT"}
 
-    r = await c.post(
-        "/v1/calibrations/fleet/builds",
-        json={"sessions": ids, "detectors": ["progress", "change"], "alpha_total": 0.3, "trim": 5},
-        headers=AUTH,
+    accepted, job = await start_job(
+        c, {"sessions": ids, "detectors": ["progress", "change"], "alpha_total": 0.3, "trim": 5}
     )
-    assert r.status_code == 202, r.text
-    assert r.json()["request"]["left_out"] == []
-    assert r.json()["request"]["failures_reported"] == [ids[4]]
-    job = await wait_job(c, r.headers["location"])
+    assert accepted["request"]["left_out"] == []
+    assert accepted["request"]["failures_reported"] == [ids[4]]
     assert job["status"] == "succeeded", job
     fleet_cal = await calibration_file(c, job["version"])
 
@@ -448,13 +429,11 @@ async def test_bad_calibration_requests_are_refused_and_change_nothing(fleet: Fl
     assert (await c.get("/v1/calibrations/fleet/versions")).json() == versions  # nothing stored
     # A first refusal leaves everything usable: the same request, corrected, succeeds; the
     # session that intervened is left out, and the job says why.
-    r = await c.post(url, json={**ok, "sessions": [*good, guarded]}, headers=AUTH)
-    assert r.status_code == 202, r.text
-    assert r.json()["request"]["sessions"] == good
-    [left] = r.json()["request"]["left_out"]
+    accepted, job = await start_job(c, {**ok, "sessions": [*good, guarded]})
+    assert accepted["request"]["sessions"] == good
+    [left] = accepted["request"]["left_out"]
     assert left["session_id"] == guarded
     assert "not a plain rollout" in left["why"]
-    job = await wait_job(c, r.headers["location"])
     assert job["status"] == "succeeded", job
     assert "from 3 successful session(s); 1 left out" in job["message"]
 
@@ -468,13 +447,7 @@ async def test_a_truncated_trace_is_left_out_and_the_job_fails_without_storing(t
         await upload(c, "calibrations", "fleet", cal_files(placeholder(0.9)), "monitor")
         sid, _ = await run_episode(stub, steps_of(db, 1, 40), calibration="fleet@monitor", mode=2)
         await c.put(f"/v1/sessions/history/{sid}/label", json={"label": "success"}, headers=AUTH)
-        r = await c.post(
-            "/v1/calibrations/fleet/builds",
-            json={"sessions": [sid], "alpha": 0.1, "trim": 2},
-            headers=AUTH,
-        )
-        assert r.status_code == 202, r.text
-        job = await wait_job(c, r.headers["location"])
+        _, job = await start_job(c, {"sessions": [sid], "alpha": 0.1, "trim": 2})
         assert job["status"] == "failed"
         assert "holds the last 25 of 40 steps" in job["message"]
         assert len((await c.get("/v1/calibrations/fleet/versions")).json()["versions"]) == 1
@@ -509,22 +482,16 @@ async def test_a_monitor_trace_without_the_progress_clock_is_left_out_of_a_suite
         for sid in [*ids, old.session_id]:
             r = await c.put(f"/v1/sessions/history/{sid}/label", json={"label": "success"}, headers=AUTH)
             assert r.status_code == 200, r.text
-        url = "/v1/calibrations/fleet/builds"
         suite = {"detectors": ["progress"], "alpha_total": 0.5, "trim": 5}
-        r = await c.post(url, json={**suite, "sessions": [*ids, old.session_id]}, headers=AUTH)
-        assert r.status_code == 202, r.text
-        job = await wait_job(c, r.headers["location"])
+        _, job = await start_job(c, {**suite, "sessions": [*ids, old.session_id]})
         assert job["status"] == "succeeded", job
         assert "from 3 successful session(s)" in job["message"]
         assert f"left out {old.session_id}: its trace lacks the progress clock" in job["message"]
-        r = await c.post(url, json={**suite, "sessions": [old.session_id]}, headers=AUTH)
-        assert r.status_code == 202, r.text
-        job = await wait_job(c, r.headers["location"])
+        _, job = await start_job(c, {**suite, "sessions": [old.session_id]})
         assert job["status"] == "failed"
         assert "lacks the progress clock" in job["message"]
-        r = await c.post(url, json={"sessions": [old.session_id], "alpha": 0.1, "trim": 5}, headers=AUTH)
-        assert r.status_code == 202, r.text
-        assert (await wait_job(c, r.headers["location"]))["status"] == "succeeded"
+        _, job = await start_job(c, {"sessions": [old.session_id], "alpha": 0.1, "trim": 5})
+        assert job["status"] == "succeeded"
         versions = (await c.get("/v1/calibrations/fleet/versions")).json()["versions"]
         assert len(versions) == 3  # the placeholder and two jobs' versions; the failed one stored nothing
         assert version in {v["version"] for v in versions}
