@@ -314,6 +314,37 @@ class ScoreSeries:
     stage: npt.NDArray[np.int64]
 
 
+def steps_since_gripper_motion(
+    positions: npt.ArrayLike,
+    actions: npt.ArrayLike,
+    gripper_dims: Sequence[int],
+    *,
+    eps: float,
+    use_position: bool = False,
+) -> npt.NDArray[np.int64]:
+    """(T,) steps since any gripper last moved by more than ``eps`` (its command, and its position
+    with ``use_position``); a very large number before any move or without a gripper. A gate of
+    ``w`` steps is open where this exceeds ``w``."""
+    pos = np.asarray(positions, dtype=np.float32)
+    act = np.asarray(actions, dtype=np.float32)
+    t_total = pos.shape[0]
+    never = 10**9
+    idx = np.asarray(gripper_dims, dtype=np.intp)
+    if idx.size == 0 or t_total == 0:
+        return np.full(t_total, never, dtype=np.int64)
+    moved = np.zeros(t_total, dtype=bool)
+    moved[1:] = (np.abs(np.diff(act[:, idx], axis=0)) > eps).any(axis=1)
+    if use_position:
+        moved[1:] |= (np.abs(np.diff(pos[:, idx], axis=0)) > eps).any(axis=1)
+    out = np.empty(t_total, dtype=np.int64)
+    last = -never
+    for t in range(t_total):
+        if moved[t]:
+            last = t
+        out[t] = t - last
+    return out
+
+
 def steady_mask(
     positions: npt.ArrayLike,
     actions: npt.ArrayLike,
@@ -326,23 +357,8 @@ def steady_mask(
     """(T,) whether no gripper moved by more than ``eps`` (its command, and its position with
     ``use_position``) within the last ``steps`` steps: the change detector's gate, as
     `SafeguardSession` applies it online."""
-    pos = np.asarray(positions, dtype=np.float32)
-    act = np.asarray(actions, dtype=np.float32)
-    t_total = pos.shape[0]
-    out = np.ones(t_total, dtype=bool)
-    idx = np.asarray(gripper_dims, dtype=np.intp)
-    if idx.size == 0 or t_total == 0:
-        return out
-    moved = np.zeros(t_total, dtype=bool)
-    moved[1:] = (np.abs(np.diff(act[:, idx], axis=0)) > eps).any(axis=1)
-    if use_position:
-        moved[1:] |= (np.abs(np.diff(pos[:, idx], axis=0)) > eps).any(axis=1)
-    last = -(10**9)
-    for t in range(t_total):
-        if moved[t]:
-            last = t
-        out[t] = t - last > steps
-    return out
+    since = steps_since_gripper_motion(positions, actions, gripper_dims, eps=eps, use_position=use_position)
+    return since > steps
 
 
 def grip_series(positions: npt.ArrayLike, steady: npt.NDArray[np.bool_], gripper_dims: Sequence[int]) -> F64:
@@ -422,20 +438,12 @@ def suite_scores(
     them: progress and change divided by their stage's scale (when scales are given), the change
     and grip scores NaN where the gripper gate blinds them."""
     s = score_series(record.features, templates, control_hz=control_hz, margin=margin)
-    steady = steady_mask(
-        record.positions,
-        record.actions,
-        gripper_dims,
-        eps=gate_eps,
-        steps=gate_steps,
-        use_position=gate_position,
+    # One pass over the gripper motion serves both gates (the change score's and the grip score's).
+    since = steps_since_gripper_motion(
+        record.positions, record.actions, gripper_dims, eps=gate_eps, use_position=gate_position
     )
-    change = np.where(steady, s.change, np.nan)
-    grip_steady = steady_mask(
-        record.positions, record.actions, gripper_dims, eps=gate_eps, steps=grip_gate_steps,
-        use_position=gate_position,
-    )  # fmt: skip
-    grip = grip_series(record.positions, grip_steady, gripper_dims)
+    change = np.where(since > gate_steps, s.change, np.nan)
+    grip = grip_series(record.positions, since > grip_gate_steps, gripper_dims)
     prog = s.progress_s
     if progress_scale:
         prog = prog / np.asarray(progress_scale)[s.stage]

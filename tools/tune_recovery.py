@@ -158,7 +158,9 @@ def main() -> int:
         row: dict[str, object] = {"plain": sum(plain.values())}
         for name in chosen:
             make, over = variants[name]
-            vcal = made[name] if name in made else made.setdefault(name, make())
+            if name not in made:
+                made[name] = make()
+            vcal = made[name]
             config = SafeguardConfig(control_hz=spec.control_hz, **over)  # type: ignore[arg-type]
             session = SafeguardSession(config, vcal, db)
             eps = {}

@@ -131,14 +131,6 @@ def _merge(path: Path, key: str, value: object) -> None:
     path.write_text(json.dumps(dict(sorted(doc.items())), indent=2, allow_nan=False) + "\n")
 
 
-def _suite_names(path: Path) -> str:
-    """The detectors of a suite calibration, "+"-joined ("" for a TIDE-only calibration)."""
-    from rewind.conformal import Calibration
-
-    dets = Calibration.load(path).detectors
-    return "" if dets is None else "+".join(dets.names)
-
-
 def _keep_other_arms(path: Path, key: str, entry: dict[str, object], arms: Sequence[str]) -> None:
     """A row re-run for some arms (``--arms``) keeps the other arms' results of the earlier run,
     when that run had the same seeds and the same plain-policy outcome (so the arms still compare
@@ -280,8 +272,13 @@ def _detection(args: argparse.Namespace) -> int:
         m: {k: _clean(v) if isinstance(v, float) else v for k, v in o.result.to_dict().items()}
         for m, o in outcomes.items()
     }
-    if "rewind" in entry:  # which detectors the product default's suite held in this run
-        entry["rewind"]["detectors"] = _suite_names(args.policy / "calibration" / "detectors.json")
+    suite = None  # the product default's suite, as `_product_detection` scored it
+    if "rewind" in entry:
+        from rewind.conformal import Calibration
+
+        suite = Calibration.load(args.policy / "calibration" / "detectors.json").detectors
+        assert suite is not None
+        entry["rewind"]["detectors"] = "+".join(suite.names)  # which detectors it held in this run
     _merge(args.out / "detection.json", key, entry)
     n_fail = sum(not r.meta.success for r in test)
     lines = [
@@ -300,9 +297,6 @@ def _detection(args: argparse.Namespace) -> int:
         r, th = o.result, o.threshold
         thr_text = f"band h={th.value:.4g}" if th.band is not None else f"{th.value:.4g}"
         if m == "rewind":
-            from rewind.conformal import Calibration
-
-            suite = Calibration.load(args.policy / "calibration" / "detectors.json").detectors
             assert suite is not None
             thr_text = ", ".join(f"{e.detector.value} {e.threshold:.4g}" for e in suite.entries)
         lines.append(
