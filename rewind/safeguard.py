@@ -179,6 +179,13 @@ class SafeguardConfig:
         a seeded offset of up to this much to every arm joint of the target, so a deterministic
         policy does not replay the same stall from the same state (0: exactly the start pose;
         at most pi).
+    retry_n_execute: after a respawn trajectory ends, execute the policy's chunks open-loop,
+        ``retry_n_execute`` steps of each before the next is taken, for the rest of the episode
+        (0, the default and the paper: the ensembled action throughout). The policy is still
+        queried every step and the ensembler still folds every chunk in, so TIDE and the
+        detectors score what they were calibrated on; only the executed action changes. A policy
+        that stalled under temporal ensembling need not stall the same way on its raw chunks
+        (docs/recovery.md has the measurement). Ensemble execution only.
     max_respawn_s: the longest respawn trajectory the session will plan, at the speed limits. A
         respawn that would take longer (the reported position is implausibly far from the
         target, e.g. a corrupt proprio reading) is not planned: the session holds for a person
@@ -214,6 +221,7 @@ class SafeguardConfig:
     reset_statistic_on_respawn: bool = False
     alarm_from_step: int = -1
     retry_jitter_rad: float = 0.0
+    retry_n_execute: int = 0
     max_respawn_s: float = 15.0
     intervene: bool = True
 
@@ -224,6 +232,7 @@ class SafeguardConfig:
         base: dict[str, object] = {
             "control_hz": control_hz, "respawn_target": RespawnTarget.LATEST_PEAKED, "valid_targets_only": False,
             "forget_later_slots": False, "max_respawns": 0, "cooldown_s": 0.0, "no_peak_policy": NoPeakPolicy.ACT,
+            "retry_n_execute": 0,
         }  # fmt: skip
         base.update(kw)
         return cls(**base)  # type: ignore[arg-type]
@@ -260,6 +269,10 @@ class SafeguardConfig:
             raise ValueError(f"n_execute must be >= 1, got {self.n_execute}")
         if self.execution is Aggregation.ENSEMBLE and self.n_execute != 1:
             raise ValueError("n_execute applies to execution='queue' only")
+        if self.retry_n_execute < 0 or (self.retry_n_execute and self.execution is not Aggregation.ENSEMBLE):
+            raise ValueError(
+                f"retry_n_execute must be >= 0 and applies to execution='ensemble' only, got {self.retry_n_execute}"
+            )
         if self.gripper_dims is not None:
             dims = tuple(int(i) for i in self.gripper_dims)
             if any(i < 0 for i in dims) or len(set(dims)) != len(dims):
@@ -306,7 +319,7 @@ _FLOAT_FIELDS = {
     "control_hz", "peak_gap_s", "max_joint_speed_rad_s", "max_gripper_speed_m_s", "cooldown_s",
     "verify_min_similarity", "gripper_open_min_m", "ladder_window_s", "retry_jitter_rad", "max_respawn_s",
 }  # fmt: skip
-_INT_FIELDS = {"n_execute", "max_respawns", "alarm_from_step"}
+_INT_FIELDS = {"n_execute", "max_respawns", "alarm_from_step", "retry_n_execute"}
 
 
 def _coerce(key: str, raw: str | float | int | bool, current: object) -> object:
@@ -407,13 +420,17 @@ class _Hold(IntEnum):
 _MAGIC = b"RWSS"
 # v3: a respawn trajectory is kept as its start, its target and its length (v2 stored every row,
 # rewritten to the store on every step of the trajectory).
-_VERSION = 3
+# v4: v3 followed by the open-loop retry (retry_n_execute): its flag, its position and, while it
+# runs, the chunk being executed. v3 states still load (no retry running).
+_VERSION = 4
+_READS = (3, 4)
 # magic, version, K, D, S, d, aggregation, n_execute, step_index, agg_steps, queue_has_chunk,
 # phase, has_start, hold_code, traj_len, traj_pos, cooldown_left, pending_verify, hold_slot,
 # respawn_count, smoothed, hold_similarity, hold_gate,
 # (v2) last_progress, prev_feature_step, has_prev_feature, rung, last_respawn_end, last_motion,
 # has_prev_grip, stage
 _HEADER = struct.Struct("<4sHIIIIBIqqBBBBIIiiiidddqqBiqqBi")
+_RETRY = struct.Struct("<Bi")  # (v4) replaying, plan position
 _CRC = struct.Struct("<I")
 
 
@@ -492,6 +509,13 @@ class SafeguardSession:
         self._hold_pos: F32 = np.zeros(d, dtype=np.float32)
         self._traj: F32 = np.zeros((0, d), dtype=np.float32)
         self._traj_from: F32 = np.zeros(d, dtype=np.float32)  # where the trajectory was planned from
+        if config.retry_n_execute > self.chunk_size:
+            raise ValueError(
+                f"retry_n_execute={config.retry_n_execute} exceeds the calibration's chunk size {self.chunk_size}"
+            )
+        # Open-loop chunk execution after a respawn (retry_n_execute): the chunk being executed.
+        self._plan: F32 = np.zeros((self.chunk_size, d), dtype=np.float32)
+        self._plan_action: F32 = np.empty(d, dtype=np.float32)
         self._clear()
 
     def _clear(self) -> None:
@@ -517,6 +541,9 @@ class SafeguardSession:
         self._last_respawn_end = -1
         self._last_motion = -(10**9)
         self._has_prev_grip = False
+        self._replay = False  # executing chunks open-loop (retry_n_execute), since a respawn
+        self._plan_pos = 0
+        self._plan.fill(0.0)
         self._start.fill(0.0)
         self._hold_pos.fill(0.0)
         self._prev_grip_pos.fill(0.0)
@@ -614,6 +641,13 @@ class SafeguardSession:
         if chunk is not None and needs:
             tide = tide_step(agg, self._stat, chunk, self._action)
             action = self._action
+            if self._replay:  # after a respawn: the chunk's own actions, retry_n_execute per chunk
+                if self._plan_pos >= self.config.retry_n_execute:
+                    self._plan[...] = chunk
+                    self._plan_pos = 0
+                action = self._plan_action
+                action[...] = self._plan[self._plan_pos]
+                self._plan_pos += 1
         else:
             assert isinstance(agg, ActionQueue)
             tide = math.nan
@@ -875,6 +909,9 @@ class SafeguardSession:
         self._traj_pos = 0
         self._last_respawn_end = t
         self._det.restart_progress(t + 1)
+        if self.config.retry_n_execute:  # the next step takes a fresh chunk to execute
+            self._replay = True
+            self._plan_pos = self.config.retry_n_execute
 
     def _verify_gate(self, k: int) -> float:
         if self.config.use_similarity_gates and self.db is not None and self.db.gates is not None:
@@ -925,7 +962,7 @@ class SafeguardSession:
             last_progress, prev_step, int(has_prev), self._rung, self._last_respawn_end,
             max(self._last_motion, -(2**62)), int(self._has_prev_grip), stage,
         )  # fmt: skip
-        parts = [header, _le(agg.state_plan(), "<f8")]
+        parts = [header, _RETRY.pack(int(self._replay), self._plan_pos), _le(agg.state_plan(), "<f8")]
         tr = self._tracker
         if tr is not None:
             parts += [_le(tr.max_similarity, "<f4"), _le(tr.best_step, "<i8"), _le(tr.snapshots, "<f4")]
@@ -938,6 +975,8 @@ class SafeguardSession:
             _le(self._prev_grip_pos, "<f4"),
             _le(self._prev_grip_act, "<f4"),
         ]
+        if self._replay:
+            parts.append(_le(self._plan, "<f4"))
         body = b"".join(parts)
         return body + _CRC.pack(zlib.crc32(body))
 
@@ -953,8 +992,8 @@ class SafeguardSession:
         magic, version, k, d, s, fd, is_queue, n_exec = h[:8]
         if magic != _MAGIC:
             raise ValueError("not a Rewind session state")
-        if version != _VERSION:
-            raise ValueError(f"session state format version {version}, this build reads {_VERSION}")
+        if version not in _READS:
+            raise ValueError(f"session state format version {version}, this build reads {list(_READS)}")
         mine = (
             self.chunk_size, self.action_dim, self.n_slots, self.feature_dim,
             int(isinstance(self._agg, ActionQueue)), self.calibration.tide.n_execute,
@@ -968,18 +1007,24 @@ class SafeguardSession:
          pending, hold_slot, respawns, smoothed, hold_sim, hold_gate, last_progress, prev_step,
          has_prev, rung, last_end, last_motion, has_prev_grip, stage) = h[8:]  # fmt: skip
         g = len(self._grip)
+        replay, plan_pos, off = 0, 0, _HEADER.size
+        if version >= 4:
+            if len(view) < off + _RETRY.size + _CRC.size:
+                raise ValueError(f"session state too short ({len(view)} bytes)")
+            replay, plan_pos = _RETRY.unpack_from(view, off)
+            off += _RETRY.size
         expected = (
-            _HEADER.size + 8 * k * d + (4 * s + 8 * s + 4 * s * d) + 16 * d
-            + 4 * fd + 8 * g + _CRC.size
+            off + 8 * k * d + (4 * s + 8 * s + 4 * s * d) + 16 * d
+            + 4 * fd + 8 * g + (4 * k * d if replay else 0) + _CRC.size
         )  # fmt: skip
         if len(view) != expected:
             raise ValueError(f"session state is {len(view)} bytes, expected {expected}")
         if not (
             0 <= phase <= 2 and 0 <= hold <= 4 and traj_pos <= traj_len and step_index >= 0
             and 0 <= stage < max(1, s) and traj_len <= self.config.max_respawn_steps
+            and replay in (0, 1) and 0 <= plan_pos <= k
         ):  # fmt: skip
             raise ValueError("session state fields out of range")
-        off = _HEADER.size
         plan, off = _take(view, off, "<f8", (k, d))
         if s:
             max_sim, off = _take(view, off, "<f4", (s,))
@@ -992,6 +1037,8 @@ class SafeguardSession:
         prev_feat, off = _take(view, off, "<f4", (fd,))
         grip_pos, off = _take(view, off, "<f4", (g,))
         grip_act, off = _take(view, off, "<f4", (g,))
+        if replay:
+            plan_rows, off = _take(view, off, "<f4", (k, d))
         # All parsed: now mutate.
         if isinstance(self._agg, ActionQueue):
             self._agg.load_state(plan.astype(np.float64), agg_steps, bool(has_chunk))
@@ -1028,6 +1075,12 @@ class SafeguardSession:
         self._has_prev_grip = bool(has_prev_grip)
         self._prev_grip_pos[...] = grip_pos
         self._prev_grip_act[...] = grip_act
+        self._replay = bool(replay)
+        self._plan_pos = plan_pos
+        if replay:
+            self._plan[...] = plan_rows
+        else:
+            self._plan.fill(0.0)
 
     @classmethod
     def from_bytes(

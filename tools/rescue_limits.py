@@ -17,8 +17,14 @@ paper-protocol disturbances it catches within 0.5 s. Also the change score while
 closed: its per-episode maximum on the calibration successes against the largest jump within 5
 steps of each disturbance.
 
+``modes`` -- would the policy's failures go otherwise under another execution mode? The plain
+policy's tuning rollouts (temporal ensembling) are rerun from the start executing each chunk's
+first n actions open-loop (n per ``--n-execute``): how many of the ensemble's failures, and of
+its first 10 successes, then succeed. What led to the safeguard's ``retry_n_execute`` option.
+
     .venv/bin/python tools/rescue_limits.py retry --model pick_place/act --episodes 20
     .venv/bin/python tools/rescue_limits.py gate --model handover/act --episodes 12
+    .venv/bin/python tools/rescue_limits.py modes --model pick_place/act --episodes 50
 """
 
 from __future__ import annotations
@@ -263,18 +269,61 @@ def gate(args: argparse.Namespace) -> dict[str, object]:
     }
 
 
+def modes(args: argparse.Namespace) -> dict[str, object]:
+    import torch
+    from rich.console import Console
+
+    from rewind.eval.records import RolloutSet, make_env_for, rollouts
+    from rewind.policies import load_policy
+    from rewind.policies.rollout import ExecutionMode, run_episode
+
+    torch.set_num_threads(1)
+    console = Console()
+    task = args.model.split("/")[0]
+    policy = load_policy(Path("rewind/artifacts") / args.model)
+    seeds = list(range(TUNE_SEEDS, TUNE_SEEDS + args.episodes))
+    plain = rollouts(policy, task, RolloutSet(args.work, policy.spec.digest, None, "tune"), seeds)
+    failed = [r.meta.seed for r in plain if not r.meta.success]
+    succeeded = [r.meta.seed for r in plain if r.meta.success][:10]
+    out: dict[str, object] = {
+        "seeds": [seeds[0], seeds[-1]], "ensemble_successes": len(plain) - len(failed),
+        "ensemble_failures": len(failed), "chunked": {},
+    }  # fmt: skip
+    env = make_env_for(task, policy, None)
+    try:
+        for n in args.n_execute:
+
+            def ok(seed: int, n: int = n) -> bool:
+                return run_episode(
+                    env, policy, seed=seed, episode_index=0, task=task, max_steps=env.spec.max_steps,
+                    mode=ExecutionMode.CHUNKED, n_execute=n,
+                ).meta.success  # fmt: skip
+
+            row = {
+                "failures_that_succeed": sum(ok(s) for s in failed),
+                "successes_that_succeed": sum(ok(s) for s in succeeded),
+                "successes_tried": len(succeeded),
+            }
+            out["chunked"][str(n)] = row  # type: ignore[index]
+            console.print(f"{args.model} n_execute={n}: {row} (of {len(failed)} ensemble failures)")
+    finally:
+        env.close()
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("part", choices=("retry", "gate"))
+    p.add_argument("part", choices=("retry", "gate", "modes"))
     p.add_argument("--model", default="pick_place/act", help="<task>/<name> under rewind/artifacts")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--latent-scale", type=float, default=1.0, help="retry: std of the redrawn latent")
     p.add_argument("--calibration-episodes", type=int, default=60, help="gate: calibration successes")
     p.add_argument("--widths", type=int, nargs="+", default=[2, 4, 6, 10, 15], help="gate: widths (steps)")
+    p.add_argument("--n-execute", type=int, nargs="+", default=[10, 25], help="modes: steps per chunk")
     p.add_argument("--work", type=Path, default=Path("runs/eval"))
     p.add_argument("--out", type=Path, default=Path("results/rescue_limits.json"))
     args = p.parse_args(argv)
-    result = retry(args) if args.part == "retry" else gate(args)
+    result = {"retry": retry, "gate": gate, "modes": modes}[args.part](args)
     doc = json.loads(args.out.read_text()) if args.out.exists() else {}
     doc.setdefault(args.model, {})[args.part] = result
     args.out.write_text(json.dumps(dict(sorted(doc.items())), indent=2, allow_nan=False) + "\n")

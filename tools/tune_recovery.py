@@ -117,13 +117,25 @@ def main() -> int:
     names = list(cal.detectors.names)
     shipped = cal.detectors
 
-    def recalibrated(detectors: list[str] | None = None, **kw: bool | int) -> Calibration:
+    def recalibrated(
+        detectors: list[str] | None = None,
+        *,
+        alpha_total: float | None = None,
+        n: int | None = None,
+        **kw: bool | int,
+    ) -> Calibration:
+        records = cal_set
+        if n is not None and n != len(cal_set):  # a larger calibration set (the first n successes)
+            records = successful_rollouts(
+                policy, task, RolloutSet(args.work, spec.digest, None, "calibration"),
+                seed_start=CALIBRATION_SEEDS, n_success=n, max_tries=20 * n,
+            )  # fmt: skip
         return suite_calibration(
-            cal_set,
+            records,
             db,
             spec,
             names if detectors is None else detectors,
-            alpha_total=shipped.alpha_total,
+            alpha_total=shipped.alpha_total if alpha_total is None else alpha_total,
             trim=cal.trim,
             tide=cal.tide,
             **kw,  # type: ignore[arg-type]
@@ -136,6 +148,14 @@ def main() -> int:
         "gate_position": (lambda: recalibrated(gate_position=True), {}),
         "per_stage": (lambda: recalibrated(per_stage=True), {}),
         "retry_jitter": (lambda: cal, {"retry_jitter_rad": 0.1}),
+        # After a respawn, the policy's raw chunks open-loop (25 or 50 steps each), not the ensemble.
+        "retry_chunked": (lambda: cal, {"retry_n_execute": 25}),
+        "retry_chunked_50": (lambda: cal, {"retry_n_execute": 50}),
+        # The false-alarm budget of the `lost` target (2% of episodes) instead of 5%, on enough
+        # calibration successes (200) that each detector's bound is still their maximum.
+        "budget_2pct": (lambda: recalibrated(alpha_total=0.02, n=200), {}),
+        # The same 5% budget on 200 calibration successes instead of 60.
+        "calibration_200": (lambda: recalibrated(n=200), {}),
     }
     if "grip" in names:  # the grip detector left out, or with the change score's longer gate window
         variants["no_grip"] = (lambda: recalibrated([n for n in names if n != "grip"]), {})
@@ -176,11 +196,53 @@ def main() -> int:
                 "rescued": sum(eps[s].success and not plain[s] for s in seeds),
                 "lost": sum(plain[s] and not eps[s].success for s in seeds),
                 "median_alarm_delay_s": median_alarm_delay_s(list(eps.values()), spec.control_hz),
+                # what this variant ran with (entries of earlier runs may hold older suites)
+                "detectors": list(vcal.detectors.names) if vcal.detectors is not None else ["tide"],
+                "alpha_total": vcal.detectors.alpha_total if vcal.detectors is not None else None,
+                "calibration_episodes": vcal.detectors.entries[0].n_scores
+                if vcal.detectors is not None
+                else None,
             }
             console.print(f"{cond:8s} {name:14s} plain {row['plain']}/{len(seeds)} -> {row[name]}")
         succ[cond] = row
     out["variants"] = succ
+    # Each recalibrated variant's whole suite on the same unperturbed tuning rollouts.
+    vdet: dict[str, dict[str, object]] = {}
+    for name, vcal in made.items():
+        if vcal is cal or vcal.detectors is None:
+            continue
+        vd = vcal.detectors
+        v_scores = [
+            suite_scores(
+                SuiteRecord(tide_series(r.chunks, vcal.tide), r.features, r.positions, r.actions), db.templates,
+                control_hz=spec.control_hz, gripper_dims=piper_gripper_dims(spec.action_size),
+                gate_eps=vd.gate_eps, gate_steps=vd.gate_steps, gate_position=vd.gate_position,
+                grip_gate_steps=vd.grip_gate_steps,
+            )
+            for r in test
+        ]  # fmt: skip
+        res = detection_metrics(
+            [first_alarm_step(sc, vd, vcal.trim)[0] for sc in v_scores], [r.meta.success for r in test],
+            [onset_of(r) for r in test], fps=spec.control_hz,
+        )  # fmt: skip
+        vdet[name] = {
+            "tpr": res.tpr, "tnr": res.tnr, "balanced_accuracy": res.balanced_accuracy,
+            "thresholds": {e.detector.value: e.threshold for e in vd.entries},
+        }  # fmt: skip
+        console.print(
+            f"{name:24s} suite BA {res.balanced_accuracy:.3f} (TPR {res.tpr:.3f}, TNR {res.tnr:.3f})"
+        )
+    out["variant_detection"] = vdet
     doc = json.loads(args.out.read_text()) if args.out.exists() else {}
+    # Variants not re-run this time keep their earlier results (same seeds, same plain outcomes).
+    prior = doc.get(args.model, {})
+    if prior.get("seeds") == out["seeds"]:
+        for cond, row in succ.items():
+            old = prior.get("variants", {}).get(cond, {})
+            if old.get("plain") == row["plain"]:
+                succ[cond] = {**old, **row}
+        for cond, old in prior.get("variants", {}).items():
+            succ.setdefault(cond, old)
     doc[args.model] = json.loads(
         json.dumps(out, default=lambda x: float(x) if isinstance(x, np.floating) else x)
     )

@@ -273,3 +273,76 @@ def test_durations_that_overflow_the_step_counters_are_refused(key: str) -> None
         SafeguardConfig(control_hz=1e9)  # every duration in steps overflows at this rate
     with pytest.raises(ValueError, match="retry_jitter_rad"):
         SafeguardConfig(retry_jitter_rad=1e308)
+
+
+def _after_respawn(s: SafeguardSession) -> None:
+    d = run_until_respawn(s)
+    assert d.respawn is not None
+    row = d.action
+    for _ in range(d.respawn.trajectory.shape[0] - 1):
+        row = s.step(None, None, row).action
+
+
+def _varied(t: int, k: int = 4) -> np.ndarray:
+    # rows that differ from each other and from step to step, too little for TIDE to fire
+    return (0.3 + 1e-3 * np.arange(k)[:, None] + 1e-4 * t + np.zeros((k, D))).astype(np.float32)
+
+
+def test_retry_n_execute_runs_the_chunks_open_loop_after_a_respawn() -> None:
+    import dataclasses
+
+    s = SafeguardSession(dataclasses.replace(CFG, retry_n_execute=2), cal(), db())
+    plain = SafeguardSession(CFG, cal(), db())
+    for session in (s, plain):
+        _after_respawn(session)
+    chunks = [_varied(t) for t in range(6)]
+    got = [s.step(c, FA + FB, ZERO).action.copy() for c in chunks]
+    ens = [plain.step(c, FA + FB, ZERO).action.copy() for c in chunks]
+    # steps 0-1 execute rows 0-1 of chunk 0, steps 2-3 rows 0-1 of chunk 2, ...
+    want = [chunks[2 * (i // 2)][i % 2] for i in range(6)]
+    np.testing.assert_array_equal(np.array(got), np.array(want))
+    assert not np.array_equal(np.array(ens), np.array(want))  # the ensemble would not
+    # before any respawn the session executes the ensemble, as the plain one does
+    fresh, ref = (
+        SafeguardSession(dataclasses.replace(CFG, retry_n_execute=2), cal(), db()),
+        SafeguardSession(CFG, cal(), db()),
+    )
+    for t, c in enumerate(chunks):
+        np.testing.assert_array_equal(fresh.step(c, FA, ZERO + t).action, ref.step(c, FA, ZERO + t).action)
+
+
+def test_retry_n_execute_survives_the_state_round_trip_and_v3_states_load() -> None:
+    import dataclasses
+    import struct
+    import zlib
+
+    cfg = dataclasses.replace(CFG, retry_n_execute=3)
+    s = SafeguardSession(cfg, cal(), db())
+    _after_respawn(s)
+    s.step(_varied(0), FA + FB, ZERO)  # mid-plan: row 0 of 3 executed
+    restored = SafeguardSession.from_bytes(s.to_bytes(), cfg, cal(), db())
+    for t in range(1, 7):
+        a, b = s.step(_varied(t), FA + FB, ZERO), restored.step(_varied(t), FA + FB, ZERO)
+        np.testing.assert_array_equal(a.action, b.action)
+    assert s.to_bytes() == restored.to_bytes()
+    # A v3 state (no retry section) from before the field existed: loads, no retry running.
+    fresh = SafeguardSession(cfg, cal(), db())
+    fresh.step(_varied(0), FA, ZERO)
+    v4 = fresh.to_bytes()
+    hdr = struct.calcsize("<4sHIIIIBIqqBBBBIIiiiidddqqBiqqBi")
+    body = bytearray(v4[:hdr]) + v4[hdr + struct.calcsize("<Bi") : -4]
+    struct.pack_into("<H", body, 4, 3)
+    v3 = bytes(body) + struct.pack("<I", zlib.crc32(bytes(body)))
+    old = SafeguardSession.from_bytes(v3, cfg, cal(), db())
+    assert old.to_bytes() == v4
+
+
+def test_retry_n_execute_is_validated() -> None:
+    with pytest.raises(ValueError, match="retry_n_execute"):
+        SafeguardConfig(retry_n_execute=-1)
+    with pytest.raises(ValueError, match="retry_n_execute"):
+        SafeguardConfig(execution="queue", n_execute=5, retry_n_execute=5)
+    with pytest.raises(ValueError, match="chunk size"):
+        SafeguardSession(SafeguardConfig(retry_n_execute=5), cal(k=4), db())
+    assert SafeguardConfig().with_overrides({"retry_n_execute": "25"}).retry_n_execute == 25
+    assert SafeguardConfig.paper().retry_n_execute == 0

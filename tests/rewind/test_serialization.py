@@ -108,6 +108,7 @@ def test_product_default_with_a_detector_suite_restores_bit_identically(synth, s
     for config in (
         SafeguardConfig(max_respawns=3),
         SafeguardConfig(respawn_target="ladder", retry_jitter_rad=0.05),
+        SafeguardConfig(max_respawns=3, retry_n_execute=5),  # open-loop chunks after a respawn
     ):
         a = SafeguardSession(config, cal, slot_db)
         b = SafeguardSession(config, cal, slot_db)
