@@ -11,6 +11,7 @@ object on stdout (nothing else is exchanged: no pickle):
     {"op": "hello"}                                   -> {"lerobot": "0.6.1", "torch": "...", "threads": 2}
     {"op": "build", "name": N, "config": {...}}       -> {"params": 123}
     {"op": "time", "name": N, "iters": 3}              -> {"times_ms": [...]}
+    {"op": "time", "name": N, "iters": 3, "threads": 1} -> the same on that many threads (then back)
     {"op": "quit"}
 
 ``config`` has state_dim, action_dim, environment_state_dim, cameras ([{name, height, width}]),
@@ -128,7 +129,14 @@ def main() -> int:
                 ans = {"params": sum(p.numel() for p in policy.model.parameters())}
             elif op == "time":
                 policy, batch = models[str(req["name"])]
-                ans = {"times_ms": time_calls(policy, batch, int(req["iters"]))}
+                n = int(req.get("threads", args.threads))
+                torch.set_num_threads(n)
+                try:
+                    if n != args.threads:  # a warm-up on this thread count first
+                        _call(policy, batch)
+                    ans = {"times_ms": time_calls(policy, batch, int(req["iters"]))}
+                finally:
+                    torch.set_num_threads(args.threads)
             else:
                 ans = {"error": f"unknown op {op!r}"}
         except Exception as exc:

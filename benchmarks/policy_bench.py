@@ -14,6 +14,13 @@ both see the same load on a shared machine; the load average is recorded before 
 both run with ``OMP_WAIT_POLICY=PASSIVE`` unless the environment says otherwise.
 ``ratio`` = ``rewind_ms / lerobot_ms``; the target is at most 0.8 everywhere.
 
+Rewind's batch-1 calls run on one thread or on the configured count, whichever its own timing at
+load finds faster (``rewind.policies.threads``, what the inference service does;
+``rewind_batch1_threads``). LeRobot does not make that choice, so with more than one thread the
+peer is also timed on one thread, as many calls again, after all of Rewind's timings
+(``lerobot_1thread_ms``), and
+``ratio_vs_lerobot_best`` divides by the faster of its two settings: the like-for-like figure.
+
 LeRobot's ACT refuses an input with neither images nor ``environment_state``, so the state
 configurations read a 9-value environment state on both sides (the sim's object pose). Without
 the side interpreter, or for a model LeRobot has no equivalent of (the flow-matching head, the
@@ -52,6 +59,7 @@ from rewind.policies.checkpoint import PolicyMetadata
 from rewind.policies.configuration_act import ACTConfig, Backbone
 from rewind.policies.modeling_act import ACTModel
 from rewind.policies.normalization import Normalization, Stats
+from rewind.policies.threads import probe_observation
 
 ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = ROOT / "rewind" / "artifacts"
@@ -258,6 +266,10 @@ def bench_case(
         except PeerError as exc:
             why = str(exc)
     obs1 = _observations(policy, 1)
+    # As the inference service does at load: batch-1 calls on one thread or on the process's
+    # count, whichever its own timing finds faster (rewind.policies.threads).
+    chosen = policy.tune_threads(probe_observation(policy.spec))
+    out["rewind_batch1_threads"] = chosen or torch.get_num_threads()
     _time_ms(policy, obs1, 3)  # warm-up
     ours: list[float] = []
     theirs: list[float] = []
@@ -293,6 +305,21 @@ def bench_case(
     for b in (8, 32):
         obs = _observations(policy, b)
         out[f"batch{b}_p50_ms"] = _stats(_time_budget_ms(policy, obs, timing.batched_s))["p50"]
+    if "lerobot_ms" in out and peer is not None and torch.get_num_threads() > 1:
+        # Last, after every Rewind timing: interleaved with Rewind's calls, the peer's switches to
+        # one thread and back slowed the Rewind calls that followed (d512: 21 against 15 ms), a
+        # load the peer's own figure would not share.
+        try:
+            theirs_1 = peer.ask({"op": "time", "name": name, "iters": out["lerobot_calls"], "threads": 1})[
+                "times_ms"
+            ]
+        except PeerError:
+            theirs_1 = []
+        if theirs_1:
+            one = _stats(theirs_1)
+            out["lerobot_1thread_ms"] = one["p50"]
+            # against the peer's faster thread setting (the peer does not choose one itself)
+            out["ratio_vs_lerobot_best"] = round(out["rewind_ms"] / min(out["lerobot_ms"], one["p50"]), 3)
     return out
 
 
@@ -376,6 +403,11 @@ def main(argv: list[str] | None = None) -> int:
             console.print(
                 f"{name}: rewind {r['rewind_ms']} ms"
                 + (f", lerobot {r['lerobot_ms']} ms, ratio {r['ratio']}" if r["peer_measured"] else "")
+                + (
+                    f" (lerobot on 1 thread {r['lerobot_1thread_ms']} ms)"
+                    if "lerobot_1thread_ms" in r
+                    else ""
+                )
             )
     finally:
         if peer is not None:
@@ -384,6 +416,8 @@ def main(argv: list[str] | None = None) -> int:
     measured = [r["ratio"] for r in results.values() if r["peer_measured"]]
     meta["max_ratio"] = max(measured) if measured else None
     meta["all_within_target"] = bool(measured) and max(measured) <= TARGET_RATIO
+    best = [r["ratio_vs_lerobot_best"] for r in results.values() if "ratio_vs_lerobot_best" in r]
+    meta["max_ratio_vs_lerobot_best"] = max(best) if best else None
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"meta": meta, "configurations": results}, indent=2) + "\n")
     return 0

@@ -35,30 +35,42 @@ def render_policy_bench(data: dict[str, Any]) -> str:
     threads = meta["threads"]
     lines = [
         f"Inference latency (`{meta['command']}` → `results/policy_bench.json`; batch 1, "
-        f"{threads['rewind']} torch threads on each side, median call; LeRobot {meta['lerobot'] or '–'} "
+        f"{threads['rewind']} torch threads on each side (Rewind's batch-1 calls on the count its "
+        f"load-time timing chose, in brackets), median call; LeRobot {meta['lerobot'] or '–'} "
         f"(torch {meta['lerobot_torch'] or '–'}) in its own interpreter, alternating with Rewind "
         f"(torch {meta['torch']}) every two calls; 1-minute load average {load[0]:.1f} at the start and "
         f"{load[1]:.1f} at the end on {meta['cpu_count']} cores; target ratio ≤ {meta['target_ratio']}):",
         "",
-        "| configuration | Rewind ms | LeRobot ms | ratio | batch 8 / 32 ms (Rewind) |",
-        "|---|---|---|---|---|",
+        "| configuration | Rewind ms (threads) | LeRobot ms | ratio | LeRobot ms, 1 thread | ratio to LeRobot's faster | batch 8 / 32 ms (Rewind) |",
+        "|---|---|---|---|---|---|---|",
     ]
+    target = meta["target_ratio"]
+
+    def ratio_cell(v: float | None) -> str:
+        return "–" if v is None else f"{v:.2f}" + ("" if v <= target else " (**missed**)")
+
     for name, r in cases.items():
         if r["peer_measured"]:
-            peer, ratio = (
-                _ms(r["lerobot_ms"]),
-                f"{r['ratio']:.2f}" + ("" if r["ratio"] <= meta["target_ratio"] else " (**missed**)"),
-            )
+            peer, ratio = _ms(r["lerobot_ms"]), ratio_cell(r["ratio"])
+            one, best = _ms(r.get("lerobot_1thread_ms")), ratio_cell(r.get("ratio_vs_lerobot_best"))
         else:
-            peer, ratio = "not measured: " + r["peer_not_measured_because"], "–"
+            peer, ratio, one, best = "not measured: " + r["peer_not_measured_because"], "–", "–", "–"
         batched = f"{_ms(r['batch8_p50_ms'])} / {_ms(r['batch32_p50_ms'])}"
-        lines.append(f"| `{name}` | {_ms(r['rewind_ms'])} | {peer} | {ratio} | {batched} |")
+        threads_used = f" ({r['rewind_batch1_threads']})" if "rewind_batch1_threads" in r else ""
+        lines.append(
+            f"| `{name}` | {_ms(r['rewind_ms'])}{threads_used} | {peer} | {ratio} | {one} | {best} | {batched} |"
+        )
     lines.append("")
     if meta["max_ratio"] is not None:
         verdict = "met" if meta["all_within_target"] else "**missed**"
-        lines.append(
-            f"Largest ratio {meta['max_ratio']:.2f}: the ≤ {meta['target_ratio']} target is {verdict}."
-        )
+        lines.append(f"Largest ratio {meta['max_ratio']:.2f}: the ≤ {target} target is {verdict}.")
+        best_max = meta.get("max_ratio_vs_lerobot_best")
+        if best_max is not None:
+            verdict = "within" if best_max <= target else "**over**"
+            lines.append(
+                f"Against LeRobot's faster thread setting (it does not choose one itself), the largest "
+                f"ratio is {best_max:.2f}, {verdict} the target."
+            )
     else:
         lines.append(f"LeRobot was not measured in this run: {meta.get('peer_not_measured_because')}.")
     return "\n".join(lines)

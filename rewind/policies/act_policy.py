@@ -16,6 +16,7 @@ from rewind.policies.configuration_act import ACTConfig
 from rewind.policies.inference_act import ACTInferencePlan, weights_version
 from rewind.policies.modeling_act import ACTInputs, ACTModel
 from rewind.policies.normalization import Normalization
+from rewind.policies.threads import intra_op_threads
 
 
 def flow_noise(cfg: ACTConfig) -> torch.Tensor:
@@ -120,7 +121,8 @@ class ACTPolicy(ChunkPolicy):
         version = weights_version(self._params)
         if version != self._plan_version:  # someone wrote the weights: the folded copy is stale
             self._plan, self._plan_version = ACTInferencePlan(self._model), version
-        with torch.inference_mode():
+        threads = self.single_call_threads if len(batch) == 1 else None
+        with torch.inference_mode(), intra_op_threads(threads):
             chunk, feature = self._plan(inputs, self._noise)
             chunk = chunk * self._action_std + self._action_mean
         return (

@@ -146,3 +146,15 @@ class ChunkPolicy(abc.ABC):
 
     def reset(self) -> None:  # noqa: B027 - a no-op default: ACT keeps no state across calls
         """Forget per-episode state (none for ACT; kept for recurrent implementations)."""
+
+    #: torch intra-op threads for batch-1 calls (None: the process's setting); `tune_threads` sets it.
+    single_call_threads: int | None = None
+
+    def tune_threads(self, obs: Observation) -> int | None:
+        """Measure batch-1 calls on ``obs`` with one thread and with the process's count, keep the
+        faster for later batch-1 calls (`rewind.policies.threads`); returns the choice."""
+        from rewind.policies.threads import tune_single_call_threads
+
+        self.single_call_threads = None
+        self.single_call_threads = tune_single_call_threads(lambda: self.predict_chunks([obs]))
+        return self.single_call_threads

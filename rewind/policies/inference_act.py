@@ -14,11 +14,14 @@ arithmetic:
   one); that layer's normalized output and its cross-attention queries are constants too.
 - The flow head's time embeddings at its fixed Euler steps are constants, and the encoder
   memory's cross-attention keys and values are computed once per call, not once per step.
-- Linear layers run on oneDNN with their weights reordered once (``torch.ops.mkldnn``, what
-  PyTorch's own inductor uses for frozen CPU graphs), with the FFN's ReLU and the residual adds
-  fused into the products; on this project's CPU the reordered products were faster than the
-  default BLAS path at every shape tried (a 3-token 512 -> 3200 product about 0.2 against 0.7 ms
-  on one thread). Without oneDNN (or off the CPU) plain ``F.linear`` does the same arithmetic.
+- Linear layers with large weights (at least 512 x 512) run on oneDNN with their weights
+  reordered once (``torch.ops.mkldnn``, what PyTorch's own inductor uses for frozen CPU graphs),
+  with the FFN's ReLU and the residual adds fused into the products; smaller ones run on the
+  default BLAS path (``F.linear``). Measured on this project's CPU (torch 2.13, batch 1): a
+  oneDNN product costs about 25 us whatever its size, so it wins where the weights are large and
+  the tokens few (3 tokens, 512 -> 3200: 0.21 against 0.48 ms on one thread; 512 -> 512: 59
+  against 78 us) and loses on d_model 128 (3 tokens, 128 -> 128: 30 against 8 us; 50 tokens,
+  128 -> 512: 106 against 95 us). Without oneDNN (or off the CPU) ``F.linear`` does them all.
 - Attention, softmax and layer norm over a few tokens are written as matrix products and
   elementwise ops, which stay on the calling thread; ATen's softmax and layer norm kernels, and
   its fused attention kernel (dozens of times per call), open a parallel region even for three
@@ -57,6 +60,10 @@ def weights_version(params: list[nn.Parameter]) -> int:
     return sum(p._version for p in params)
 
 
+# The smallest weight matrix (in elements) whose product runs on oneDNN; smaller ones use BLAS.
+_ONEDNN_MIN_WEIGHTS = 512 * 512
+
+
 def _onednn_ok(device: torch.device) -> bool:
     return (
         device.type == "cpu"
@@ -70,10 +77,11 @@ class _Linear:
     """y = x @ W^T + b with W reordered once for oneDNN; ``relu`` and ``add`` fuse the next op."""
 
     def __init__(self, weight: Tensor, bias: Tensor | None, onednn: bool) -> None:
-        self.onednn = onednn
+        # oneDNN's fixed cost per call only pays off on large weights (module docstring).
+        self.onednn = onednn and weight.numel() >= _ONEDNN_MIN_WEIGHTS
         self.bias = None if bias is None else bias.detach().clone().contiguous()
         w = weight.detach().clone().contiguous()
-        self.weight = torch.ops.mkldnn._reorder_linear_weight(w, None) if onednn else w
+        self.weight = torch.ops.mkldnn._reorder_linear_weight(w, None) if self.onednn else w
 
     def __call__(self, x: Tensor) -> Tensor:
         if self.onednn:
@@ -83,13 +91,13 @@ class _Linear:
     def relu(self, x: Tensor) -> Tensor:
         if self.onednn:
             return torch.ops.mkldnn._linear_pointwise(x, self.weight, self.bias, "relu", [], "")
-        return F.relu(F.linear(x, self.weight, self.bias))
+        return F.linear(x, self.weight, self.bias).relu_()
 
     def add(self, x: Tensor, other: Tensor) -> Tensor:
         """x @ W^T + b + other; ``other`` has the output's shape."""
         if self.onednn:
             return torch.ops.mkldnn._linear_pointwise.binary(x, other, self.weight, self.bias, "add")
-        return F.linear(x, self.weight, self.bias) + other
+        return F.linear(x, self.weight, self.bias).add_(other)
 
 
 def _linear(layer: nn.Linear, onednn: bool) -> _Linear:
@@ -104,7 +112,9 @@ class _LayerNorm:
         self.eps = norm.eps
 
     def __call__(self, x: Tensor) -> Tensor:
-        if x.numel() > _INLINE_NUMEL:
+        # On one thread ATen's kernel opens no parallel region and is several times faster than
+        # the composition below (3 x 128: about 4 against 18 us; 50 x 128: 8 against 66 us).
+        if x.numel() > _INLINE_NUMEL or torch.get_num_threads() == 1:
             return F.layer_norm(x, self.shape, self.weight, self.bias, self.eps)
         var, mean = torch.var_mean(x, -1, correction=0, keepdim=True)
         return torch.addcmul(self.bias, (x - mean) * (var + self.eps).rsqrt_(), self.weight)

@@ -46,6 +46,7 @@ from rewind.policies.lerobot_format import (
     NormMode,
 )
 from rewind.policies.spec import WEIGHTS_FILE, CheckpointError, read_checkpoint_files
+from rewind.policies.threads import intra_op_threads
 
 
 class FrozenBatchNorm2d(nn.Module):
@@ -438,7 +439,8 @@ class LeRobotACTPolicy(ChunkPolicy):
         for obs in batch:
             self._spec.validate_observation(obs)
         dev = self._device
-        with torch.inference_mode():
+        threads = self.single_call_threads if len(batch) == 1 else None
+        with torch.inference_mode(), intra_op_threads(threads):
             state = torch.from_numpy(np.stack([o.state for o in batch]).astype(np.float32, copy=False)).to(
                 dev
             )

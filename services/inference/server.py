@@ -38,11 +38,21 @@ class InferenceServer:
             import torch
 
             torch.set_num_threads(self.settings.torch_threads)
-        if self._given is not None:
+        if self._given is not None:  # the caller's own objects: tuning them is the caller's choice
             return self._given
         from rewind.policies import load_policy
 
-        return [load_policy(p, device=self.settings.device) for p in self.settings.policy_paths]
+        policies = [load_policy(p, device=self.settings.device) for p in self.settings.policy_paths]
+        if self.settings.tune_threads and self.settings.device == "cpu":
+            from rewind.policies.threads import probe_observation
+
+            for p in policies:
+                chosen = p.tune_threads(probe_observation(p.spec))
+                log.info(
+                    "batch-1 threads chosen",
+                    extra={"policy": p.spec.policy_id, "threads": chosen or "process default"},
+                )
+        return policies
 
     async def start(self) -> int:
         loop = asyncio.get_running_loop()

@@ -25,6 +25,9 @@ class InferenceSettings(GrpcServiceSettings):
     max_wait_ms: float = Field(default=2.0, ge=0.0, le=1000.0)
     # torch intra-op threads (None: torch's default). The executor itself is one thread.
     torch_threads: int | None = Field(default=None, ge=1)
+    # At load, time each policy's batch-1 call on one thread and on torch_threads and keep the
+    # faster for batch-1 calls (rewind.policies.threads); CPU only.
+    tune_threads: bool = True
 
     @property
     def policy_paths(self) -> list[Path]:
