@@ -47,12 +47,13 @@ class Detector(StrEnum):
     PROGRESS = "progress"
     CHANGE = "change"
     GRIP = "grip"
+    HOLD = "hold"
 
 
 # When several detectors fire on one step, the decision names them in this order.
-DETECTOR_ORDER = (Detector.CHANGE, Detector.GRIP, Detector.PROGRESS, Detector.TIDE)
+DETECTOR_ORDER = (Detector.CHANGE, Detector.GRIP, Detector.HOLD, Detector.PROGRESS, Detector.TIDE)
 # Detectors watched from ``change_from`` on (a short startup transient) rather than the trim.
-EARLY_DETECTORS = frozenset({Detector.CHANGE, Detector.GRIP})
+EARLY_DETECTORS = frozenset({Detector.CHANGE, Detector.GRIP, Detector.HOLD})
 
 
 @dataclass(frozen=True, slots=True)
@@ -377,6 +378,21 @@ def grip_series(positions: npt.ArrayLike, steady: npt.NDArray[np.bool_], gripper
     return out
 
 
+def hold_series(positions: npt.ArrayLike, steady: npt.NDArray[np.bool_], gripper_dims: Sequence[int]) -> F64:
+    """(T,) the hold score: minus the smallest gripper opening (m), NaN where the gate is closed
+    (``steady`` False) and without a gripper; as `SafeguardSession` scores it online. It exceeds
+    its bound when a still gripper has closed further than in any successful episode: on nothing
+    (a missed grasp) or on an object that left it."""
+    pos = np.asarray(positions, dtype=np.float32)
+    out = np.full(pos.shape[0], np.nan)
+    idx = np.asarray(gripper_dims, dtype=np.intp)
+    if idx.size == 0 or pos.shape[0] == 0:
+        return out
+    low = pos[:, idx].astype(np.float64).min(axis=1)
+    out[steady] = -low[steady]
+    return out
+
+
 def score_series(
     features: npt.ArrayLike, templates: F32, *, control_hz: float, margin: float = 1e-3
 ) -> ScoreSeries:
@@ -444,13 +460,14 @@ def suite_scores(
     )
     change = np.where(since > gate_steps, s.change, np.nan)
     grip = grip_series(record.positions, since > grip_gate_steps, gripper_dims)
+    hold = hold_series(record.positions, since > grip_gate_steps, gripper_dims)
     prog = s.progress_s
     if progress_scale:
         prog = prog / np.asarray(progress_scale)[s.stage]
     if change_scale:
         change = change / np.asarray(change_scale)[s.stage]
     return {Detector.TIDE: np.asarray(record.tide, dtype=np.float64), Detector.PROGRESS: prog,
-            Detector.CHANGE: change, Detector.GRIP: grip}  # fmt: skip
+            Detector.CHANGE: change, Detector.GRIP: grip, Detector.HOLD: hold}  # fmt: skip
 
 
 def stage_scales(

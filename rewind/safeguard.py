@@ -475,6 +475,7 @@ class SafeguardSession:
         c_thr = math.inf if dets is None or self.n_slots == 0 else dets.threshold(Detector.CHANGE)
         # The grip score needs no checkpoint DB: only the gripper's position and command.
         self._grip_limit = math.inf if dets is None else dets.threshold(Detector.GRIP)
+        self._hold_limit = math.inf if dets is None else dets.threshold(Detector.HOLD)
         p_scale = (
             np.ones(s_count) if dets is None or not dets.progress_scale else np.asarray(dets.progress_scale)
         )
@@ -501,6 +502,7 @@ class SafeguardSession:
         self._prev_grip_pos: F32 = np.zeros(len(self._grip), dtype=np.float32)
         self._prev_grip_act: F32 = np.zeros(len(self._grip), dtype=np.float32)
         self._grip_score = math.nan  # this step's, set by _note_motion
+        self._hold_score = math.nan  # this step's: minus the smallest gripper opening (gate open)
         self._max_step: F64 = max_step
         self._nan_sims: F32 = np.full(self.n_slots, np.nan, dtype=np.float32)
         self._nan_sims.setflags(write=False)
@@ -601,6 +603,7 @@ class SafeguardSession:
             self._start[...] = position
             self._has_start = True
         self._grip_score = math.nan  # scored by _note_motion, on the steps that call it
+        self._hold_score = math.nan
 
         if self._phase is _Phase.HOLD:
             return self._finish(
@@ -668,6 +671,8 @@ class SafeguardSession:
             fired = Detector.CHANGE.value
         if t >= self._change_from and self._grip_score > self._grip_limit:  # NaN unless steady
             fired = f"{fired}+{Detector.GRIP.value}" if fired else Detector.GRIP.value
+        if t >= self._change_from and self._hold_score > self._hold_limit:  # NaN unless steady
+            fired = f"{fired}+{Detector.HOLD.value}" if fired else Detector.HOLD.value
         if t >= self._alarm_from:
             if progress_steps > self._progress_limit[stage]:
                 fired = f"{fired}+{Detector.PROGRESS.value}" if fired else Detector.PROGRESS.value
@@ -741,6 +746,11 @@ class SafeguardSession:
                 parts.append(
                     f"gripper moved {self._grip_score * 1000:.3g} mm in a step > {self._grip_limit * 1000:.3g} mm"
                 )
+            elif name == Detector.HOLD.value:
+                parts.append(
+                    f"gripper closed to {-self._hold_score * 1000:.3g} mm, below every successful hold "
+                    f"({-self._hold_limit * 1000:.3g} mm)"
+                )
             elif name == Detector.PROGRESS.value:
                 limit = self._progress_limit[stage] / self.config.control_hz
                 parts.append(f"no progress for {progress_s:.2f} s > {limit:.2f} s{where}")
@@ -759,8 +769,11 @@ class SafeguardSession:
         eps, check = self._gate_eps, self._has_prev_grip
         moved = False
         grip = math.nan
+        low = math.inf  # the smallest opening
         for j, i in enumerate(self._grip):
             a, p = float(action[i]), float(position[i])
+            if p < low:
+                low = p
             if check:
                 dp = abs(p - float(prev_pos[j]))
                 if abs(a - float(prev_act[j])) > eps or (self._gate_position and dp > eps):
@@ -773,7 +786,11 @@ class SafeguardSession:
             self._has_prev_grip = True
         if moved:
             self._last_motion = t
-        self._grip_score = grip if t - self._last_motion > self._grip_gate_steps else math.nan
+        if t - self._last_motion > self._grip_gate_steps:
+            self._grip_score = grip
+            self._hold_score = -low if self._grip else math.nan
+        else:
+            self._grip_score = self._hold_score = math.nan
         return t - self._last_motion > self._gate_steps
 
     def _start_target(self, t: int, fired: str) -> F32:

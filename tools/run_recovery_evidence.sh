@@ -15,7 +15,13 @@ for m in "$@"; do
   [ -d "$ds" ] || { echo "missing dataset $ds (tools/make_artifacts.sh makes it)"; exit 1; }
   echo "== $m ($(date +%T))"
   $R build-db --dataset "$ds" --policy "$ART/$m" --keyframes recovery --out "$ART/$m/recovery_db"
-  $R eval suite --task "$task" --policy "$ART/$m"
+  # The models whose suites hold the hold score: four detectors at a 5% budget need at least 79
+  # calibration successes (docs/recovery.md); the others keep the default three on 60.
+  case "$m" in
+    pick_place/act|handover/act) suite_args=(--calibration-episodes 200 --detectors progress,change,grip,hold) ;;
+    *) suite_args=() ;;
+  esac
+  $R eval suite --task "$task" --policy "$ART/$m" "${suite_args[@]}"
   $R eval detection --task "$task" --policy "$ART/$m" --episodes "$DETECTION_EPISODES"
   $R eval success --task "$task" --policy "$ART/$m" --episodes "$EPISODES"
 done

@@ -90,6 +90,8 @@ def main() -> int:
     ]
     if Detector.GRIP in entries:  # a suite that holds it: with and without it
         combos.append((Detector.CHANGE, Detector.GRIP, Detector.PROGRESS))
+    if Detector.HOLD in entries:
+        combos.append((Detector.CHANGE, Detector.GRIP, Detector.HOLD, Detector.PROGRESS))
     det_rows = {}
     for combo in combos:
         dset = DetectorSet(tuple(entries[d] for d in combo), 0.05, control_hz=spec.control_hz)
@@ -156,6 +158,9 @@ def main() -> int:
         "budget_2pct": (lambda: recalibrated(alpha_total=0.02, n=200), {}),
         # The same 5% budget on 200 calibration successes instead of 60.
         "calibration_200": (lambda: recalibrated(n=200), {}),
+        # The hold score added (a still gripper closed past every successful hold), on 200
+        # successes: four detectors at a 5% budget need at least 79 for a finite bound.
+        "hold_200": (lambda: recalibrated([*names, "hold"], n=200), {}),
     }
     if "grip" in names:  # the grip detector left out, or with the change score's longer gate window
         variants["no_grip"] = (lambda: recalibrated([n for n in names if n != "grip"]), {})

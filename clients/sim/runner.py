@@ -106,7 +106,7 @@ class EpisodeRecord:
         (directory / f"{name}.json").write_text(json.dumps(self.summary(), indent=2))
 
 
-_DETECTOR_BITS = {"change": 1, "progress": 2, "tide": 4, "grip": 8}
+_DETECTOR_BITS = {"change": 1, "progress": 2, "tide": 4, "grip": 8, "hold": 16}
 
 
 def _detector_bits(names: str) -> int:

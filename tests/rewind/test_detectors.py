@@ -17,8 +17,10 @@ from rewind.detectors import (
     first_alarm_step,
     fit_threshold,
     grip_series,
+    hold_series,
     score_series,
     steady_mask,
+    steps_since_gripper_motion,
     suite_scores,
 )
 from rewind.safeguard import DecisionKind, RespawnTarget, SafeguardConfig, SafeguardSession
@@ -524,3 +526,50 @@ def test_a_detector_with_no_score_in_any_episode_is_refused_not_set_to_zero() ->
     assert dset.threshold(Detector.CHANGE) == pytest.approx(
         max(float(np.nanmax(score_series(feats, db3().templates, control_hz=HZ).change[5:])), 0.0)
     )
+
+
+def _with_hold(dets: DetectorSet, opening_m: float) -> DetectorSet:
+    h = DetectorThreshold(Detector.HOLD, -opening_m, 0.02, 40, 0.02)  # alarms below opening_m
+    return DetectorSet((*dets.entries, h), dets.alpha_total, control_hz=HZ, gate_steps=3, grip_gate_steps=2)
+
+
+def test_hold_alarms_when_a_still_gripper_closes_past_every_successful_hold_online_as_offline() -> None:
+    feats, _, _ = _trace()
+    command, measured = _grip_run()  # holds the object at 30 mm; pulled out at step 16
+    dets = _with_hold(detset(progress_s=100.0, change=100.0), 0.025)
+    positions = np.stack([pos(0.0, g=m) for m in measured])
+    s = SafeguardSession(cfg(), suite_cal(dets), db3())
+    for t in range(16):
+        d = s.step(chunk(0.0, g=command[t]), feats[t], pos(0.0, g=measured[t]))
+        assert d.kind is DecisionKind.ACT, (t, d.reason)  # closing on the object is the grasp
+    d = s.step(chunk(0.0, g=command[16]), feats[16], pos(0.0, g=measured[16]))
+    assert d.kind is DecisionKind.RESPAWN
+    assert d.detector == "hold"
+    assert "gripper closed to 12 mm, below every successful hold (25 mm)" in d.reason
+    # Offline, on the actions a session executes when nothing alarms: the same gate, the same first alarm.
+    quiet = SafeguardSession(
+        cfg(), suite_cal(_with_hold(detset(progress_s=100.0, change=100.0), -1.0)), db3()
+    )
+    actions = np.stack(
+        [
+            quiet.step(chunk(0.0, g=command[t]), feats[t], pos(0.0, g=measured[t])).action
+            for t in range(len(command))
+        ]
+    )
+    rec = SuiteRecord(np.zeros(feats.shape[0]), feats, positions, actions)
+    sc = suite_scores(rec, db3().templates, control_hz=HZ, gripper_dims=(2,), gate_steps=3, grip_gate_steps=2)
+    since = steps_since_gripper_motion(positions, actions, (2,), eps=1e-3)
+    np.testing.assert_allclose(sc[Detector.HOLD], hold_series(positions, since > 2, (2,)), equal_nan=True)
+    assert np.isnan(sc[Detector.HOLD][4:13]).all()  # blind while the command moves, and 2 steps after
+    assert sc[Detector.HOLD][13] == pytest.approx(-0.03)
+    assert first_alarm_step(sc, dets, start=0) == (16, "hold")
+    # A suite calibrated on successes that hold the object bounds the opening just below it.
+    ok_measured = measured[:16] + [0.03] * (len(measured) - 16)
+    ok_pos = np.stack([pos(0.0, g=m) for m in ok_measured])
+    recs = [SuiteRecord(np.zeros(feats.shape[0]), feats, ok_pos, actions)] * 3
+    dset, _ = calibrate_suite(
+        recs, db3().templates, ["progress", "hold"], alpha_total=0.06, trim=0, control_hz=HZ,
+        gripper_dims=(2,), gate_steps=3, grip_gate_steps=2,
+    )  # fmt: skip
+    assert dset.threshold(Detector.HOLD) == pytest.approx(-0.03)
+    assert dset.names == ("progress", "hold")

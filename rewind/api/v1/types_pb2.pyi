@@ -300,12 +300,14 @@ class Decision(_message.Message):
     reason: _builtins.str
     """Why a HOLD or RESPAWN happened; empty for a plain ACT."""
     detector: _builtins.str
-    """Which detectors fired this step, "+"-joined in the order "change", "grip", "progress",
-    "tide" (e.g. "change+progress"); empty when none did. "change": the step-to-step jump of the
-    encoder feature beyond its calibrated bound (a disturbance); "grip": a gripper's measured
-    position moved in one step beyond its calibrated bound while no gripper command moved (a held
-    object pulled out or slipping); "progress": too long since any checkpoint slot's similarity
-    last reached a new high (a stall); "tide": the paper's chunk disagreement.
+    """Which detectors fired this step, "+"-joined in the order "change", "grip", "hold",
+    "progress", "tide" (e.g. "change+progress"); empty when none did. "change": the step-to-step
+    jump of the encoder feature beyond its calibrated bound (a disturbance); "grip": a gripper's
+    measured position moved in one step beyond its calibrated bound while no gripper command
+    moved (a held object pulled out or slipping); "hold": a gripper, its command still, closed
+    further than in any calibration success (a grasp on nothing, or an object that left the
+    hand; the opening is in the reason); "progress": too long since any checkpoint slot's
+    similarity last reached a new high (a stall); "tide": the paper's chunk disagreement.
     """
     progress_s: _builtins.float
     """Seconds since the last slot progress (NaN without a checkpoint DB or during a trajectory)."""

@@ -187,7 +187,7 @@ def test_tune_recovery_tool_writes_its_comparisons(dirs: tuple[Path, Path], tmp_
     shipped = Calibration.load(Path("rewind/artifacts/pick_place/act/calibration/detectors.json")).detectors
     assert shipped is not None
     grip = "grip" in shipped.names  # a suite with the grip detector: also compared without it
-    variants = ["default", "ladder", "per_stage", *(["no_grip"] if grip else [])]
+    variants = ["default", "ladder", "per_stage", "retry_chunked", *(["no_grip"] if grip else [])]
     subprocess.run(
         [
             sys.executable, "tools/tune_recovery.py", "--model", "pick_place/act", "--episodes", "1",
@@ -202,7 +202,12 @@ def test_tune_recovery_tool_writes_its_comparisons(dirs: tuple[Path, Path], tmp_
     combos = {"change", "progress", "tide", "change+progress", "change+progress+tide"}
     if grip:
         combos |= {"grip", "change+grip+progress"}
+    if "hold" in shipped.names:
+        combos |= {"hold", "change+grip+hold+progress"}
     assert combos == set(doc["detectors"])
+    # each variant records the suite it ran with; per_stage's recalibration is scored on its own
+    assert doc["variants"]["none"]["retry_chunked"]["detectors"] == list(shipped.names)
+    assert set(doc["variant_detection"]) == {"per_stage", *(["no_grip"] if grip else [])}
     assert set(doc["variants"]["none"]) == {"plain", *variants}
 
 
@@ -212,6 +217,7 @@ def test_rescue_limits_tool_measures_retries_and_the_gate(dirs: tuple[Path, Path
     for part in (
         ["retry", "--episodes", "1"],
         ["gate", "--episodes", "2", "--calibration-episodes", "2", "--widths", "4", "15"],
+        ["modes", "--episodes", "2", "--n-execute", "25"],
     ):
         subprocess.run(
             [sys.executable, "tools/rescue_limits.py", *part, "--model", "pick_place/act",
@@ -227,3 +233,9 @@ def test_rescue_limits_tool_measures_retries_and_the_gate(dirs: tuple[Path, Path
     assert limits[1] == limits[2] == 2 * limits[0]
     assert set(doc["gate"]["gate_widths"]) == {"4", "15"}
     assert doc["gate"]["calibration_episodes"] == 2
+    modes = doc["modes"]
+    assert modes["seeds"] == [500000, 500001]
+    assert modes["ensemble_successes"] + modes["ensemble_failures"] == 2
+    row = modes["chunked"]["25"]
+    assert 0 <= row["failures_that_succeed"] <= modes["ensemble_failures"]
+    assert row["successes_tried"] == modes["ensemble_successes"]
