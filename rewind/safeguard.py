@@ -103,8 +103,8 @@ class Decision:
     step_index: 0-based control step within the episode.
     respawn: the plan, only on the step a respawn starts.
     reason: human-readable explanation ("" when nothing to say).
-    detector: which detectors fired this step, "+"-joined in the order change, grip, progress,
-        tide ("" when none did).
+    detector: which detectors fired this step, "+"-joined in the order change, grip, hold,
+        progress, tide ("" when none did).
     progress_s: seconds since the last slot progress (NaN without a DB or during a trajectory).
     change: the sudden-change score 1 - cos(f_t, f_{t-1}) (NaN when undefined).
     steady: the change score's gripper gate was open this step (no gripper moved within the

@@ -20,7 +20,7 @@ safeguard whose ``REWIND_SAFEGUARD_ARTIFACTS_DIR`` is ``<artifacts>`` (it reads
 threshold is infinite, for the monitor-mode sessions that record a robot's first episodes
 (a session needs a calibration to open; this one never alarms).
 
-With ``--detectors progress,change`` (any of tide, progress, change, grip) and ``--db`` (the
+With ``--detectors progress,change`` (any of tide, progress, change, grip, hold) and ``--db`` (the
 checkpoint DB the session will track, e.g. the recovery DB), it writes ``detectors.json``
 instead (and as ``calibration.json``): the product default's detector suite
 (`rewind.detectors`), each detector's threshold a split-conformal bound on the successes'
