@@ -173,9 +173,13 @@ async def servers(
         assert store is not None
         admin = AdminServer(AdminSettings(data_dir=tmp_path / "admin", auth_token=TOKEN), session_store=store)
         state_url = "memory://"
-    sg = create_server(
-        SafeguardSettings(port=0, admin_url=admin.url, admin_token=TOKEN, state_url=state_url), store=store
+    # These tests compare calibrations, not deadlines (tests/services/safeguard's hardening tests
+    # hold on a late store): a Redis reply later than the default 0.25 s, as under a loaded CI
+    # host with the admin in this process, must not turn a close into UNAVAILABLE here.
+    settings = SafeguardSettings(
+        port=0, admin_url=admin.url, admin_token=TOKEN, state_url=state_url, store_timeout_s=5.0
     )
+    sg = create_server(settings, store=store)
     await sg.start()
     try:
         async with aio_channel(sg.address) as ch, httpx.AsyncClient(base_url=admin.url, timeout=60) as c:
