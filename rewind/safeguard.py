@@ -517,7 +517,6 @@ class SafeguardSession:
             )
         # Open-loop chunk execution after a respawn (retry_n_execute): the chunk being executed.
         self._plan: F32 = np.zeros((self.chunk_size, d), dtype=np.float32)
-        self._plan_action: F32 = np.empty(d, dtype=np.float32)
         self._clear()
 
     def _clear(self) -> None:
@@ -544,8 +543,7 @@ class SafeguardSession:
         self._last_motion = -(10**9)
         self._has_prev_grip = False
         self._replay = False  # executing chunks open-loop (retry_n_execute), since a respawn
-        self._plan_pos = 0
-        self._plan.fill(0.0)
+        self._plan_pos = 0  # (the plan's rows are read only while replaying, after a fresh copy)
         self._start.fill(0.0)
         self._hold_pos.fill(0.0)
         self._prev_grip_pos.fill(0.0)
@@ -648,8 +646,7 @@ class SafeguardSession:
                 if self._plan_pos >= self.config.retry_n_execute:
                     self._plan[...] = chunk
                     self._plan_pos = 0
-                action = self._plan_action
-                action[...] = self._plan[self._plan_pos]
+                action = self._plan[self._plan_pos]  # a row view: the decision copies it
                 self._plan_pos += 1
         else:
             assert isinstance(agg, ActionQueue)
@@ -761,7 +758,8 @@ class SafeguardSession:
     def _note_motion(self, t: int, position: F32, action: F32) -> bool:
         """Record gripper motion at step t; whether no gripper moved within the gate window. Sets
         the grip score (the largest one-step move of a gripper's position; NaN unless its own
-        gate window saw no command move and a previous position is known).
+        gate window saw no command move and a previous position is known) and, under the same
+        window, the hold score (minus the smallest gripper opening).
 
         Scalar Python for the one or two grippers of an arm: no array temporaries on the hot path.
         """
@@ -1096,8 +1094,6 @@ class SafeguardSession:
         self._plan_pos = plan_pos
         if replay:
             self._plan[...] = plan_rows
-        else:
-            self._plan.fill(0.0)
 
     @classmethod
     def from_bytes(

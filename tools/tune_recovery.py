@@ -212,24 +212,17 @@ def main() -> int:
         succ[cond] = row
     out["variants"] = succ
     # Each recalibrated variant's whole suite on the same unperturbed tuning rollouts.
+    from rewind.eval.detection import evaluate_suite
+
     vdet: dict[str, dict[str, object]] = {}
     for name, vcal in made.items():
         if vcal is cal or vcal.detectors is None:
             continue
         vd = vcal.detectors
-        v_scores = [
-            suite_scores(
-                SuiteRecord(tide_series(r.chunks, vcal.tide), r.features, r.positions, r.actions), db.templates,
-                control_hz=spec.control_hz, gripper_dims=piper_gripper_dims(spec.action_size),
-                gate_eps=vd.gate_eps, gate_steps=vd.gate_steps, gate_position=vd.gate_position,
-                grip_gate_steps=vd.grip_gate_steps,
-            )
-            for r in test
-        ]  # fmt: skip
-        res = detection_metrics(
-            [first_alarm_step(sc, vd, vcal.trim)[0] for sc in v_scores], [r.meta.success for r in test],
-            [onset_of(r) for r in test], fps=spec.control_hz,
-        )  # fmt: skip
+        res = evaluate_suite(
+            test, vd, db.templates, tide=vcal.tide, gripper_dims=piper_gripper_dims(spec.action_size),
+            trim=vcal.trim,
+        ).result  # fmt: skip
         vdet[name] = {
             "tpr": res.tpr, "tnr": res.tnr, "balanced_accuracy": res.balanced_accuracy,
             "thresholds": {e.detector.value: e.threshold for e in vd.entries},
