@@ -113,6 +113,8 @@ class Decision:
     grip: the grip score, the largest one-step move of a gripper's measured position (m) while
         no gripper command moved within the grip gate's window (NaN otherwise, or without a
         previous position).
+    hold: the hold score this step, minus the smallest gripper opening (m) while the grip gate is
+        open (NaN otherwise, or without a gripper).
     """
 
     kind: DecisionKind
@@ -129,6 +131,7 @@ class Decision:
     change: float = math.nan
     steady: bool = False
     grip: float = math.nan
+    hold: float = math.nan
 
     def __post_init__(self) -> None:
         if self.kind is DecisionKind.UNSPECIFIED:
@@ -864,6 +867,7 @@ class SafeguardSession:
             change=change,
             steady=steady,
             grip=self._grip_score,
+            hold=self._hold_score,
         )
 
     def _respawn(

@@ -69,7 +69,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="directory for <mode>.json and calibration.json (e.g. artifacts/calibrations/NAME)",
     )
     parser.add_argument(
-        "--detectors", default=None, help="write detectors.json for these (tide,progress,change,grip)"
+        "--detectors", default=None, help="write detectors.json for these (tide,progress,change,grip,hold)"
     )
     parser.add_argument(
         "--db", type=Path, default=None, help="--detectors: the checkpoint DB the session tracks"

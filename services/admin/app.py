@@ -130,10 +130,14 @@ class CalibrationBuildBody(BaseModel):
     filter: HistoryFilter | None = Field(default=None, description="instead of sessions")
     mode: Literal["pooled", "episode_max", "time_varying"] | None = None
     alpha: float | None = Field(default=None, gt=0, lt=1)
-    detectors: list[Literal["tide", "progress", "change", "grip"]] | None = Field(default=None, min_length=1)
+    detectors: list[Literal["tide", "progress", "change", "grip", "hold"]] | None = Field(
+        default=None, min_length=1
+    )
     alpha_total: float | None = Field(default=None, gt=0, lt=1)
     trim: int = Field(default=30, ge=0, description="steps dropped at both ends of each episode")
-    change_from: int = Field(default=5, ge=0, description="detectors: the change and grip scores' first step")
+    change_from: int = Field(
+        default=5, ge=0, description="detectors: the change, grip and hold scores' first step"
+    )
     alias: str | None = Field(default=None, description="move this alias to the new version")
 
     @field_validator("alias")

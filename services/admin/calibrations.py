@@ -52,7 +52,9 @@ class Scoring:
 
     statistic: the pinned calibration's TIDE settings and chunk size; margin / gate_*: the
     progress margin and the change score's gripper gate (the pinned suite's, else the session's
-    defaults); control_hz: converts the progress clock's steps to seconds.
+    defaults); control_hz: converts the progress clock's steps to seconds; gripper_dims: the
+    session's ``gripper_dims`` override as given ("" for the default layout), which says what
+    the grip and hold scores measured.
     """
 
     policy_digest: str
@@ -63,6 +65,7 @@ class Scoring:
     gate_steps: int
     gate_position: bool
     grip_gate_steps: int = 4
+    gripper_dims: str = ""
 
     def key(self, *, suite: bool) -> tuple[object, ...]:
         """What must be equal across a job's sessions (the detector settings only for a suite)."""
@@ -71,7 +74,10 @@ class Scoring:
             self.policy_digest, tuple(float(x) for x in t.action_scale), t.step_decay, t.ema,
             t.aggregation.value, t.n_execute, t.ensemble_m, self.statistic.chunk_size, self.control_hz,
         )  # fmt: skip
-        suite_key = (self.margin, self.gate_eps, self.gate_steps, self.gate_position, self.grip_gate_steps)
+        suite_key = (
+            self.margin, self.gate_eps, self.gate_steps, self.gate_position, self.grip_gate_steps,
+            self.gripper_dims,
+        )  # fmt: skip
         return (*tide, *suite_key) if suite else tide
 
     def describe(self) -> str:
@@ -79,7 +85,8 @@ class Scoring:
         return (
             f"policy {self.policy_digest[:12]}, TIDE ema {t.ema:g} step_decay {t.step_decay} "
             f"{t.aggregation.value} (n_execute {t.n_execute}), K {self.statistic.chunk_size}, "
-            f"{self.control_hz:g} Hz, progress margin {self.margin:g}, gate {self.gate_eps:g}/{self.gate_steps}"
+            f"{self.control_hz:g} Hz, progress margin {self.margin:g}, gate {self.gate_eps:g}/{self.gate_steps}, "
+            f"gripper_dims {self.gripper_dims or 'default'}"
         )
 
 
@@ -95,6 +102,7 @@ def scoring_of(rec: HistoryRecord, pinned: Calibration) -> Scoring:
         gate_steps=15 if dets is None else dets.gate_steps,
         gate_position=False if dets is None else dets.gate_position,
         grip_gate_steps=4 if dets is None else dets.grip_gate_steps,
+        gripper_dims=next((str(v) for k, v in rec.meta.overrides if k == "gripper_dims"), ""),
     )
 
 
@@ -301,7 +309,7 @@ def calibrate_from_traces(
     used: list[str] = []
     source: list[int] = []  # positions in plan.sessions: the request's record names them
     left_out = list(plan.left_out)
-    needs_gate = Detector.CHANGE in req.detectors or Detector.GRIP in req.detectors
+    needs_gate = any(d in (Detector.CHANGE, Detector.GRIP, Detector.HOLD) for d in req.detectors)
     # `rewind calibrate --detectors` scores every step of a record from its feature: so must a trace.
     needs_tracker = any(d is not Detector.TIDE for d in req.detectors)
     for i, (sid, steps) in enumerate(zip(plan.sessions, plan.steps, strict=True)):
@@ -327,8 +335,9 @@ def calibrate_from_traces(
             s[Detector.CHANGE] = np.array(
                 [e.change if e.steady else math.nan for e in trace], dtype=np.float64
             )
-            # NaN wherever the gate was closed already (and in traces from before it was kept).
+            # NaN wherever the gate was closed already (and in traces from before they were kept).
             s[Detector.GRIP] = np.array([e.grip for e in trace], dtype=np.float64)
+            s[Detector.HOLD] = np.array([e.hold for e in trace], dtype=np.float64)
         series.append(s)
         used.append(sid)
         source.append(i)

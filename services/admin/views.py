@@ -69,6 +69,8 @@ def trace_columns(trace: list[TraceEntry], control_hz: float) -> dict[str, list[
         "detector": [e.detector for e in trace],
         "progress_s": [json_number(e.progress_s) for e in trace],
         "change_score": [json_number(e.change) for e in trace],
+        "grip_score": [json_number(e.grip) for e in trace],
+        "hold_score": [json_number(e.hold) for e in trace],
         "similarities": [[json_number(v) for v in e.similarities] for e in trace],
         "respawn_slot": [e.respawn_slot for e in trace],
         "respawn_slot_name": [e.respawn_slot_name for e in trace],
@@ -124,7 +126,8 @@ def history_json(rec: HistoryRecord) -> dict[str, object]:
 # Flat CSV/Parquet columns: one row per step, slot similarities as sim_<slot name>.
 _FLAT = (
     "step_index", "t_s", "unix_ms", "kind", "tide", "threshold", "failing", "detector", "progress_s",
-    "change_score", "respawn_slot", "respawn_slot_name", "respawn_steps", "rung", "event", "reason",
+    "change_score", "grip_score", "hold_score", "respawn_slot", "respawn_slot_name", "respawn_steps", "rung",
+    "event", "reason",
 )  # fmt: skip
 
 
@@ -140,6 +143,8 @@ def _flat_rows(trace: list[TraceEntry], slot_names: list[str], control_hz: float
         ("threshold", "threshold"),
         ("progress_s", "progress_s"),
         ("change_score", "change"),
+        ("grip_score", "grip"),
+        ("hold_score", "hold"),
     ):
         out[col] = [getattr(e, attr) for e in trace]  # numbers, not their JSON spelling
     return out

@@ -86,6 +86,7 @@ def encode_decision(result: StepResult, out: types_pb2.Decision, step_index: int
     out.progress_s = d.progress_s
     out.change_score = d.change
     out.grip_score = d.grip
+    out.hold_score = d.hold
     if d.respawn is not None:
         r = out.respawn
         r.slot_index = d.respawn.slot_index

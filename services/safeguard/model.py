@@ -165,6 +165,8 @@ class TraceEntry:
         written before it was kept.
     grip: the grip score this step (NaN where undefined, and in entries written before it was
         kept).
+    hold: the hold score this step (NaN where undefined, and in entries written before it was
+        kept).
     """
 
     step_index: int
@@ -185,6 +187,7 @@ class TraceEntry:
     event: str = ""
     steady: bool | None = None
     grip: float = math.nan
+    hold: float = math.nan
 
     def to_json(self) -> str:
         return json.dumps(
@@ -207,6 +210,7 @@ class TraceEntry:
                 self.event,
                 self.steady,
                 json_number(self.grip),
+                json_number(self.hold),
             ],
             separators=(",", ":"),
             allow_nan=False,
@@ -232,6 +236,7 @@ class TraceEntry:
                     self.progress_s,
                     self.change,
                     self.grip,
+                    self.hold,
                     self.respawn_slot,
                     self.respawn_steps,
                     self.rung,
@@ -253,12 +258,16 @@ class TraceEntry:
         if len(data) < head.size:
             raise ValueError(f"trace entry too short ({len(data)} bytes)")
         if data[0] == _TRACE_MAGIC:
+            (_, step, kind, tide, threshold, failing, unix_ms, progress_s, change, grip, hold, slot,
+             steps, rung, steady, n, *lengths) = head.unpack_from(data)  # fmt: skip
+        elif data[0] == _TRACE_MAGIC_V2:  # written before the hold score was kept
             (_, step, kind, tide, threshold, failing, unix_ms, progress_s, change, grip, slot, steps,
              rung, steady, n, *lengths) = head.unpack_from(data)  # fmt: skip
-        else:  # written before the grip score was kept
+            hold = math.nan
+        else:  # ... and before the grip score was
             (_, step, kind, tide, threshold, failing, unix_ms, progress_s, change, slot, steps, rung,
              steady, n, *lengths) = head.unpack_from(data)  # fmt: skip
-            grip = math.nan
+            grip = hold = math.nan
         if steady not in _STEADY_VALUE:
             raise ValueError(f"trace entry has a bad gate code {steady}")
         off = head.size
@@ -273,7 +282,7 @@ class TraceEntry:
         reason, detector, slot_name, event = texts
         return cls(
             step, TraceKind(kind), tide, threshold, bool(failing), sims, unix_ms, reason, detector,
-            progress_s, change, slot, slot_name, steps, rung, event, _STEADY_VALUE[steady], grip,
+            progress_s, change, slot, slot_name, steps, rung, event, _STEADY_VALUE[steady], grip, hold,
         )  # fmt: skip
 
     @classmethod
@@ -287,6 +296,7 @@ class TraceEntry:
         )
         steady = fields[16] if len(fields) > 16 else None  # entries written before the gate was kept
         grip = fields[17] if len(fields) > 17 else None  # ... and before the grip score was
+        hold = fields[18] if len(fields) > 18 else None  # ... and before the hold score was
         return cls(
             int(step),
             TraceKind(int(kind)),
@@ -306,18 +316,25 @@ class TraceEntry:
             str(event),
             None if steady is None else bool(steady),
             _unnum(grip),
+            _unnum(hold),
         )
 
 
 # The first byte of a binary trace entry: JSON entries (older records) start with "[".
-_TRACE_MAGIC = 0xB2
-# magic, step_index, kind, tide, threshold, failing, unix_ms, progress_s, change, grip,
+_TRACE_MAGIC = 0xB3
+# magic, step_index, kind, tide, threshold, failing, unix_ms, progress_s, change, grip, hold,
 # respawn_slot, respawn_steps, rung, the gate (0 closed, 1 open, 2 unknown), number of
 # similarities, then the byte lengths of the four strings.
-_TRACE_HEAD = struct.Struct("<BqBdd?qdddiiiBHHHHH")
-# Entries written before the grip score was kept: the same without it (read, never written).
+_TRACE_HEAD = struct.Struct("<BqBdd?qddddiiiBHHHHH")
+# Entries written before the hold score was kept: the same without it; before the grip score,
+# without either (read, never written).
+_TRACE_MAGIC_V2 = 0xB2
 _TRACE_MAGIC_V1 = 0xB1
-_TRACE_HEADS = {_TRACE_MAGIC: _TRACE_HEAD, _TRACE_MAGIC_V1: struct.Struct("<BqBdd?qddiiiBHHHHH")}
+_TRACE_HEADS = {
+    _TRACE_MAGIC: _TRACE_HEAD,
+    _TRACE_MAGIC_V2: struct.Struct("<BqBdd?qdddiiiBHHHHH"),
+    _TRACE_MAGIC_V1: struct.Struct("<BqBdd?qddiiiBHHHHH"),
+}
 _STEADY_CODE: dict[bool | None, int] = {False: 0, True: 1, None: 2}
 _STEADY_VALUE: dict[int, bool | None] = {v: k for k, v in _STEADY_CODE.items()}
 
@@ -395,6 +412,7 @@ def event_fields(entry: TraceEntry, session_id: str) -> dict[str, object]:
         "progress_s": json_number(entry.progress_s),
         "change_score": json_number(entry.change),
         "grip_score": json_number(entry.grip),
+        "hold_score": json_number(entry.hold),
         "target_slot": entry.respawn_slot if entry.respawn_slot > -2 else None,
         "target_slot_name": entry.respawn_slot_name or None,
         "trajectory_steps": entry.respawn_steps or None,

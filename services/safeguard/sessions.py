@@ -730,6 +730,7 @@ class SessionManager:
             event=self._event(live, decision, fallback),
             steady=decision.steady,
             grip=decision.grip,
+            hold=decision.hold,
         )
         commit = Commit(live.version, live.epoch, state, summary, step_index, trace)
         try:

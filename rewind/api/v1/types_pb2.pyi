@@ -280,6 +280,7 @@ class Decision(_message.Message):
     PROGRESS_S_FIELD_NUMBER: _builtins.int
     CHANGE_SCORE_FIELD_NUMBER: _builtins.int
     GRIP_SCORE_FIELD_NUMBER: _builtins.int
+    HOLD_SCORE_FIELD_NUMBER: _builtins.int
     kind: Global___DecisionKind.ValueType
     tide: _builtins.float
     """TIDE of this step in the policy's normalized action space. NaN where it is undefined: at
@@ -318,6 +319,11 @@ class Decision(_message.Message):
     gripper gate is open (no gripper command moved within the calibration's window). NaN while
     the gate is closed, on the first step, and on steps that score nothing (a HOLD).
     """
+    hold_score: _builtins.float
+    """The hold score: minus the smallest measured gripper opening (m) while the grip score's gate
+    is open (no gripper command moved within the calibration's window). NaN while the gate is
+    closed, without a gripper, and on steps that score nothing (a HOLD).
+    """
     @_builtins.property
     def action(self) -> Global___Tensor:
         """(D,) float32 action to execute now (for HOLD: the current position)."""
@@ -354,10 +360,11 @@ class Decision(_message.Message):
         progress_s: _builtins.float = ...,
         change_score: _builtins.float = ...,
         grip_score: _builtins.float = ...,
+        hold_score: _builtins.float = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["action", b"action", "respawn", b"respawn", "timings", b"timings"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["action", b"action", "change_score", b"change_score", "detector", b"detector", "failing", b"failing", "grip_score", b"grip_score", "kind", b"kind", "progress_s", b"progress_s", "reason", b"reason", "respawn", b"respawn", "session_epoch", b"session_epoch", "slot_similarities", b"slot_similarities", "step_index", b"step_index", "threshold", b"threshold", "tide", b"tide", "timings", b"timings"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["action", b"action", "change_score", b"change_score", "detector", b"detector", "failing", b"failing", "grip_score", b"grip_score", "hold_score", b"hold_score", "kind", b"kind", "progress_s", b"progress_s", "reason", b"reason", "respawn", b"respawn", "session_epoch", b"session_epoch", "slot_similarities", b"slot_similarities", "step_index", b"step_index", "threshold", b"threshold", "tide", b"tide", "timings", b"timings"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 

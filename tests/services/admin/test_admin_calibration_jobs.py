@@ -25,12 +25,12 @@ from svc_helpers import TINY_POLICY, cal_files, db_files
 from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
 from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
 from rewind.cli import main as rewind_main
-from rewind.conformal import Calibration, CalibrationMode
-from rewind.detectors import Detector, DetectorSet, DetectorThreshold
-from rewind.policies.rollout import ExecutionMode, RolloutMeta, RolloutRecord, write_rollout
+from rewind.conformal import Calibration, CalibrationMode, suite_calibration
+from rewind.detectors import Detector, DetectorSet, DetectorThreshold, SuiteRecord, calibrate_suite
+from rewind.policies.rollout import ExecutionMode, RolloutMeta, RolloutRecord, read_rollouts, write_rollout
 from rewind.policies.spec import read_spec
 from rewind.templates import CheckpointDB, normalize_rows
-from rewind.tide import TideSettings
+from rewind.tide import TideSettings, tide_series
 from services.admin.settings import AdminSettings
 from services.common.channel import aio_channel
 from services.common.tensors import decode_tensor, encode_tensor
@@ -85,6 +85,23 @@ def steps_of(db: CheckpointDB, seed: int, n: int, *, fail: bool = False) -> list
     return out
 
 
+def gripper_steps(db: CheckpointDB, seed: int, n: int, width: float) -> list[tuple[np.ndarray, ...]]:
+    """`steps_of`'s episode with action index 2 as a gripper (opening in m): its command, the same
+    in every chunk row, closes at steps 10..13 and then holds still; the measured opening follows
+    it down to the object's ``width`` and stays there, with encoder noise."""
+    rng = np.random.default_rng(seed + 1)
+
+    def command(s: int) -> float:
+        return 0.04 - 0.01 * min(max(s - 9, 0), 4)
+
+    out = []
+    for t, (chunk, feature, proprio) in enumerate(steps_of(db, seed, n)):
+        chunk[:, 2] = [command(t + j) for j in range(K)]
+        proprio[2] = max(command(t), width) + rng.normal(0, 2e-5)
+        out.append((chunk, feature, proprio))
+    return out
+
+
 @dataclass
 class Fleet:
     admin: AdminServer
@@ -100,13 +117,18 @@ async def upload(c: httpx.AsyncClient, kind: str, name: str, files: dict[str, by
 
 
 async def run_episode(
-    stub: sg_grpc.SafeguardServiceStub, steps: list[tuple[np.ndarray, ...]], *, calibration: str, mode: int
+    stub: sg_grpc.SafeguardServiceStub,
+    steps: list[tuple[np.ndarray, ...]],
+    *,
+    calibration: str,
+    mode: int,
+    overrides: tuple[sg_pb2.ConfigOverride, ...] = (),
 ) -> tuple[str, np.ndarray]:
     """One closed session over ``steps`` (Evaluate); returns its id and the executed actions."""
     opened = await stub.OpenSession(
         sg_pb2.OpenSessionRequest(
             robot_id="arm-1", policy_id="tiny", checkpoint_db="db", calibration=calibration, mode=mode,
-            config_overrides=HZ,
+            config_overrides=[*HZ, *overrides],
         )
     )  # fmt: skip
     actions = []
@@ -324,6 +346,77 @@ async def test_fleet_suite_calibration_equals_rewind_calibrate_detectors(
     assert "no grip score" in job["message"], job
 
 
+async def test_fleet_suite_calibration_with_the_hold_score_equals_the_offline_suite(
+    fleet: Fleet, tmp_path: Path
+) -> None:
+    """Sessions whose action index 2 is a gripper (``gripper_dims=2``) that closes on objects of
+    10 widths keep the hold score in their trace; a job with ``hold`` bounds it as the offline
+    suite calibration (`calibrate_suite`, what `rewind calibrate --detectors` runs) does from the
+    rollout records of the same episodes, with the same gripper."""
+    c, stub = fleet.http, fleet.stub
+    db = make_db()
+    pinned = placeholder(0.98, suite=True)
+    await upload(c, "calibrations", "fleet", cal_files(pinned), "watch")
+    grip = (sg_pb2.ConfigOverride(key="gripper_dims", string_value="2"),)
+    rollouts = tmp_path / "rollouts"
+    ids = []
+    for i in range(10):
+        steps = gripper_steps(db, 700 + i, 40, width=0.02 + 0.001 * i)
+        sid, actions = await run_episode(stub, steps, calibration="fleet@watch", mode=1, overrides=grip)
+        assert (
+            await c.put(f"/v1/sessions/history/{sid}/label", json={"label": "success"}, headers=AUTH)
+        ).status_code == 200
+        ids.append(sid)
+        write_rollout(rollouts, record(i, steps, actions, True))
+    # The history shows the hold score per step: NaN (null) while the gripper gate is closed.
+    trace = (await c.get(f"/v1/sessions/history/{ids[0]}")).json()["trace"]
+    closed = [t for t, h in enumerate(trace["hold_score"]) if h is None]
+    assert closed == list(range(10, 18))  # the command moved at 10..13; the gate opens 4 steps on
+    assert trace["hold_score"][20] == pytest.approx(-0.02, abs=1e-4)
+    assert [t for t, g in enumerate(trace["grip_score"]) if g is None] == [0, *closed]
+
+    names = ["progress", "change", "grip", "hold"]
+    _, job = await start_job(c, {"sessions": ids, "detectors": names, "alpha_total": 0.4, "trim": 5})
+    assert job["status"] == "succeeded", job
+    fleet_cal = await calibration_file(c, job["version"])
+
+    records = sorted(read_rollouts(rollouts), key=lambda r: r.meta.episode_index)
+    recs = [
+        SuiteRecord(tide_series(r.chunks, pinned.tide), r.features, r.positions, r.actions) for r in records
+    ]
+    dset, tide_thr = calibrate_suite(
+        recs, db.templates, names, alpha_total=0.4, trim=5, control_hz=SPEC.control_hz, gripper_dims=(2,)
+    )
+    offline = suite_calibration(
+        dset, tide_thr, trim=5, tide=pinned.tide, chunk_size=K, policy_digest=SPEC.digest,
+        source_episodes=[r.meta.episode_index for r in records],
+    )  # fmt: skip
+    assert fleet_cal.detectors is not None
+    assert offline.detectors is not None
+    assert fleet_cal.detectors.names == tuple(names)
+    assert [e.n_scores for e in fleet_cal.detectors.entries] == [10, 10, 10, 10]
+    hold = fleet_cal.detectors.threshold(Detector.HOLD)
+    assert hold == offline.detectors.threshold(Detector.HOLD)
+    assert -0.0201 < hold < -0.0199  # the narrowest object's hold bounds the others
+    assert fleet_cal == offline
+
+    # A success of a session without the gripper override measured no gripper: one bound cannot
+    # pool it with these, for the detectors (TIDE alone does not depend on the gripper).
+    plain, _ = await run_episode(
+        stub, gripper_steps(db, 720, 40, width=0.02), calibration="fleet@watch", mode=1
+    )
+    assert (
+        await c.put(f"/v1/sessions/history/{plain}/label", json={"label": "success"}, headers=AUTH)
+    ).status_code == 200
+    r = await c.post(
+        "/v1/calibrations/fleet/builds",
+        json={"sessions": [*ids, plain], "detectors": names, "alpha_total": 0.4, "trim": 5}, headers=AUTH,
+    )  # fmt: skip
+    assert r.status_code == 422, r.text
+    for words in ("different statistics", "gripper_dims 2", "gripper_dims default"):
+        assert words in r.text, r.text
+
+
 async def test_monitor_sessions_calibrate_the_detector_suite_as_rewind_calibrate_detectors(
     fleet: Fleet, tmp_path: Path
 ) -> None:
@@ -419,6 +512,7 @@ async def test_bad_calibration_requests_are_refused_and_change_nothing(fleet: Fl
     await refused({**ok, "detectors": ["tide"]}, 422, "leave out mode and alpha")
     await refused({"sessions": good, "alpha_total": 0.1}, 422, "alpha_total goes with detectors")
     await refused({"sessions": good, "detectors": ["warp"]}, 422, "detectors")
+    await refused({"sessions": good, "detectors": ["progress", "hold", "warp"]}, 422, "detectors")
     await refused({**ok, "alpha": 1.5}, 422, "alpha")
     await refused({**ok, "alias": "a" * 64}, 422, "alias")
     await refused({**ok, "extra": 1}, 422, "extra")

@@ -8,6 +8,7 @@ import dataclasses
 import json
 import math
 import signal
+import struct
 
 import pytest
 
@@ -139,3 +140,57 @@ def test_the_grip_score_is_kept_and_entries_written_before_it_still_load() -> No
     # A JSON entry from before the grip score: 17 fields.
     fields = json.loads(entry.to_json())[:17]
     assert math.isnan(TraceEntry.from_stored(json.dumps(fields).encode()).grip)
+
+
+# An entry as the Redis store appended it before the hold score was kept (magic 0xB2: grip, no
+# hold), written by that code: TraceEntry(step_index=9, kind=ACT, tide=0.1, threshold=0.5,
+# failing=False, similarities=(0.5, 0.25), unix_ms=1_700_000_000_000, detector="hold",
+# progress_s=0.2, change=0.01, steady=True, grip=0.002, event="alarm").to_bytes().
+_BEFORE_HOLD = bytes.fromhex(
+    "b20900000000000000019a9999999999b93f000000000000e03f000068e5cf8b0100009a9999999999c93f7b14ae47"
+    "e17a843ffca9f1d24d62603ffeffffff000000000000000001020000000400000005000000003f0000803e686f6c64"
+    "616c61726d"
+)
+
+
+def test_the_hold_score_is_kept_and_entries_written_before_it_still_load() -> None:
+    entry = TraceEntry(
+        step_index=7, kind=TraceKind.ACT, tide=0.1, threshold=0.5, failing=True, similarities=(0.5,),
+        unix_ms=1_700_000_000_000, reason="gripper closed", detector="hold", progress_s=0.2, change=0.01,
+        steady=True, grip=0.018, hold=-0.004,
+    )  # fmt: skip
+    data = entry.to_bytes()
+    assert data[0] == 0xB3
+    back = TraceEntry.from_stored(data)
+    assert (back.hold, back.grip) == (-0.004, 0.018)
+    assert back == TraceEntry.from_stored(entry.to_json().encode()) == entry
+    nan = dataclasses.replace(entry, hold=math.nan)
+    assert math.isnan(TraceEntry.from_stored(nan.to_bytes()).hold)
+    assert math.isnan(TraceEntry.from_stored(nan.to_json().encode()).hold)
+    # A binary entry of the layout before the hold score (0xB2): everything else reads back,
+    # the hold score is unknown (NaN).
+    old = TraceEntry.from_stored(_BEFORE_HOLD)
+    assert (old.step_index, old.kind, old.detector, old.event, old.steady, old.similarities) == (
+        9, TraceKind.ACT, "hold", "alarm", True, (0.5, 0.25),
+    )  # fmt: skip
+    assert (old.tide, old.progress_s, old.change, old.grip) == (0.1, 0.2, 0.01, 0.002)
+    assert math.isnan(old.hold)
+    with pytest.raises(ValueError, match="length"):
+        TraceEntry.from_stored(_BEFORE_HOLD[:-1])
+    # The layout before the grip score (0xB1) still reads too, with neither score.
+    texts = [t.encode() for t in (entry.reason, entry.detector, "", "")]
+    head = struct.pack(
+        "<BqBdd?qddiiiBHHHHH", 0xB1, 7, 1, 0.1, 0.5, True, 1_700_000_000_000, 0.2, 0.01, -2, 0, 0, 1, 1,
+        *(len(t) for t in texts),
+    )  # fmt: skip
+    older = TraceEntry.from_stored(head + struct.pack("<f", 0.5) + b"".join(texts))
+    assert (older.step_index, older.detector, older.change) == (7, "hold", 0.01)
+    assert math.isnan(older.grip)
+    assert math.isnan(older.hold)
+    # JSON entries from before the hold score (18 fields: grip last) and before the grip score.
+    fields = json.loads(entry.to_json())
+    assert len(fields) == 19
+    before = TraceEntry.from_stored(json.dumps(fields[:18]).encode())
+    assert before.grip == 0.018
+    assert math.isnan(before.hold)
+    assert math.isnan(TraceEntry.from_stored(json.dumps(fields[:17]).encode()).hold)

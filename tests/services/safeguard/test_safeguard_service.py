@@ -91,6 +91,7 @@ def same(decision: types_pb2.Decision, ref) -> None:
         (decision.progress_s, ref.progress_s),
         (decision.change_score, ref.change),
         (decision.grip_score, ref.grip),
+        (decision.hold_score, ref.hold),
     )
     for wire, core in scores:
         assert (math.isnan(wire) and math.isnan(core)) or wire == pytest.approx(core)
@@ -157,6 +158,43 @@ async def test_the_grip_score_travels_on_the_wire(tmp_path):
     assert grips[30] == pytest.approx(0.015)
     assert math.isnan(grips[0])  # no previous position yet
     assert all(g == 0.0 for g in grips[1:30])  # the command never moved: the gate is open
+
+
+async def test_the_hold_score_travels_on_the_wire(tmp_path):
+    """A 7-dim arm (its gripper at index 6): the hold score the core computes reaches the client,
+    NaN while the grip gate is closed (the command closing the gripper, and 4 steps after), minus
+    the smallest opening while the command holds still."""
+    arm = local_setup(tmp_path / "arm", DIGEST, chunk_size=8, action_dim=7, feature_dim=12)
+    server = create_server(SafeguardSettings(port=0, artifacts_dir=arm.root, auth_token=TOKEN))
+    await server.start()
+
+    def command(s: int) -> float:  # the gripper closes at steps 5..8, then holds still
+        return 0.04 - 0.01 * min(max(s - 4, 0), 4)
+
+    steps = []
+    for t, (c, f, p) in enumerate(episode(arm, 40)):
+        c[:, 6] = [command(t + j) for j in range(c.shape[0])]  # every chunk agrees on the gripper
+        p[6] = 0.04 if t < 5 else 0.03 if t < 30 else 0.005  # stops on the object; it leaves at 30
+        steps.append((c, f, p))
+    ref = reference(arm, steps)
+    try:
+        async with aio_channel(server.address) as ch:
+            stub = sg_grpc.SafeguardServiceStub(ch)
+            sid = (await stub.OpenSession(open_req(), metadata=MD)).session_id
+            holds = []
+            for t, (c, f, p) in enumerate(steps):
+                d = (await stub.Evaluate(eval_req(sid, t, c, f, p), metadata=MD)).decision
+                same(d, ref[t])
+                holds.append(d.hold_score)
+    finally:
+        await server.stop(0)
+    assert all(r.kind is DecisionKind.ACT for r in ref)
+    gate_closed = [t for t, h in enumerate(holds) if math.isnan(h)]
+    assert gate_closed == list(range(5, 13))  # the command moved at 5..8; the gate opens at 13
+    assert [h == r.hold for h, r in zip(holds, ref, strict=True)] == [t not in gate_closed for t in range(40)]
+    assert holds[0] == pytest.approx(-0.04)  # the gate is open from the first step
+    assert holds[13] == pytest.approx(-0.03)
+    assert holds[30] == pytest.approx(-0.005)
 
 
 def stream_req(sid: str, t: int, chunk, feature, proprio) -> sg_pb2.StreamEvaluateRequest:
