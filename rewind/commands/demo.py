@@ -35,7 +35,7 @@ from rewind.commands.options import sim_task
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--task", type=sim_task, default="pick_place")
     parser.add_argument("--policy", default="act", help="shipped policy under rewind/artifacts/<task>/")
-    parser.add_argument("--episodes", type=int, default=4, help="episodes per arm of the comparison")
+    parser.add_argument("--episodes", type=int, default=10, help="episodes per arm of the comparison")
     parser.add_argument("--seed", type=int, default=7004, help="seed of the first episode (then +1 each)")
     parser.add_argument("--perturbation", default="knock_cube", help="'none' for undisturbed episodes")
     parser.add_argument(
