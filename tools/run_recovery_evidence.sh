@@ -16,9 +16,12 @@ for m in "$@"; do
   echo "== $m ($(date +%T))"
   $R build-db --dataset "$ds" --policy "$ART/$m" --keyframes recovery --out "$ART/$m/recovery_db"
   # The models whose suites hold the hold score: four detectors at a 5% budget need at least 79
-  # calibration successes (docs/recovery.md); the others keep the default three on 60.
+  # calibration successes (docs/recovery.md); the ACT ones on 200, the flow-matching and camera
+  # ones (costlier rollouts) on 100; the drawer models keep the default three on 60.
   case "$m" in
     pick_place/act|handover/act) suite_args=(--calibration-episodes 200 --detectors progress,change,grip,hold) ;;
+    pick_place/act_fm|pick_place/act_vision|handover/act_fm)
+      suite_args=(--calibration-episodes 100 --detectors progress,change,grip,hold) ;;
     *) suite_args=() ;;
   esac
   $R eval suite --task "$task" --policy "$ART/$m" "${suite_args[@]}"

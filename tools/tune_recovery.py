@@ -161,6 +161,9 @@ def main() -> int:
         # The hold score added (a still gripper closed past every successful hold), on 200
         # successes: four detectors at a 5% budget need at least 79 for a finite bound.
         "hold_200": (lambda: recalibrated([*names, "hold"], n=200), {}),
+        # The same on 100 successes (still >= 79): for the models whose calibration rollouts
+        # cost the most (a flow-matching head integrates its ODE at every step).
+        "hold_100": (lambda: recalibrated([*names, "hold"], n=100), {}),
     }
     if "grip" in names:  # the grip detector left out, or with the change score's longer gate window
         variants["no_grip"] = (lambda: recalibrated([n for n in names if n != "grip"]), {})
