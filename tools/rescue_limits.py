@@ -22,9 +22,15 @@ policy's tuning rollouts (temporal ensembling) are rerun from the start executin
 first n actions open-loop (n per ``--n-execute``): how many of the ensemble's failures, and of
 its first 10 successes, then succeed. What led to the safeguard's ``retry_n_execute`` option.
 
+``targets`` -- does the right respawn target depend on the disturbance? Per perturbation of the
+task's paper-protocol suite, on the tuning seeds that the suite gives it (alternating by seed),
+the product default runs once per respawn target (``--targets``, default the start pose and the
+ladder): successes against the plain policy's on the same seeds.
+
     .venv/bin/python tools/rescue_limits.py retry --model pick_place/act --episodes 20
     .venv/bin/python tools/rescue_limits.py gate --model handover/act --episodes 12
     .venv/bin/python tools/rescue_limits.py modes --model pick_place/act --episodes 50
+    .venv/bin/python tools/rescue_limits.py targets --model drawer/act --episodes 16
 """
 
 from __future__ import annotations
@@ -311,19 +317,71 @@ def modes(args: argparse.Namespace) -> dict[str, object]:
     return out
 
 
+def targets(args: argparse.Namespace) -> dict[str, object]:
+    import torch
+    from rich.console import Console
+
+    from rewind.conformal import Calibration
+    from rewind.eval.records import RolloutSet, make_env_for, rollouts
+    from rewind.eval.success import run_safeguarded
+    from rewind.policies import load_policy
+    from rewind.safeguard import SafeguardConfig, SafeguardSession
+    from rewind.sim.perturbations import suite_perturbation
+    from rewind.templates import CheckpointDB
+
+    torch.set_num_threads(1)
+    console = Console()
+    task = args.model.split("/")[0]
+    pdir = Path("rewind/artifacts") / args.model
+    policy = load_policy(pdir)
+    cal = Calibration.load(pdir / "calibration" / "detectors.json")
+    db = CheckpointDB.load(pdir / "recovery_db")
+    seeds = list(range(TUNE_SEEDS, TUNE_SEEDS + args.episodes))
+    by_pert: dict[str, list[int]] = {}
+    for s in seeds:
+        by_pert.setdefault(suite_perturbation(task, "paper", s), []).append(s)
+    out: dict[str, object] = {
+        "seeds": [seeds[0], seeds[-1]],
+        "detectors": list(cal.detectors.names) if cal.detectors is not None else ["tide"],
+        "perturbations": {},
+    }
+    for pert, ss in by_pert.items():
+        plain = rollouts(policy, task, RolloutSet(args.work, policy.spec.digest, pert, "tune"), ss)
+        row: dict[str, object] = {"seeds": ss, "plain": sum(r.meta.success for r in plain)}
+        env = make_env_for(task, policy, pert)
+        try:
+            for target in args.targets:
+                session = SafeguardSession(SafeguardConfig(respawn_target=target), cal, db)
+                eps = [
+                    run_safeguarded(env, policy, session, seed=s, max_steps=env.spec.max_steps) for s in ss
+                ]
+                row[target] = {
+                    "success": sum(e.success for e in eps),
+                    "first_targets": sorted({e.respawn_targets[0] for e in eps if e.respawn_targets}),
+                }
+                console.print(f"{args.model} {pert} {target}: {row[target]} (plain {row['plain']}/{len(ss)})")
+        finally:
+            env.close()
+        out["perturbations"][pert] = row  # type: ignore[index]
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("part", choices=("retry", "gate", "modes"))
+    p.add_argument("part", choices=("retry", "gate", "modes", "targets"))
     p.add_argument("--model", default="pick_place/act", help="<task>/<name> under rewind/artifacts")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--latent-scale", type=float, default=1.0, help="retry: std of the redrawn latent")
     p.add_argument("--calibration-episodes", type=int, default=60, help="gate: calibration successes")
     p.add_argument("--widths", type=int, nargs="+", default=[2, 4, 6, 10, 15], help="gate: widths (steps)")
     p.add_argument("--n-execute", type=int, nargs="+", default=[10, 25], help="modes: steps per chunk")
+    p.add_argument(
+        "--targets", nargs="+", default=["start", "ladder"], help="targets: respawn targets to compare"
+    )
     p.add_argument("--work", type=Path, default=Path("runs/eval"))
     p.add_argument("--out", type=Path, default=Path("results/rescue_limits.json"))
     args = p.parse_args(argv)
-    result = {"retry": retry, "gate": gate, "modes": modes}[args.part](args)
+    result = {"retry": retry, "gate": gate, "modes": modes, "targets": targets}[args.part](args)
     doc = json.loads(args.out.read_text()) if args.out.exists() else {}
     doc.setdefault(args.model, {})[args.part] = result
     args.out.write_text(json.dumps(dict(sorted(doc.items())), indent=2, allow_nan=False) + "\n")

@@ -143,6 +143,9 @@ def main() -> int:
             **kw,  # type: ignore[arg-type]
         )
 
+    # The variants that recalibrate on more successes start from the shipped suite less the hold
+    # score (which some shipped suites hold), so that each names what it changes.
+    base = [n for n in names if n != "hold"]
     # Each variant's calibration is made on first use (a recalibration takes a while).
     variants: dict[str, tuple[Callable[[], Calibration], dict[str, object]]] = {
         "default": (lambda: cal, {}),
@@ -155,15 +158,18 @@ def main() -> int:
         "retry_chunked_50": (lambda: cal, {"retry_n_execute": 50}),
         # The false-alarm budget of the `lost` target (2% of episodes) instead of 5%, on enough
         # calibration successes (200) that each detector's bound is still their maximum.
-        "budget_2pct": (lambda: recalibrated(alpha_total=0.02, n=200), {}),
+        "budget_2pct": (lambda: recalibrated(base, alpha_total=0.02, n=200), {}),
         # The same 5% budget on 200 calibration successes instead of 60.
-        "calibration_200": (lambda: recalibrated(n=200), {}),
+        "calibration_200": (lambda: recalibrated(base, n=200), {}),
         # The hold score added (a still gripper closed past every successful hold), on 200
         # successes: four detectors at a 5% budget need at least 79 for a finite bound.
-        "hold_200": (lambda: recalibrated([*names, "hold"], n=200), {}),
+        "hold_200": (lambda: recalibrated([*base, "hold"], n=200), {}),
         # The same on 100 successes (still >= 79): for the models whose calibration rollouts
         # cost the most (a flow-matching head integrates its ODE at every step).
-        "hold_100": (lambda: recalibrated([*names, "hold"], n=100), {}),
+        "hold_100": (lambda: recalibrated([*base, "hold"], n=100), {}),
+        # The shipped detectors on the same 100: hold_100's other bounds are these (each the
+        # largest of 100 at either share), so the two differ by the hold score alone.
+        "calibration_100": (lambda: recalibrated(base, n=100), {}),
     }
     if "grip" in names:  # the grip detector left out, or with the change score's longer gate window
         variants["no_grip"] = (lambda: recalibrated([n for n in names if n != "grip"]), {})

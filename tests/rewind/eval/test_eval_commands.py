@@ -218,6 +218,7 @@ def test_rescue_limits_tool_measures_retries_and_the_gate(dirs: tuple[Path, Path
         ["retry", "--episodes", "1"],
         ["gate", "--episodes", "2", "--calibration-episodes", "2", "--widths", "4", "15"],
         ["modes", "--episodes", "2", "--n-execute", "25"],
+        ["targets", "--episodes", "2", "--targets", "start", "ladder"],
     ):
         subprocess.run(
             [sys.executable, "tools/rescue_limits.py", *part, "--model", "pick_place/act",
@@ -239,3 +240,10 @@ def test_rescue_limits_tool_measures_retries_and_the_gate(dirs: tuple[Path, Path
     row = modes["chunked"]["25"]
     assert 0 <= row["failures_that_succeed"] <= modes["ensemble_failures"]
     assert row["successes_tried"] == modes["ensemble_successes"]
+    # one tuning seed per paper-protocol perturbation (they alternate by seed), both targets
+    per = doc["targets"]["perturbations"]
+    assert {k: v["seeds"] for k, v in per.items()} == {"reset_cube": [500000], "nudge_cube": [500001]}
+    for row in per.values():
+        assert set(row) == {"seeds", "plain", "start", "ladder"}
+        assert all(0 <= row[t]["success"] <= 1 for t in ("start", "ladder"))
+        assert set(row["start"]["first_targets"]) <= {"start"}
