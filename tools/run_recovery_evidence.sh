@@ -16,11 +16,12 @@ for m in "$@"; do
   echo "== $m ($(date +%T))"
   $R build-db --dataset "$ds" --policy "$ART/$m" --keyframes recovery --out "$ART/$m/recovery_db"
   # The models whose suites hold the hold score: four detectors at a 5% budget need at least 79
-  # calibration successes (docs/recovery.md); the ACT ones on 200, the flow-matching and camera
-  # ones (costlier rollouts) on 100; the drawer models keep the default three on 60.
+  # calibration successes (docs/recovery.md); the ACT ones on 200, pick_place's flow-matching and
+  # camera ones (costlier rollouts) on 100; the others keep the default three on 60 (on
+  # handover/act_fm and drawer/act the hold score lost or changed nothing on tuning seeds).
   case "$m" in
     pick_place/act|handover/act) suite_args=(--calibration-episodes 200 --detectors progress,change,grip,hold) ;;
-    pick_place/act_fm|pick_place/act_vision|handover/act_fm)
+    pick_place/act_fm|pick_place/act_vision)
       suite_args=(--calibration-episodes 100 --detectors progress,change,grip,hold) ;;
     *) suite_args=() ;;
   esac

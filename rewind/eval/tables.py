@@ -35,9 +35,10 @@ measured, none is typed in. Per-policy details (thresholds, seeds, counts) are i
 
 **Two configurations, side by side.** `rewind` is the product default: the detector suite of
 each model's `calibration/detectors.json` (the progress clock, the sudden-change score and, in
-the suites calibrated since it exists, the grip score; on pick_place/act and handover/act also
-the hold score; split-conformal on 60 successful rollouts, 200 for the suites with the hold
-score, episode-level budget 0.05), respawns to the start
+the suites calibrated since it exists, the grip score; on pick_place/act, handover/act,
+pick_place/act_fm and pick_place/act_vision also the hold score; split-conformal on 60
+successful rollouts, or 200 (the first two) and 100 (the other two) for the suites with the hold
+score; episode-level budget 0.05; the table below lists each row's suite), respawns to the start
 pose, tracker on the model's `recovery_db` (docs/recovery.md). `paper` / `paper_mode` is the
 paper's Algorithm 1 exactly: raw TIDE with a per-step conformal threshold (alpha 0.001), the
 latest peaked slot's snapshot, slot data kept, on the heuristic `checkpoint_db`.
