@@ -114,25 +114,30 @@ def _session_type():  # type: ignore[no-untyped-def]
     return Session
 
 
-def retry(args: argparse.Namespace) -> dict[str, object]:
+def _shipped(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    """Torch on one thread; a console, the task, the model's directory and its loaded policy."""
     import torch
     from rich.console import Console
+
+    from rewind.policies import load_policy
+
+    torch.set_num_threads(1)
+    pdir = Path("rewind/artifacts") / args.model
+    return Console(), args.model.split("/")[0], pdir, load_policy(pdir)
+
+
+def retry(args: argparse.Namespace) -> dict[str, object]:
     from rich.progress import track
 
     from rewind.conformal import Calibration
     from rewind.eval.records import RolloutSet, make_env_for, rollouts
     from rewind.eval.success import run_safeguarded
-    from rewind.policies import load_policy
     from rewind.safeguard import SafeguardConfig
     from rewind.sim.tasks import TASK_TYPES
     from rewind.templates import CheckpointDB
 
-    torch.set_num_threads(1)
-    console = Console()
+    console, task, pdir, policy = _shipped(args)
     _Session = _session_type()
-    task = args.model.split("/")[0]
-    pdir = Path("rewind/artifacts") / args.model
-    policy = load_policy(pdir)
     spec = policy.spec
     cal = Calibration.load(pdir / "calibration" / "detectors.json")
     db = CheckpointDB.load(pdir / "recovery_db")
@@ -182,21 +187,14 @@ def retry(args: argparse.Namespace) -> dict[str, object]:
 
 
 def gate(args: argparse.Namespace) -> dict[str, object]:
-    import torch
-    from rich.console import Console
 
     from rewind.detectors import score_series, steady_mask
     from rewind.eval.records import CALIBRATION_SEEDS, RolloutSet, rollouts, successful_rollouts
-    from rewind.policies import load_policy
     from rewind.safeguard import piper_gripper_dims
     from rewind.sim.perturbations import condition_perturbations
     from rewind.templates import CheckpointDB
 
-    torch.set_num_threads(1)
-    console = Console()
-    task = args.model.split("/")[0]
-    pdir = Path("rewind/artifacts") / args.model
-    policy = load_policy(pdir)
+    console, task, pdir, policy = _shipped(args)
     spec = policy.spec
     hz = spec.control_hz
     db = CheckpointDB.load(pdir / "recovery_db")
@@ -276,17 +274,11 @@ def gate(args: argparse.Namespace) -> dict[str, object]:
 
 
 def modes(args: argparse.Namespace) -> dict[str, object]:
-    import torch
-    from rich.console import Console
 
     from rewind.eval.records import RolloutSet, make_env_for, rollouts
-    from rewind.policies import load_policy
     from rewind.policies.rollout import ExecutionMode, run_episode
 
-    torch.set_num_threads(1)
-    console = Console()
-    task = args.model.split("/")[0]
-    policy = load_policy(Path("rewind/artifacts") / args.model)
+    console, task, _pdir, policy = _shipped(args)
     seeds = list(range(TUNE_SEEDS, TUNE_SEEDS + args.episodes))
     plain = rollouts(policy, task, RolloutSet(args.work, policy.spec.digest, None, "tune"), seeds)
     failed = [r.meta.seed for r in plain if not r.meta.success]
@@ -318,22 +310,15 @@ def modes(args: argparse.Namespace) -> dict[str, object]:
 
 
 def targets(args: argparse.Namespace) -> dict[str, object]:
-    import torch
-    from rich.console import Console
 
     from rewind.conformal import Calibration
     from rewind.eval.records import RolloutSet, make_env_for, rollouts
     from rewind.eval.success import run_safeguarded
-    from rewind.policies import load_policy
     from rewind.safeguard import SafeguardConfig, SafeguardSession
     from rewind.sim.perturbations import suite_perturbation
     from rewind.templates import CheckpointDB
 
-    torch.set_num_threads(1)
-    console = Console()
-    task = args.model.split("/")[0]
-    pdir = Path("rewind/artifacts") / args.model
-    policy = load_policy(pdir)
+    console, task, pdir, policy = _shipped(args)
     cal = Calibration.load(pdir / "calibration" / "detectors.json")
     db = CheckpointDB.load(pdir / "recovery_db")
     seeds = list(range(TUNE_SEEDS, TUNE_SEEDS + args.episodes))

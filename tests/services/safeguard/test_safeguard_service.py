@@ -132,29 +132,36 @@ async def test_evaluate_lifecycle_matches_the_core(safeguard, setup):
     assert err.value.code() == grpc.StatusCode.NOT_FOUND
 
 
-async def test_the_grip_score_travels_on_the_wire(tmp_path):
-    """A 7-dim arm (its gripper at index 6): the grip score the core computes reaches the client,
-    NaN while the gate is closed, the fingers' one-step move once the command holds still."""
-    arm = local_setup(tmp_path / "arm", DIGEST, chunk_size=8, action_dim=7, feature_dim=12)
+async def wire_scores(arm, steps, field: str):  # type: ignore[no-untyped-def]
+    """Run ``steps`` through a real server on port 0 (Evaluate), each decision checked against the
+    in-process core's; returns the decisions' ``field`` per step and the core's decisions."""
     server = create_server(SafeguardSettings(port=0, artifacts_dir=arm.root, auth_token=TOKEN))
     await server.start()
-    steps = []
-    for t, (c, f, p) in enumerate(episode(arm, 40)):
-        c[:, 6] = 0.02  # the gripper command holds still
-        p[6] = 0.02 if t < 30 else 0.005  # the fingers close on nothing at step 30
-        steps.append((c, f, p))
     ref = reference(arm, steps)
     try:
         async with aio_channel(server.address) as ch:
             stub = sg_grpc.SafeguardServiceStub(ch)
             sid = (await stub.OpenSession(open_req(), metadata=MD)).session_id
-            grips = []
+            values = []
             for t, (c, f, p) in enumerate(steps):
                 d = (await stub.Evaluate(eval_req(sid, t, c, f, p), metadata=MD)).decision
                 same(d, ref[t])
-                grips.append(d.grip_score)
+                values.append(getattr(d, field))
     finally:
         await server.stop(0)
+    return values, ref
+
+
+async def test_the_grip_score_travels_on_the_wire(tmp_path):
+    """A 7-dim arm (its gripper at index 6): the grip score the core computes reaches the client,
+    NaN while the gate is closed, the fingers' one-step move once the command holds still."""
+    arm = local_setup(tmp_path / "arm", DIGEST, chunk_size=8, action_dim=7, feature_dim=12)
+    steps = []
+    for t, (c, f, p) in enumerate(episode(arm, 40)):
+        c[:, 6] = 0.02  # the gripper command holds still
+        p[6] = 0.02 if t < 30 else 0.005  # the fingers close on nothing at step 30
+        steps.append((c, f, p))
+    grips, _ = await wire_scores(arm, steps, "grip_score")
     assert grips[30] == pytest.approx(0.015)
     assert math.isnan(grips[0])  # no previous position yet
     assert all(g == 0.0 for g in grips[1:30])  # the command never moved: the gate is open
@@ -165,8 +172,6 @@ async def test_the_hold_score_travels_on_the_wire(tmp_path):
     NaN while the grip gate is closed (the command closing the gripper, and 4 steps after), minus
     the smallest opening while the command holds still."""
     arm = local_setup(tmp_path / "arm", DIGEST, chunk_size=8, action_dim=7, feature_dim=12)
-    server = create_server(SafeguardSettings(port=0, artifacts_dir=arm.root, auth_token=TOKEN))
-    await server.start()
 
     def command(s: int) -> float:  # the gripper closes at steps 5..8, then holds still
         return 0.04 - 0.01 * min(max(s - 4, 0), 4)
@@ -176,18 +181,7 @@ async def test_the_hold_score_travels_on_the_wire(tmp_path):
         c[:, 6] = [command(t + j) for j in range(c.shape[0])]  # every chunk agrees on the gripper
         p[6] = 0.04 if t < 5 else 0.03 if t < 30 else 0.005  # stops on the object; it leaves at 30
         steps.append((c, f, p))
-    ref = reference(arm, steps)
-    try:
-        async with aio_channel(server.address) as ch:
-            stub = sg_grpc.SafeguardServiceStub(ch)
-            sid = (await stub.OpenSession(open_req(), metadata=MD)).session_id
-            holds = []
-            for t, (c, f, p) in enumerate(steps):
-                d = (await stub.Evaluate(eval_req(sid, t, c, f, p), metadata=MD)).decision
-                same(d, ref[t])
-                holds.append(d.hold_score)
-    finally:
-        await server.stop(0)
+    holds, ref = await wire_scores(arm, steps, "hold_score")
     assert all(r.kind is DecisionKind.ACT for r in ref)
     gate_closed = [t for t, h in enumerate(holds) if math.isnan(h)]
     assert gate_closed == list(range(5, 13))  # the command moved at 5..8; the gate opens at 13
