@@ -6,8 +6,9 @@ on the same machine, so it competes with the servers for CPU and the numbers are
 a deployment where the robots are other machines. The 1-minute load average at the start and the
 end is recorded: rerun on a quiet machine for numbers that describe the safeguard alone.
 
-Per store (memory, Redis) and call style (unary ``Evaluate``, one ``StreamEvaluate`` stream per
-robot), with an Evaluate-only safeguard (no inference target) and synthetic artifacts (K 50, D 14,
+Per store (memory, Redis) and call style (unary ``Evaluate``; one ``StreamEvaluate`` stream per
+robot; ``StreamEvaluateBatch`` carrying ``BATCH`` robots per message, as a policy server that runs
+one batched forward pass for its robots sends them), with an Evaluate-only safeguard (no inference target) and synthetic artifacts (K 50, D 14,
 d 128, 4 slots), i.e. the safeguard's own overhead:
 
 - cpu_us_per_decision: CPU time (user + system, the safeguard process and its children, from
@@ -71,7 +72,8 @@ log = logging.getLogger("services_bench")
 K, D, FD = 50, 14, 128
 LATE_MS = 33.0
 LATE_FRACTION = 0.001
-STYLES = ("memory_stream", "redis_stream", "memory_unary", "redis_unary")
+STYLES = ("memory_stream", "redis_stream", "memory_unary", "redis_unary", "memory_batch", "redis_batch")
+BATCH = 32  # robots per EvaluateBatch message (one policy server's batched forward pass)
 
 
 @dataclass(frozen=True)
@@ -181,6 +183,24 @@ def _eval_requests(sid: str, n: int, offset: int = 0) -> list[sg_pb2.EvaluateReq
     return out
 
 
+def _batch_requests(
+    group: list[list[sg_pb2.EvaluateRequest]], steps: int
+) -> list[sg_pb2.EvaluateBatchRequest]:
+    """The EvaluateBatch messages of a group of robots: message t holds every robot's step t."""
+    out = []
+    for t in range(steps):
+        items = [rs[t] for rs in group]
+        out.append(
+            sg_pb2.EvaluateBatchRequest(
+                session_ids=[r.session_id for r in items], step_indices=[r.step_index for r in items],
+                chunks=encode_tensor(np.stack([decode_tensor(r.chunk) for r in items])),
+                features=encode_tensor(np.stack([decode_tensor(r.feature) for r in items])),
+                proprios=encode_tensor(np.stack([decode_tensor(r.proprio) for r in items])),
+            )
+        )  # fmt: skip
+    return out
+
+
 def _open(stub: sg_grpc.SafeguardServiceStub, calibration: str = "cal") -> str:
     req = sg_pb2.OpenSessionRequest(
         robot_id="bench", checkpoint_db="db", calibration=calibration, mode=sg_pb2.SESSION_MODE_GUARD
@@ -221,16 +241,16 @@ async def _open_async(stub: sg_grpc.SafeguardServiceStub, req: sg_pb2.OpenSessio
     raise AssertionError("unreachable")
 
 
-def _generator(address: str, robots: int, seconds: float, stream: bool, conn: Any) -> None:
+def _generator(address: str, robots: int, seconds: float, style: str, conn: Any) -> None:
     """A load-generator process: open ``robots`` sessions, say ready, start at the wall time the
     parent sends, then send back the lateness of every timed decision (ms after the robot's tick)."""
     try:
-        asyncio.run(_generate(address, robots, seconds, stream, conn))
+        asyncio.run(_generate(address, robots, seconds, style, conn))
     except Exception as exc:  # the parent reports it; a traceback in a child is lost
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
 
 
-async def _generate(address: str, robots: int, seconds: float, stream: bool, conn: Any) -> None:
+async def _generate(address: str, robots: int, seconds: float, style: str, conn: Any) -> None:
     import grpc
     import grpc.aio
 
@@ -253,21 +273,30 @@ async def _generate(address: str, robots: int, seconds: float, stream: bool, con
         steps = int(seconds * 30) + WARMUP_STEPS
         # Built before the clock starts so that building them never stalls the event loop mid-run.
         all_reqs: list[list[Any]] = [_eval_requests(sid, steps) for sid in sids]
-        if stream:
+        if style == "stream":
             all_reqs = [
                 [sg_pb2.StreamEvaluateRequest.FromString(r.SerializeToString()) for r in rs]
                 for rs in all_reqs
             ]
+        elif style == "batch":  # one message per tick for each group of BATCH robots
+            all_reqs = [_batch_requests(all_reqs[g : g + BATCH], steps) for g in range(0, robots, BATCH)]
         conn.send(("ready",))
         start_wall = conn.recv()
         t_start = time.perf_counter() + (start_wall - time.time())
         late_ms: list[float] = []
         errors: list[str] = []
 
+        senders = len(all_reqs)  # robots, or batches of robots
+
         async def robot(i: int, reqs: list[Any]) -> None:
             stub = stubs[i % n_channels]
-            start = t_start + i * period / robots  # spread the robots over the period
-            call = stub.StreamEvaluate() if stream else None  # type: ignore[call-arg]
+            start = t_start + i * period / senders  # spread the senders over the period
+            call: Any = None
+            if style == "stream":
+                call = stub.StreamEvaluate()  # type: ignore[call-arg]
+            elif style == "batch":
+                call = stub.StreamEvaluateBatch()  # type: ignore[call-arg]
+            answered = len(reqs[0].session_ids) if style == "batch" else 1  # decisions per reply
             try:
                 for t, r in enumerate(reqs):
                     due = start + t * period
@@ -278,9 +307,11 @@ async def _generate(address: str, robots: int, seconds: float, stream: bool, con
                         await stub.Evaluate(r, timeout=10)
                     else:
                         await call.write(r)  # StreamEvaluateRequest mirrors EvaluateRequest
-                        await call.read()
+                        reply = await call.read()
+                        if style == "batch" and reply.errors:
+                            errors.extend(f"item {e.index}: {e.message}" for e in reply.errors)
                     if t >= WARMUP_STEPS:
-                        late_ms.append((time.perf_counter() - due) * 1000)
+                        late_ms.extend([(time.perf_counter() - due) * 1000] * answered)
                 if call is not None:
                     await call.done_writing()
             except grpc.aio.AioRpcError as exc:
@@ -324,7 +355,7 @@ class Load:
 
 
 def run_load(
-    address: str, robots: int, seconds: float, stream: bool, *, server_pid: int, redis_pid: int | None,
+    address: str, robots: int, seconds: float, style: str, *, server_pid: int, redis_pid: int | None,
     generators: int,
 ) -> Load:  # fmt: skip
     ctx = mp.get_context("spawn")
@@ -334,7 +365,7 @@ def run_load(
         if share == 0:
             continue
         parent, child = ctx.Pipe()
-        p = ctx.Process(target=_generator, args=(address, share, seconds, stream, child), daemon=True)
+        p = ctx.Process(target=_generator, args=(address, share, seconds, style, child), daemon=True)
         p.start()
         pipes.append(parent)
         procs.append(p)
@@ -585,14 +616,13 @@ def _start_redis(tmp: Path) -> tuple[subprocess.Popen[bytes], str]:
 
 def measure_store(
     address: str, pid: int, redis_pid: int | None, store: str, plan: Plan, generators: int,
-    styles: tuple[str, ...] = ("stream", "unary"),
+    styles: tuple[str, ...] = ("stream", "unary", "batch"),
 ) -> dict[str, dict[str, Any]]:  # fmt: skip
     """CPU per decision and the largest robot count served at 30 Hz, per call style."""
     out: dict[str, dict[str, Any]] = {}
     for style in styles:
-        stream = style == "stream"
         key = f"{store}_{style}"
-        load = run_load(address, plan.cpu_sessions, plan.cpu_seconds, stream, server_pid=pid,
+        load = run_load(address, plan.cpu_sessions, plan.cpu_seconds, style, server_pid=pid,
                         redis_pid=redis_pid, generators=generators)  # fmt: skip
         cpu_us = load.cpu_s / load.decisions * 1e6
         redis_us = load.redis_cpu_s / load.decisions * 1e6 if redis_pid else None
@@ -600,7 +630,7 @@ def measure_store(
                  plan.cpu_sessions, load.decisions, f", Redis {redis_us:.1f} us" if redis_us else "")  # fmt: skip
         log.info("%s: largest robot count at 30 Hz with <= %.1f%% late", key, 100 * LATE_FRACTION)
         n, p99 = largest_served(
-            lambda n, s=stream: run_load(
+            lambda n, s=style: run_load(
                 address, n, plan.probe_seconds, s, server_pid=pid, redis_pid=None, generators=generators
             ),
             plan,
@@ -631,20 +661,26 @@ def readme_table(r: dict[str, Any]) -> str:
         ("tick: `Step` with inference of `pick_place/act`, p50 / p99", f"{r['tick_p50_ms']:.1f} / {r['tick_p99_ms']:.1f} ms",
          "p99 ≤ 15 ms" + mark(r["tick_p99_ms"] <= 15)),
     ]  # fmt: skip
-    for key, target in (
-        ("memory_stream", 100),
-        ("redis_stream", 150),
-        ("memory_unary", None),
-        ("redis_unary", None),
-    ):
+    style_label = {
+        "stream": "one stream per robot",
+        "unary": "unary",
+        "batch": f"`StreamEvaluateBatch`, {r.get('batch_size', BATCH)} robots per message",
+    }
+    cpu_targets = {"memory_stream": 100, "redis_stream": 150, "memory_batch": 100, "redis_batch": 150}
+    for key in STYLES:
+        if key not in cpu:  # results written before the batch call style existed
+            continue
         store, style = key.split("_")
-        label = f"safeguard CPU per decision, {store} store, {'one stream per robot' if style == 'stream' else 'unary'}"
+        label = f"safeguard CPU per decision, {store} store, {style_label[style]}"
         value = f"{cpu[key]:.0f} µs"
+        target = cpu_targets.get(key)
         rows.append((label, value, f"≤ {target} µs{mark(cpu[key] <= target)}" if target else "—"))
     for key in STYLES:
+        if key not in ses:
+            continue
         store, style = key.split("_")
-        label = f"robots served at 30 Hz with ≤ 0.1% of decisions > 33 ms, {store}, {style}"
-        target = "≥ 100" + mark(ses[key] >= 100) if key == "redis_stream" else "—"
+        label = f"robots served at 30 Hz with ≤ 0.1% of decisions > 33 ms, {store}, {style_label[style]}"
+        target = "≥ 100" + mark(ses[key] >= 100) if key in ("redis_stream", "redis_batch") else "—"
         rows.append((label, str(ses[key]), target))
     w = r["workers"]
     rows.append((
@@ -783,7 +819,7 @@ def main(argv: list[str] | None = None) -> int:
         result = {
             "cpu_us_per_decision": {k: _r(measured[k]["cpu_us"]) for k in STYLES},
             "redis_server_cpu_us_per_decision": {
-                k: _r(measured[k]["redis_cpu_us"]) for k in ("redis_stream", "redis_unary")
+                k: _r(measured[k]["redis_cpu_us"]) for k in ("redis_stream", "redis_unary", "redis_batch")
             },
             "sessions_30hz": {k: measured[k]["sessions"] for k in STYLES},
             "sessions_30hz_p99_late_ms": {k: _r(measured[k]["p99_ms"], 2) for k in STYLES},
@@ -807,13 +843,16 @@ def main(argv: list[str] | None = None) -> int:
             "quick": args.quick,
             "generators": gens,
             "cpu_sessions": plan.cpu_sessions,
+            "batch_size": BATCH,
             "notes": (
                 f"{os.cpu_count()} cores; servers are separate processes on loopback, the load generator "
                 f"({gens} processes) shares the machine. cpu_us_per_decision: user+system CPU of the "
                 f"safeguard process tree / decisions, {plan.cpu_sessions} robots at 30 Hz for "
                 f"{plan.cpu_seconds:g} s. sessions_30hz: the largest robot count (doubling, then bisecting "
                 f"to {plan.probe_step}; {plan.probe_seconds:g} s per probe) with <= 0.1% of decisions later "
-                "than 33 ms after the robot's tick. Evaluate-only safeguard, synthetic K 50, D 14, d 128. "
+                "than 33 ms after the robot's tick. Call styles: unary Evaluate; one StreamEvaluate "
+                f"stream per robot; StreamEvaluateBatch with each generator's robots in messages of {BATCH} "
+                "(one stream per message group). Evaluate-only safeguard, synthetic K 50, D 14, d 128. "
                 "tick: Step with inference of the shipped pick_place/act (one torch thread) on "
                 "scripted-expert observations."
             ),

@@ -37,6 +37,9 @@ class TensorError(ValueError):
     """A tensor on the wire is malformed or does not match what the receiver expects."""
 
 
+_WIRE: dict[np.dtype[np.generic], int] = {}  # wire_dtype's answers, by the array's own dtype
+
+
 def wire_dtype(dtype: npt.DTypeLike) -> int:
     """The ``DataType`` enum value for a numpy dtype; raises TensorError if it has none."""
     key = np.dtype(dtype).newbyteorder("<").str.lstrip("<|=")
@@ -56,13 +59,16 @@ def numpy_dtype(wire: int) -> np.dtype[np.generic]:
 def encode_tensor(array: npt.ArrayLike, out: types_pb2.Tensor | None = None) -> types_pb2.Tensor:
     """Encode an array (any supported dtype) as a Tensor message, filling ``out`` if given."""
     arr = np.asarray(array)
-    wire = wire_dtype(arr.dtype)
+    wire = _WIRE.get(arr.dtype)
+    if wire is None:  # once per dtype: every decision encodes its action (hot path)
+        wire = _WIRE[arr.dtype] = wire_dtype(arr.dtype)
     little = arr.astype(_TO_NUMPY[wire], copy=False)
     msg = types_pb2.Tensor() if out is None else out
     msg.dtype = wire  # type: ignore[assignment]
-    del msg.shape[:]
+    if msg.shape:
+        del msg.shape[:]
     msg.shape.extend(little.shape)
-    msg.data = np.ascontiguousarray(little).tobytes()
+    msg.data = little.tobytes()  # C order whatever the array's layout
     return msg
 
 

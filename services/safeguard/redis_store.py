@@ -134,6 +134,7 @@ class RedisSessionStore(SessionStore):
     """`SessionStore` over Redis (``redis://host:port/db``); see the module docstring."""
 
     holds_state = True
+    pipelines_commits = True
 
     def __init__(
         self,

@@ -38,7 +38,7 @@ def _status(exc: Exception) -> tuple[grpc.StatusCode, str]:
     if isinstance(exc, ConversionError | TensorError):
         return grpc.StatusCode.INVALID_ARGUMENT, str(exc)
     # Anything else is a bug: the traceback stays in the log, the client gets no internals.
-    log.exception("unhandled error in a safeguard RPC")
+    log.error("unhandled error in a safeguard RPC", exc_info=exc)
     return grpc.StatusCode.INTERNAL, "internal error (see the safeguard log)"
 
 
@@ -61,14 +61,15 @@ async def _streamed(
     requests: AsyncIterator[Any],
     context: grpc.aio.ServicerContext,
     response_type: Callable[[], Any],
-    handle: Callable[[Any, types_pb2.Decision], Awaitable[object]],
+    handle: Callable[[Any, Any], Awaitable[object]],
 ) -> AsyncIterator[Any]:
     """One response per request, in order; the first bad request aborts the stream with its code
-    (the session is unchanged by it, as for the unary call)."""
+    (the session is unchanged by it, as for the unary call). ``handle(request, response)`` fills
+    the response."""
     async for request in requests:
         resp = response_type()
         try:
-            await handle(request, resp.decision)
+            await handle(request, resp)
         except Exception as exc:
             code, message = _status(exc)
             await context.abort(code, message)
@@ -120,7 +121,10 @@ class SafeguardServicer(sg_grpc.SafeguardServiceServicer):
     async def StreamSteps(
         self, request_iterator: AsyncIterator[sg_pb2.StreamStepsRequest], context: grpc.aio.ServicerContext
     ) -> AsyncIterator[sg_pb2.StreamStepsResponse]:
-        async for resp in _streamed(request_iterator, context, sg_pb2.StreamStepsResponse, self._step):
+        async def handle(request: sg_pb2.StreamStepsRequest, resp: sg_pb2.StreamStepsResponse) -> None:
+            await self._step(request, resp.decision)
+
+        async for resp in _streamed(request_iterator, context, sg_pb2.StreamStepsResponse, handle):
             yield resp
 
     async def _evaluate(
@@ -157,7 +161,71 @@ class SafeguardServicer(sg_grpc.SafeguardServiceServicer):
         request_iterator: AsyncIterator[sg_pb2.StreamEvaluateRequest],
         context: grpc.aio.ServicerContext,
     ) -> AsyncIterator[sg_pb2.StreamEvaluateResponse]:
-        async for resp in _streamed(request_iterator, context, sg_pb2.StreamEvaluateResponse, self._evaluate):
+        async def handle(request: sg_pb2.StreamEvaluateRequest, resp: sg_pb2.StreamEvaluateResponse) -> None:
+            await self._evaluate(request, resp.decision)
+
+        async for resp in _streamed(request_iterator, context, sg_pb2.StreamEvaluateResponse, handle):
+            yield resp
+
+    async def _evaluate_batch(
+        self, request: sg_pb2.EvaluateBatchRequest, resp: sg_pb2.EvaluateBatchResponse
+    ) -> None:
+        """Decode the batch (one decode per tensor), evaluate every item, answer every item."""
+        n = len(request.session_ids)
+        if len(request.step_indices) != n:
+            raise ConversionError(f"{n} session_ids but {len(request.step_indices)} step_indices")
+        for name in ("chunks", "features", "proprios"):
+            if not request.HasField(name):
+                raise ConversionError(f"{name} is required")
+        # Non-finite values are refused per item (by the manager), not for the whole batch.
+        f32 = np.float32
+        chunks = decode_tensor(
+            request.chunks, name="chunks", dtype=f32, shape=(n, None, None), allow_nonfinite=True
+        )
+        features = decode_tensor(
+            request.features, name="features", dtype=f32, shape=(n, None), allow_nonfinite=True
+        )
+        proprios = decode_tensor(
+            request.proprios, name="proprios", dtype=f32, shape=(n, None), allow_nonfinite=True
+        )
+        steps = request.step_indices
+        results = await self._m.evaluate_batch(
+            request.session_ids,
+            steps,
+            chunks,  # type: ignore[arg-type]  # float32, checked by decode_tensor
+            features,  # type: ignore[arg-type]
+            proprios,  # type: ignore[arg-type]
+        )
+        decisions = resp.decisions
+        for i, result in enumerate(results):
+            out = decisions.add()
+            if isinstance(result, Exception):
+                code, message = _status(result)
+                err = resp.errors.add()
+                err.index = i
+                err.code = code.value[0]
+                err.message = message
+                continue
+            if self._metrics is not None:
+                self._metrics.observe(result)
+            convert.encode_decision(result, out, steps[i])
+
+    @_unary
+    async def EvaluateBatch(
+        self, request: sg_pb2.EvaluateBatchRequest, context: grpc.aio.ServicerContext
+    ) -> sg_pb2.EvaluateBatchResponse:
+        resp = sg_pb2.EvaluateBatchResponse()
+        await self._evaluate_batch(request, resp)
+        return resp
+
+    async def StreamEvaluateBatch(
+        self,
+        request_iterator: AsyncIterator[sg_pb2.EvaluateBatchRequest],
+        context: grpc.aio.ServicerContext,
+    ) -> AsyncIterator[sg_pb2.EvaluateBatchResponse]:
+        async for resp in _streamed(
+            request_iterator, context, sg_pb2.EvaluateBatchResponse, self._evaluate_batch
+        ):
             yield resp
 
     @_unary

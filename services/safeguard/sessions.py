@@ -23,7 +23,7 @@ import logging
 import math
 import time
 import uuid
-from collections.abc import Awaitable
+from collections.abc import Awaitable, Sequence
 from dataclasses import dataclass, replace
 from typing import TypeVar
 
@@ -610,6 +610,76 @@ class SessionManager:
         self._check_order(live, step_index)
         return await self._advance(live, chunk, feature, proprio, step_index, t0, 0.0)
 
+    async def evaluate_batch(
+        self,
+        session_ids: Sequence[str],
+        step_indices: Sequence[int],
+        chunks: F32,
+        features: F32,
+        proprios: F32,
+    ) -> list[StepResult | Exception]:
+        """Many sessions' `evaluate` in one call (EvaluateBatch): item i is session_ids[i] at
+        step_indices[i] with chunks[i] (K, D), features[i] (d,) and proprios[i] (D,).
+
+        Each item is answered on its own: a failed item's entry is its exception (a
+        `SessionError` for a refused input, as the item's own Evaluate would raise) and leaves its
+        session unchanged; the other items are evaluated. The arrays may hold non-finite values:
+        an item with one is refused here, not the batch. A session may appear once per batch.
+        With a store that pipelines its commits (Redis) the items run concurrently, so that their
+        commits share one round trip; otherwise one after another (there is nothing to overlap).
+        """
+        n = len(session_ids)
+        if not (len(step_indices) == chunks.shape[0] == features.shape[0] == proprios.shape[0] == n):
+            raise SessionError(
+                ErrorKind.INVALID_ARGUMENT, "a batch's ids, step indices and tensors must agree in length"
+            )
+        if n == 0:
+            return []
+        # A finite float64 sum of float32 values proves every value finite (as decode_tensor).
+        finite = np.isfinite(np.add.reduce(chunks.reshape(n, -1), axis=1, dtype=np.float64))
+        finite &= np.isfinite(np.add.reduce(features.reshape(n, -1), axis=1, dtype=np.float64))
+        finite &= np.isfinite(np.add.reduce(proprios.reshape(n, -1), axis=1, dtype=np.float64))
+        out: list[StepResult | Exception | None] = [None] * n
+        first: dict[str, int] = {}
+        todo: list[int] = []
+        for i in range(n):
+            sid = session_ids[i]
+            j = first.setdefault(sid, i)
+            if j != i:
+                out[i] = SessionError(
+                    ErrorKind.INVALID_ARGUMENT,
+                    f"session {sid!r} appears twice in the batch (items {j} and {i})",
+                )
+            elif not finite[i]:
+                out[i] = SessionError(
+                    ErrorKind.INVALID_ARGUMENT, f"item {i}: chunk, feature or proprio contains NaN or Inf"
+                )
+            else:
+                todo.append(i)
+        if self.store.pipelines_commits:
+            done = await asyncio.gather(
+                *(
+                    self._batch_item(session_ids[i], step_indices[i], chunks[i], features[i], proprios[i])
+                    for i in todo
+                )
+            )
+            for i, r in zip(todo, done, strict=True):
+                out[i] = r
+        else:
+            for i in todo:
+                out[i] = await self._batch_item(
+                    session_ids[i], step_indices[i], chunks[i], features[i], proprios[i]
+                )
+        return out  # type: ignore[return-value]  # every entry is set above
+
+    async def _batch_item(
+        self, session_id: str, step_index: int, chunk: F32, feature: F32, proprio: F32
+    ) -> StepResult | Exception:
+        try:
+            return await self.evaluate(session_id, step_index, chunk, feature, proprio)
+        except Exception as exc:  # the item's answer; a bug is logged where it is mapped to a status
+            return exc
+
     def _session_lock(self, session_id: str) -> _SessionLock:
         """Serializes the calls of one session within this process (replicas race via the CAS).
         The lock lives only while a call holds or awaits it, so unknown ids leave nothing."""
@@ -717,7 +787,7 @@ class SessionManager:
             tide=decision.tide,
             threshold=decision.threshold,
             failing=decision.failing,
-            similarities=tuple(float(s) for s in decision.similarities),
+            similarities=tuple(decision.similarities.tolist()),
             unix_ms=now_unix_ms(),
             reason=decision.reason if not fallback else f"{decision.reason}; {fallback}".lstrip("; "),
             detector=decision.detector,

@@ -79,6 +79,9 @@ class SessionStore(abc.ABC):
 
     #: True when the store keeps the core state blob (another process can resume a session from it).
     holds_state: bool
+    #: True when commits travel to a server and the commits issued in one event-loop turn share
+    #: one round trip (Redis): a batch of steps then runs its items concurrently.
+    pipelines_commits: bool = False
 
     @abc.abstractmethod
     async def create(self, meta: SessionMeta, state: bytes, *, epoch: int = 1) -> StoredSession:

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
-STYLES = {"memory_stream", "redis_stream", "memory_unary", "redis_unary"}
+STYLES = {"memory_stream", "redis_stream", "memory_unary", "redis_unary", "memory_batch", "redis_batch"}
 
 
 @pytest.mark.slow
@@ -66,8 +66,22 @@ def test_readme_table_is_generated_from_the_results(tmp_path):
         in table
     )
     assert "| safeguard CPU per decision, memory store, one stream per robot | 90 µs | ≤ 100 µs |" in table
-    assert "redis, stream | 90 | ≥ 100 (**missed**) |" in table
+    assert "redis, one stream per robot | 90 | ≥ 100 (**missed**) |" in table
     assert "decisions equal to one core | yes (360 decisions, 0 differ) |" in table
+    assert "batch" not in table  # results written before the batch call style: no such rows
+    r["cpu_us_per_decision"] |= {"memory_batch": 95.0, "redis_batch": 151.0}
+    r["sessions_30hz"] |= {"memory_batch": 300, "redis_batch": 120}
+    r["batch_size"] = 32
+    table = readme_table(r)
+    assert (
+        "| safeguard CPU per decision, memory store, `StreamEvaluateBatch`, 32 robots per message | 95 µs | ≤ 100 µs |"
+        in table
+    )
+    assert (
+        "redis store, `StreamEvaluateBatch`, 32 robots per message | 151 µs | ≤ 150 µs (**missed**) |"
+        in table
+    )
+    assert "redis, `StreamEvaluateBatch`, 32 robots per message | 120 | ≥ 100 |" in table
     page = tmp_path / "README.md"
     page.write_text(f"before\n{README_BEGIN}\nold table\n{README_END}\nafter\n")
     assert update_readme(page, table)

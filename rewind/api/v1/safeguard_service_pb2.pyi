@@ -424,6 +424,117 @@ class StreamEvaluateResponse(_message.Message):
 Global___StreamEvaluateResponse: _TypeAlias = StreamEvaluateResponse  # noqa: Y015
 
 @_typing.final
+class EvaluateBatchRequest(_message.Message):
+    """N robots' steps of one policy (all items share K, D and d). Item i: session_ids[i] at
+    step_indices[i] with chunks[i], features[i] and proprios[i], each as in EvaluateRequest.
+    """
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    SESSION_IDS_FIELD_NUMBER: _builtins.int
+    STEP_INDICES_FIELD_NUMBER: _builtins.int
+    CHUNKS_FIELD_NUMBER: _builtins.int
+    FEATURES_FIELD_NUMBER: _builtins.int
+    PROPRIOS_FIELD_NUMBER: _builtins.int
+    @_builtins.property
+    def session_ids(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]:
+        """At most one item per session (a second item of the same session is INVALID_ARGUMENT)."""
+
+    @_builtins.property
+    def step_indices(self) -> _containers.RepeatedScalarFieldContainer[_builtins.int]:
+        """As EvaluateRequest.step_index, per item."""
+
+    @_builtins.property
+    def chunks(self) -> _types_pb2.Tensor:
+        """(N, K, D) float32 action chunks."""
+
+    @_builtins.property
+    def features(self) -> _types_pb2.Tensor:
+        """(N, d) float32 encoder features."""
+
+    @_builtins.property
+    def proprios(self) -> _types_pb2.Tensor:
+        """(N, D) float32 joint positions in the action layout."""
+
+    def __init__(
+        self,
+        *,
+        session_ids: _abc.Iterable[_builtins.str] | None = ...,
+        step_indices: _abc.Iterable[_builtins.int] | None = ...,
+        chunks: _types_pb2.Tensor | None = ...,
+        features: _types_pb2.Tensor | None = ...,
+        proprios: _types_pb2.Tensor | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _typing.Literal["chunks", b"chunks", "features", b"features", "proprios", b"proprios"]  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["chunks", b"chunks", "features", b"features", "proprios", b"proprios", "session_ids", b"session_ids", "step_indices", b"step_indices"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___EvaluateBatchRequest: _TypeAlias = EvaluateBatchRequest  # noqa: Y015
+
+@_typing.final
+class BatchItemError(_message.Message):
+    """An item of a batch that was not evaluated (the session is unchanged by it)."""
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    INDEX_FIELD_NUMBER: _builtins.int
+    CODE_FIELD_NUMBER: _builtins.int
+    MESSAGE_FIELD_NUMBER: _builtins.int
+    index: _builtins.int
+    """The item's index in the request."""
+    code: _builtins.int
+    """The google.rpc.Code its own Evaluate would have failed with (INVALID_ARGUMENT, NOT_FOUND,
+    ABORTED, FAILED_PRECONDITION, UNAVAILABLE, ...).
+    """
+    message: _builtins.str
+    def __init__(
+        self,
+        *,
+        index: _builtins.int = ...,
+        code: _builtins.int = ...,
+        message: _builtins.str = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["code", b"code", "index", b"index", "message", b"message"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___BatchItemError: _TypeAlias = BatchItemError  # noqa: Y015
+
+@_typing.final
+class EvaluateBatchResponse(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    DECISIONS_FIELD_NUMBER: _builtins.int
+    ERRORS_FIELD_NUMBER: _builtins.int
+    @_builtins.property
+    def decisions(self) -> _containers.RepeatedCompositeFieldContainer[_types_pb2.Decision]:
+        """One per item, in the request's order. The decision of an item listed in errors is empty
+        (kind DECISION_KIND_UNSPECIFIED): that robot has no decision for this tick and holds.
+        """
+
+    @_builtins.property
+    def errors(self) -> _containers.RepeatedCompositeFieldContainer[Global___BatchItemError]:
+        """The items that failed, by index; empty when every item was answered."""
+
+    def __init__(
+        self,
+        *,
+        decisions: _abc.Iterable[_types_pb2.Decision] | None = ...,
+        errors: _abc.Iterable[Global___BatchItemError] | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["decisions", b"decisions", "errors", b"errors"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___EvaluateBatchResponse: _TypeAlias = EvaluateBatchResponse  # noqa: Y015
+
+@_typing.final
 class GetSessionRequest(_message.Message):
     DESCRIPTOR: _descriptor.Descriptor
 

@@ -60,6 +60,16 @@ class SafeguardServiceStub:
                 request_serializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.StreamEvaluateRequest.SerializeToString,
                 response_deserializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.StreamEvaluateResponse.FromString,
                 _registered_method=True)
+        self.EvaluateBatch = channel.unary_unary(
+                '/rewind.api.v1.SafeguardService/EvaluateBatch',
+                request_serializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.EvaluateBatchRequest.SerializeToString,
+                response_deserializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.EvaluateBatchResponse.FromString,
+                _registered_method=True)
+        self.StreamEvaluateBatch = channel.stream_stream(
+                '/rewind.api.v1.SafeguardService/StreamEvaluateBatch',
+                request_serializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.EvaluateBatchRequest.SerializeToString,
+                response_deserializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.EvaluateBatchResponse.FromString,
+                _registered_method=True)
         self.GetSession = channel.unary_unary(
                 '/rewind.api.v1.SafeguardService/GetSession',
                 request_serializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.GetSessionRequest.SerializeToString,
@@ -111,6 +121,27 @@ class SafeguardServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def EvaluateBatch(self, request, context):
+        """Many bring-your-own-policy robots in one message: item i of the request is the Evaluate of
+        session_ids[i] at step_indices[i], and the response answers every item, in order. For a policy
+        server that runs one batched forward pass for several robots: one message per tick instead of
+        one per robot, and the store commits of the whole batch leave in one round trip. An item that
+        fails is reported in EvaluateBatchResponse.errors with the code its own Evaluate would have
+        had and changes nothing; the other items are answered. A malformed batch (counts or shapes
+        that disagree) is INVALID_ARGUMENT for the whole call and changes nothing.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def StreamEvaluateBatch(self, request_iterator, context):
+        """Same semantics as EvaluateBatch over one bidirectional stream (one response per request, in
+        order); a malformed batch aborts the stream with INVALID_ARGUMENT.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
     def GetSession(self, request, context):
         """Missing associated documentation comment in .proto file."""
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
@@ -150,6 +181,16 @@ def add_SafeguardServiceServicer_to_server(servicer, server):
                     servicer.StreamEvaluate,
                     request_deserializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.StreamEvaluateRequest.FromString,
                     response_serializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.StreamEvaluateResponse.SerializeToString,
+            ),
+            'EvaluateBatch': grpc.unary_unary_rpc_method_handler(
+                    servicer.EvaluateBatch,
+                    request_deserializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.EvaluateBatchRequest.FromString,
+                    response_serializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.EvaluateBatchResponse.SerializeToString,
+            ),
+            'StreamEvaluateBatch': grpc.stream_stream_rpc_method_handler(
+                    servicer.StreamEvaluateBatch,
+                    request_deserializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.EvaluateBatchRequest.FromString,
+                    response_serializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.EvaluateBatchResponse.SerializeToString,
             ),
             'GetSession': grpc.unary_unary_rpc_method_handler(
                     servicer.GetSession,
@@ -298,6 +339,60 @@ class SafeguardService:
             '/rewind.api.v1.SafeguardService/StreamEvaluate',
             rewind_dot_api_dot_v1_dot_safeguard__service__pb2.StreamEvaluateRequest.SerializeToString,
             rewind_dot_api_dot_v1_dot_safeguard__service__pb2.StreamEvaluateResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def EvaluateBatch(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/rewind.api.v1.SafeguardService/EvaluateBatch',
+            rewind_dot_api_dot_v1_dot_safeguard__service__pb2.EvaluateBatchRequest.SerializeToString,
+            rewind_dot_api_dot_v1_dot_safeguard__service__pb2.EvaluateBatchResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def StreamEvaluateBatch(request_iterator,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.stream_stream(
+            request_iterator,
+            target,
+            '/rewind.api.v1.SafeguardService/StreamEvaluateBatch',
+            rewind_dot_api_dot_v1_dot_safeguard__service__pb2.EvaluateBatchRequest.SerializeToString,
+            rewind_dot_api_dot_v1_dot_safeguard__service__pb2.EvaluateBatchResponse.FromString,
             options,
             channel_credentials,
             insecure,

@@ -44,6 +44,19 @@ class SafeguardServiceStub:
     """Same semantics as Evaluate over one bidirectional stream (one response per request, in order):
     the cheap path for a fleet of bring-your-own-policy robots, with no per-call setup.
     """
+    EvaluateBatch: _grpc.UnaryUnaryMultiCallable[_safeguard_service_pb2.EvaluateBatchRequest, _safeguard_service_pb2.EvaluateBatchResponse]
+    """Many bring-your-own-policy robots in one message: item i of the request is the Evaluate of
+    session_ids[i] at step_indices[i], and the response answers every item, in order. For a policy
+    server that runs one batched forward pass for several robots: one message per tick instead of
+    one per robot, and the store commits of the whole batch leave in one round trip. An item that
+    fails is reported in EvaluateBatchResponse.errors with the code its own Evaluate would have
+    had and changes nothing; the other items are answered. A malformed batch (counts or shapes
+    that disagree) is INVALID_ARGUMENT for the whole call and changes nothing.
+    """
+    StreamEvaluateBatch: _grpc.StreamStreamMultiCallable[_safeguard_service_pb2.EvaluateBatchRequest, _safeguard_service_pb2.EvaluateBatchResponse]
+    """Same semantics as EvaluateBatch over one bidirectional stream (one response per request, in
+    order); a malformed batch aborts the stream with INVALID_ARGUMENT.
+    """
     GetSession: _grpc.UnaryUnaryMultiCallable[_safeguard_service_pb2.GetSessionRequest, _safeguard_service_pb2.GetSessionResponse]
     CloseSession: _grpc.UnaryUnaryMultiCallable[_safeguard_service_pb2.CloseSessionRequest, _safeguard_service_pb2.CloseSessionResponse]
 
@@ -62,6 +75,19 @@ class SafeguardServiceAsyncStub(SafeguardServiceStub):
     StreamEvaluate: _aio.StreamStreamMultiCallable[_safeguard_service_pb2.StreamEvaluateRequest, _safeguard_service_pb2.StreamEvaluateResponse]  # type: ignore[assignment]
     """Same semantics as Evaluate over one bidirectional stream (one response per request, in order):
     the cheap path for a fleet of bring-your-own-policy robots, with no per-call setup.
+    """
+    EvaluateBatch: _aio.UnaryUnaryMultiCallable[_safeguard_service_pb2.EvaluateBatchRequest, _safeguard_service_pb2.EvaluateBatchResponse]  # type: ignore[assignment]
+    """Many bring-your-own-policy robots in one message: item i of the request is the Evaluate of
+    session_ids[i] at step_indices[i], and the response answers every item, in order. For a policy
+    server that runs one batched forward pass for several robots: one message per tick instead of
+    one per robot, and the store commits of the whole batch leave in one round trip. An item that
+    fails is reported in EvaluateBatchResponse.errors with the code its own Evaluate would have
+    had and changes nothing; the other items are answered. A malformed batch (counts or shapes
+    that disagree) is INVALID_ARGUMENT for the whole call and changes nothing.
+    """
+    StreamEvaluateBatch: _aio.StreamStreamMultiCallable[_safeguard_service_pb2.EvaluateBatchRequest, _safeguard_service_pb2.EvaluateBatchResponse]  # type: ignore[assignment]
+    """Same semantics as EvaluateBatch over one bidirectional stream (one response per request, in
+    order); a malformed batch aborts the stream with INVALID_ARGUMENT.
     """
     GetSession: _aio.UnaryUnaryMultiCallable[_safeguard_service_pb2.GetSessionRequest, _safeguard_service_pb2.GetSessionResponse]  # type: ignore[assignment]
     CloseSession: _aio.UnaryUnaryMultiCallable[_safeguard_service_pb2.CloseSessionRequest, _safeguard_service_pb2.CloseSessionResponse]  # type: ignore[assignment]
@@ -108,6 +134,31 @@ class SafeguardServiceServicer(metaclass=_abc_1.ABCMeta):
     ) -> _typing.Union[_abc.Iterator[_safeguard_service_pb2.StreamEvaluateResponse], _abc.AsyncIterator[_safeguard_service_pb2.StreamEvaluateResponse]]:
         """Same semantics as Evaluate over one bidirectional stream (one response per request, in order):
         the cheap path for a fleet of bring-your-own-policy robots, with no per-call setup.
+        """
+
+    @_abc_1.abstractmethod
+    def EvaluateBatch(
+        self,
+        request: _safeguard_service_pb2.EvaluateBatchRequest,
+        context: _ServicerContext,
+    ) -> _typing.Union[_safeguard_service_pb2.EvaluateBatchResponse, _abc.Awaitable[_safeguard_service_pb2.EvaluateBatchResponse]]:
+        """Many bring-your-own-policy robots in one message: item i of the request is the Evaluate of
+        session_ids[i] at step_indices[i], and the response answers every item, in order. For a policy
+        server that runs one batched forward pass for several robots: one message per tick instead of
+        one per robot, and the store commits of the whole batch leave in one round trip. An item that
+        fails is reported in EvaluateBatchResponse.errors with the code its own Evaluate would have
+        had and changes nothing; the other items are answered. A malformed batch (counts or shapes
+        that disagree) is INVALID_ARGUMENT for the whole call and changes nothing.
+        """
+
+    @_abc_1.abstractmethod
+    def StreamEvaluateBatch(
+        self,
+        request_iterator: _MaybeAsyncIterator[_safeguard_service_pb2.EvaluateBatchRequest],
+        context: _ServicerContext,
+    ) -> _typing.Union[_abc.Iterator[_safeguard_service_pb2.EvaluateBatchResponse], _abc.AsyncIterator[_safeguard_service_pb2.EvaluateBatchResponse]]:
+        """Same semantics as EvaluateBatch over one bidirectional stream (one response per request, in
+        order); a malformed batch aborts the stream with INVALID_ARGUMENT.
         """
 
     @_abc_1.abstractmethod

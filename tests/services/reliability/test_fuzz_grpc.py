@@ -47,8 +47,8 @@ REFUSALS = {
     grpc.StatusCode.UNAVAILABLE,
 }
 RPCS = {
-    "Evaluate", "StreamEvaluate", "Step", "StreamSteps", "OpenSession", "GetSession", "CloseSession",
-    "GetPolicyInfo", "PredictChunk",
+    "Evaluate", "StreamEvaluate", "EvaluateBatch", "Step", "StreamSteps", "OpenSession", "GetSession",
+    "CloseSession", "GetPolicyInfo", "PredictChunk",
 }  # fmt: skip
 
 
@@ -349,6 +349,52 @@ def test_fuzz_stream_evaluate(stack, data):
     stack.count("StreamEvaluate", len(reqs))
     before, after = stack.fuzz_after()
     assert after[0] == before[0] + answered  # each answered message one step; refused ones none
+    stack.healthy_step()
+
+
+@st.composite
+def batch_requests(draw, stack: Stack):
+    """An EvaluateBatchRequest of 0-4 items: ids of the fuzz session or anything, step indices
+    of any kind, and each tensor the items' valid stack, a mutation of it, or anything."""
+    n = draw(st.integers(0, 4))
+    picks = [stack.episode[draw(st.integers(0, len(stack.episode) - 1))] for _ in range(n)]
+    req = sg_pb2.EvaluateBatchRequest(
+        session_ids=[draw(st.one_of(st.just(stack.fuzz_sid), _IDS)) for _ in range(n)],
+        step_indices=[draw(_STEPS) for _ in range(n + draw(st.sampled_from([0, 0, 0, 1, -1])) if n else n)],
+    )
+    for name, j in (("chunks", 0), ("features", 1), ("proprios", 2)):
+        valid = np.stack([p[j] for p in picks]) if n else np.zeros((0, 3), np.float32)
+        if draw(st.booleans()) or draw(st.integers(0, 9)) > 0:
+            getattr(req, name).CopyFrom(draw(tensors(valid)))
+    return req
+
+
+@fuzz(400)
+@given(data=st.data())
+def test_fuzz_evaluate_batch(stack, data):
+    req = data.draw(batch_requests(stack))
+    resp = None
+
+    def call():
+        nonlocal resp
+        resp = stack.sg.EvaluateBatch(req)
+
+    code = expect_ok_or_refusal(call)
+    stack.count("EvaluateBatch")
+    before, after = stack.fuzz_after()
+    if code is not grpc.StatusCode.OK:
+        assert after == before, f"refused {code} but the session changed"
+    else:
+        assert resp is not None
+        assert len(resp.decisions) == len(req.session_ids)
+        failed = {e.index for e in resp.errors}
+        for e in resp.errors:  # each failed item: a refusal, never INTERNAL/UNKNOWN
+            assert e.code in {c.value[0] for c in REFUSALS}, (e.code, e.message)
+        answered = [i for i, sid in enumerate(req.session_ids) if sid == stack.fuzz_sid and i not in failed]
+        assert len(answered) <= 1  # a session appears once per batch
+        assert after[0] == before[0] + len(answered)
+        for i in answered:
+            assert resp.decisions[i].step_index == req.step_indices[i]
     stack.healthy_step()
 
 
