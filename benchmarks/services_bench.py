@@ -185,13 +185,13 @@ def _eval_requests(sid: str, n: int, offset: int = 0) -> list[sg_pb2.EvaluateReq
 
 def _batch_requests(
     group: list[list[sg_pb2.EvaluateRequest]], steps: int
-) -> list[sg_pb2.EvaluateBatchRequest]:
+) -> list[sg_pb2.StreamEvaluateBatchRequest]:
     """The EvaluateBatch messages of a group of robots: message t holds every robot's step t."""
     out = []
     for t in range(steps):
         items = [rs[t] for rs in group]
         out.append(
-            sg_pb2.EvaluateBatchRequest(
+            sg_pb2.StreamEvaluateBatchRequest(
                 session_ids=[r.session_id for r in items], step_indices=[r.step_index for r in items],
                 chunks=encode_tensor(np.stack([decode_tensor(r.chunk) for r in items])),
                 features=encode_tensor(np.stack([decode_tensor(r.feature) for r in items])),

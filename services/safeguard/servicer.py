@@ -168,7 +168,9 @@ class SafeguardServicer(sg_grpc.SafeguardServiceServicer):
             yield resp
 
     async def _evaluate_batch(
-        self, request: sg_pb2.EvaluateBatchRequest, resp: sg_pb2.EvaluateBatchResponse
+        self,
+        request: sg_pb2.EvaluateBatchRequest | sg_pb2.StreamEvaluateBatchRequest,
+        resp: sg_pb2.EvaluateBatchResponse | sg_pb2.StreamEvaluateBatchResponse,
     ) -> None:
         """Decode the batch (one decode per tensor), evaluate every item, answer every item."""
         n = len(request.session_ids)
@@ -220,11 +222,11 @@ class SafeguardServicer(sg_grpc.SafeguardServiceServicer):
 
     async def StreamEvaluateBatch(
         self,
-        request_iterator: AsyncIterator[sg_pb2.EvaluateBatchRequest],
+        request_iterator: AsyncIterator[sg_pb2.StreamEvaluateBatchRequest],
         context: grpc.aio.ServicerContext,
-    ) -> AsyncIterator[sg_pb2.EvaluateBatchResponse]:
+    ) -> AsyncIterator[sg_pb2.StreamEvaluateBatchResponse]:
         async for resp in _streamed(
-            request_iterator, context, sg_pb2.EvaluateBatchResponse, self._evaluate_batch
+            request_iterator, context, sg_pb2.StreamEvaluateBatchResponse, self._evaluate_batch
         ):
             yield resp
 

@@ -535,6 +535,70 @@ class EvaluateBatchResponse(_message.Message):
 Global___EvaluateBatchResponse: _TypeAlias = EvaluateBatchResponse  # noqa: Y015
 
 @_typing.final
+class StreamEvaluateBatchRequest(_message.Message):
+    """The fields of EvaluateBatchRequest, one message per tick of the batch's robots."""
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    SESSION_IDS_FIELD_NUMBER: _builtins.int
+    STEP_INDICES_FIELD_NUMBER: _builtins.int
+    CHUNKS_FIELD_NUMBER: _builtins.int
+    FEATURES_FIELD_NUMBER: _builtins.int
+    PROPRIOS_FIELD_NUMBER: _builtins.int
+    @_builtins.property
+    def session_ids(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]: ...
+    @_builtins.property
+    def step_indices(self) -> _containers.RepeatedScalarFieldContainer[_builtins.int]: ...
+    @_builtins.property
+    def chunks(self) -> _types_pb2.Tensor: ...
+    @_builtins.property
+    def features(self) -> _types_pb2.Tensor: ...
+    @_builtins.property
+    def proprios(self) -> _types_pb2.Tensor: ...
+    def __init__(
+        self,
+        *,
+        session_ids: _abc.Iterable[_builtins.str] | None = ...,
+        step_indices: _abc.Iterable[_builtins.int] | None = ...,
+        chunks: _types_pb2.Tensor | None = ...,
+        features: _types_pb2.Tensor | None = ...,
+        proprios: _types_pb2.Tensor | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _typing.Literal["chunks", b"chunks", "features", b"features", "proprios", b"proprios"]  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["chunks", b"chunks", "features", b"features", "proprios", b"proprios", "session_ids", b"session_ids", "step_indices", b"step_indices"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___StreamEvaluateBatchRequest: _TypeAlias = StreamEvaluateBatchRequest  # noqa: Y015
+
+@_typing.final
+class StreamEvaluateBatchResponse(_message.Message):
+    """As EvaluateBatchResponse."""
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    DECISIONS_FIELD_NUMBER: _builtins.int
+    ERRORS_FIELD_NUMBER: _builtins.int
+    @_builtins.property
+    def decisions(self) -> _containers.RepeatedCompositeFieldContainer[_types_pb2.Decision]: ...
+    @_builtins.property
+    def errors(self) -> _containers.RepeatedCompositeFieldContainer[Global___BatchItemError]: ...
+    def __init__(
+        self,
+        *,
+        decisions: _abc.Iterable[_types_pb2.Decision] | None = ...,
+        errors: _abc.Iterable[Global___BatchItemError] | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["decisions", b"decisions", "errors", b"errors"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___StreamEvaluateBatchResponse: _TypeAlias = StreamEvaluateBatchResponse  # noqa: Y015
+
+@_typing.final
 class GetSessionRequest(_message.Message):
     DESCRIPTOR: _descriptor.Descriptor
 

@@ -67,8 +67,8 @@ class SafeguardServiceStub:
                 _registered_method=True)
         self.StreamEvaluateBatch = channel.stream_stream(
                 '/rewind.api.v1.SafeguardService/StreamEvaluateBatch',
-                request_serializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.EvaluateBatchRequest.SerializeToString,
-                response_deserializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.EvaluateBatchResponse.FromString,
+                request_serializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.StreamEvaluateBatchRequest.SerializeToString,
+                response_deserializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.StreamEvaluateBatchResponse.FromString,
                 _registered_method=True)
         self.GetSession = channel.unary_unary(
                 '/rewind.api.v1.SafeguardService/GetSession',
@@ -189,8 +189,8 @@ def add_SafeguardServiceServicer_to_server(servicer, server):
             ),
             'StreamEvaluateBatch': grpc.stream_stream_rpc_method_handler(
                     servicer.StreamEvaluateBatch,
-                    request_deserializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.EvaluateBatchRequest.FromString,
-                    response_serializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.EvaluateBatchResponse.SerializeToString,
+                    request_deserializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.StreamEvaluateBatchRequest.FromString,
+                    response_serializer=rewind_dot_api_dot_v1_dot_safeguard__service__pb2.StreamEvaluateBatchResponse.SerializeToString,
             ),
             'GetSession': grpc.unary_unary_rpc_method_handler(
                     servicer.GetSession,
@@ -391,8 +391,8 @@ class SafeguardService:
             request_iterator,
             target,
             '/rewind.api.v1.SafeguardService/StreamEvaluateBatch',
-            rewind_dot_api_dot_v1_dot_safeguard__service__pb2.EvaluateBatchRequest.SerializeToString,
-            rewind_dot_api_dot_v1_dot_safeguard__service__pb2.EvaluateBatchResponse.FromString,
+            rewind_dot_api_dot_v1_dot_safeguard__service__pb2.StreamEvaluateBatchRequest.SerializeToString,
+            rewind_dot_api_dot_v1_dot_safeguard__service__pb2.StreamEvaluateBatchResponse.FromString,
             options,
             channel_credentials,
             insecure,

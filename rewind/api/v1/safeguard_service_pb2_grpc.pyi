@@ -53,7 +53,7 @@ class SafeguardServiceStub:
     had and changes nothing; the other items are answered. A malformed batch (counts or shapes
     that disagree) is INVALID_ARGUMENT for the whole call and changes nothing.
     """
-    StreamEvaluateBatch: _grpc.StreamStreamMultiCallable[_safeguard_service_pb2.EvaluateBatchRequest, _safeguard_service_pb2.EvaluateBatchResponse]
+    StreamEvaluateBatch: _grpc.StreamStreamMultiCallable[_safeguard_service_pb2.StreamEvaluateBatchRequest, _safeguard_service_pb2.StreamEvaluateBatchResponse]
     """Same semantics as EvaluateBatch over one bidirectional stream (one response per request, in
     order); a malformed batch aborts the stream with INVALID_ARGUMENT.
     """
@@ -85,7 +85,7 @@ class SafeguardServiceAsyncStub(SafeguardServiceStub):
     had and changes nothing; the other items are answered. A malformed batch (counts or shapes
     that disagree) is INVALID_ARGUMENT for the whole call and changes nothing.
     """
-    StreamEvaluateBatch: _aio.StreamStreamMultiCallable[_safeguard_service_pb2.EvaluateBatchRequest, _safeguard_service_pb2.EvaluateBatchResponse]  # type: ignore[assignment]
+    StreamEvaluateBatch: _aio.StreamStreamMultiCallable[_safeguard_service_pb2.StreamEvaluateBatchRequest, _safeguard_service_pb2.StreamEvaluateBatchResponse]  # type: ignore[assignment]
     """Same semantics as EvaluateBatch over one bidirectional stream (one response per request, in
     order); a malformed batch aborts the stream with INVALID_ARGUMENT.
     """
@@ -154,9 +154,9 @@ class SafeguardServiceServicer(metaclass=_abc_1.ABCMeta):
     @_abc_1.abstractmethod
     def StreamEvaluateBatch(
         self,
-        request_iterator: _MaybeAsyncIterator[_safeguard_service_pb2.EvaluateBatchRequest],
+        request_iterator: _MaybeAsyncIterator[_safeguard_service_pb2.StreamEvaluateBatchRequest],
         context: _ServicerContext,
-    ) -> _typing.Union[_abc.Iterator[_safeguard_service_pb2.EvaluateBatchResponse], _abc.AsyncIterator[_safeguard_service_pb2.EvaluateBatchResponse]]:
+    ) -> _typing.Union[_abc.Iterator[_safeguard_service_pb2.StreamEvaluateBatchResponse], _abc.AsyncIterator[_safeguard_service_pb2.StreamEvaluateBatchResponse]]:
         """Same semantics as EvaluateBatch over one bidirectional stream (one response per request, in
         order); a malformed batch aborts the stream with INVALID_ARGUMENT.
         """

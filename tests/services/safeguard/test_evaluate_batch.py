@@ -46,6 +46,11 @@ def batch(sids, t: int, items) -> sg_pb2.EvaluateBatchRequest:  # type: ignore[n
     )
 
 
+def stream_batch(req: sg_pb2.EvaluateBatchRequest) -> sg_pb2.StreamEvaluateBatchRequest:
+    # The same fields and numbers: the wire bytes are interchangeable.
+    return sg_pb2.StreamEvaluateBatchRequest.FromString(req.SerializeToString())
+
+
 async def _open(stub, n: int) -> list[str]:  # type: ignore[no-untyped-def]
     req = sg_pb2.OpenSessionRequest(robot_id="arm", checkpoint_db="db", calibration="cal", mode=1)
     return [(await stub.OpenSession(req)).session_id for _ in range(n)]
@@ -68,7 +73,7 @@ async def test_a_batch_gives_every_robot_its_own_cores_decisions(setup, store, r
 
         async def requests(lo: int, hi: int):  # type: ignore[no-untyped-def]
             for t in range(lo, hi):
-                yield batch(sids, t, [ep[t] for ep in eps])
+                yield stream_batch(batch(sids, t, [ep[t] for ep in eps]))
 
         answers = [r async for r in stub.StreamEvaluateBatch(requests(0, 60))]
         for t in range(60, STEPS):  # the unary call continues the same sessions
@@ -153,7 +158,7 @@ async def test_a_malformed_batch_is_refused_whole(setup):
             assert word in (err.value.details() or "")
 
             async def one(r=req):  # type: ignore[no-untyped-def]
-                yield r
+                yield stream_batch(r)
 
             with pytest.raises(grpc.aio.AioRpcError) as err:
                 _ = [x async for x in stub.StreamEvaluateBatch(one())]
