@@ -174,7 +174,7 @@ class SafeguardClient:
         try:
             resp = self._stub.OpenSession(request, timeout=timeout_s, metadata=self._metadata)
         except grpc.RpcError as exc:
-            raise SafeguardError(f"OpenSession failed: {_describe(exc)}") from None
+            raise SafeguardError(f"OpenSession failed: {describe_rpc_error(exc)}") from None
         if not resp.session_id:
             raise SafeguardError("OpenSession returned no session id")
         self.session = Session(
@@ -208,7 +208,7 @@ class SafeguardClient:
         try:
             resp = self._stub.Step(request, timeout=deadline_s, metadata=self._metadata)
         except grpc.RpcError as exc:
-            raise SafeguardError(f"Step failed: {_describe(exc)}") from None
+            raise SafeguardError(f"Step failed: {describe_rpc_error(exc)}") from None
         decision = decision_from_proto(resp.decision, self._action_dim)
         if self._include_prediction and resp.HasField("chunk") and resp.HasField("feature"):
             policy = self.session.policy
@@ -232,10 +232,10 @@ class SafeguardClient:
                 metadata=self._metadata,
             )
         except grpc.RpcError as exc:
-            log.warning("CloseSession %s failed: %s", session.session_id, _describe(exc))
+            log.warning("CloseSession %s failed: %s", session.session_id, describe_rpc_error(exc))
 
 
-def _describe(exc: grpc.RpcError) -> str:
+def describe_rpc_error(exc: grpc.RpcError) -> str:
     code = exc.code() if isinstance(exc, grpc.Call) else None
     details = exc.details() if isinstance(exc, grpc.Call) else str(exc)
     return f"{code.name if code is not None else 'UNKNOWN'}: {details}"

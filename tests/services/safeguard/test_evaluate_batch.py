@@ -51,6 +51,14 @@ def stream_batch(req: sg_pb2.EvaluateBatchRequest) -> sg_pb2.StreamEvaluateBatch
     return sg_pb2.StreamEvaluateBatchRequest.FromString(req.SerializeToString())
 
 
+def _closed_port() -> int:
+    import socket
+
+    with socket.socket() as sock:  # bound, then released: nothing listens there
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
 async def _open(stub, n: int) -> list[str]:  # type: ignore[no-untyped-def]
     req = sg_pb2.OpenSessionRequest(robot_id="arm", checkpoint_db="db", calibration="cal", mode=1)
     return [(await stub.OpenSession(req)).session_id for _ in range(n)]
@@ -178,5 +186,67 @@ async def test_a_malformed_batch_is_refused_whole(setup):
         assert "chunk" in resp.errors[0].message
         assert [await _steps(stub, s) for s in sids] == [0, 0]
     finally:
+        await channel.close()
+        await server.stop(0)
+
+
+async def test_the_fleet_client_gives_each_robot_its_decision_or_its_own_error(setup):
+    """clients.fleet.BatchEvaluator: validated decisions equal to each robot's core, a refused
+    robot's error alone, and every robot an error when the call misses its deadline."""
+    import asyncio
+
+    from clients.fleet import BatchEvaluator
+    from clients.robot.control import DecisionKind
+    from clients.robot.safeguard import SafeguardError
+
+    server, channel = await _stub(setup)
+    sync = grpc.insecure_channel(server.address)
+    try:
+        stub = sg_grpc.SafeguardServiceStub(channel)
+        sids = await _open(stub, 2)
+        eps = [episode(setup, 50, seed=r, jump_at=(None, 30)[r]) for r in range(2)]
+        refs = [reference(setup, ep) for ep in eps]
+        fleet = BatchEvaluator(sync, setup.action_dim)
+
+        def call(t: int, ids=sids, deadline_s: float = 10.0):  # type: ignore[no-untyped-def]
+            items = [ep[t] for ep in eps]
+            return fleet.evaluate(
+                ids, [t, t], [c for c, _, _ in items], [f for _, f, _ in items], [p for _, _, p in items],
+                deadline_s=deadline_s,
+            )  # fmt: skip
+
+        kinds = set()
+        for t in range(50):
+            answers = await asyncio.to_thread(call, t)
+            for r in range(2):
+                d = answers[r]
+                assert not isinstance(d, SafeguardError), d
+                assert d.kind.name == refs[r][t].kind.name
+                assert d.step_index == t
+                if d.action is not None:
+                    np.testing.assert_array_equal(d.action, refs[r][t].action)
+                kinds.add((r, d.kind))
+        assert (1, DecisionKind.RESPAWN) in kinds
+        assert (0, DecisionKind.RESPAWN) not in kinds
+        # Robot 0 repeats step 49 (ABORTED), the second item names no session (NOT_FOUND): each
+        # gets its own error.
+        answers = await asyncio.to_thread(call, 49, [sids[0], "no-such-session"])
+        assert isinstance(answers[1], SafeguardError)
+        assert "NOT_FOUND" in str(answers[1])
+        assert isinstance(answers[0], SafeguardError)
+        assert "ABORTED" in str(answers[0])
+        # A safeguard that cannot be reached: every robot of the batch gets an error (and holds).
+        with grpc.insecure_channel(f"127.0.0.1:{_closed_port()}") as dead:
+            lost = BatchEvaluator(dead, setup.action_dim)
+            c, f, p = eps[0][0]
+            answers = await asyncio.to_thread(
+                lost.evaluate, sids, [0, 0], [c, c], [f, f], [p, p], deadline_s=0.5
+            )
+        assert len(answers) == 2
+        for a in answers:
+            assert isinstance(a, SafeguardError)
+            assert "EvaluateBatch failed" in str(a)
+    finally:
+        sync.close()
         await channel.close()
         await server.stop(0)
