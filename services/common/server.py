@@ -8,6 +8,7 @@ accept client pings every 10 s, loopback bind by default, and graceful shutdown 
 from __future__ import annotations
 
 import asyncio
+import gc
 import logging
 import signal
 from collections.abc import Callable, Sequence
@@ -36,6 +37,20 @@ def server_options(settings: GrpcServiceSettings) -> list[tuple[str, int]]:
         ("grpc.keepalive_permit_without_calls", 1),
         ("grpc.so_reuseport", int(settings.reuse_port)),
     ]
+
+
+def freeze_startup_objects() -> None:
+    """Leave everything alive at the end of start-up (modules, artifacts, models) out of every
+    later garbage collection (`gc.freeze`).
+
+    A full collection walks every tracked object and stops the event loop meanwhile: with the
+    start-up objects of a service in it, a pause of tens of milliseconds, longer than a 30 Hz
+    tick, every robot's step late. What start-up leaves alive lives as long as the process;
+    reference counting still frees a frozen object that is dropped, only a reference cycle
+    through frozen objects stays (there is none to collect in what start-up builds).
+    """
+    gc.collect()
+    gc.freeze()
 
 
 class GrpcServer:

@@ -7,6 +7,7 @@ import sys
 
 from rewind.policies.spec import CheckpointError
 from services.common.logging import configure_logging
+from services.common.server import freeze_startup_objects
 from services.inference.server import create_server
 from services.inference.settings import InferenceSettings
 
@@ -14,6 +15,7 @@ from services.inference.settings import InferenceSettings
 async def _serve(settings: InferenceSettings) -> None:
     server = create_server(settings)
     await server.start()
+    freeze_startup_objects()
     try:
         await server.grpc.serve_until_signal()
     finally:

@@ -13,6 +13,7 @@ import sys
 from pydantic import ValidationError
 
 from services.common.logging import configure_logging
+from services.common.server import freeze_startup_objects
 from services.safeguard.server import create_server
 from services.safeguard.settings import SafeguardSettings
 from services.safeguard.workers import exit_with_supervisor, run_workers
@@ -21,6 +22,7 @@ from services.safeguard.workers import exit_with_supervisor, run_workers
 async def _serve(settings: SafeguardSettings) -> None:
     server = create_server(settings)
     await server.start()
+    freeze_startup_objects()
     try:
         await server.grpc.serve_until_signal()
     finally:

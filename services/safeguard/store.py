@@ -146,7 +146,10 @@ class _Entry:
     last_step: int
     updated_unix_ms: int
     expires_at: float
-    trace: collections.deque[TraceEntry] = field(default_factory=collections.deque)
+    # Packed (`TraceEntry.to_bytes`): bytes are not tracked by the garbage collector, so a full
+    # collection does not walk 18 000 entries per session (a pause of 100 ms and more, every
+    # robot late, when they were objects).
+    trace: collections.deque[bytes] = field(default_factory=collections.deque)
 
     def record(self, *, with_state: bool = True) -> StoredSession:
         return StoredSession(
@@ -187,7 +190,7 @@ class MemorySessionStore(SessionStore):
         self._history_max = history_max_sessions
         self._history_age_ms = None if history_max_age_s is None else int(history_max_age_s * 1000)
         # Insertion order is closing order: the oldest first.
-        self._history: dict[str, tuple[HistoryRecord, list[TraceEntry]]] = {}
+        self._history: dict[str, tuple[HistoryRecord, list[bytes]]] = {}
 
     def _live(self, session_id: str) -> _Entry:
         entry = self._entries.get(session_id)
@@ -240,7 +243,7 @@ class MemorySessionStore(SessionStore):
         entry.updated_unix_ms = now_unix_ms()
         entry.expires_at = time.monotonic() + self._ttl_s
         if commit.trace is not None:
-            entry.trace.append(commit.trace)
+            entry.trace.append(commit.trace.to_bytes())
         return entry.version
 
     async def delete(self, session_id: str) -> StoredSession:
@@ -254,8 +257,7 @@ class MemorySessionStore(SessionStore):
         return [e.record(with_state=False) for e in entries[:limit]]
 
     async def trace(self, session_id: str, limit: int = 1000) -> list[TraceEntry]:
-        entries = self._live(session_id).trace
-        return list(entries)[-limit:] if limit < len(entries) else list(entries)
+        return _unpack(self._live(session_id).trace, limit)
 
     def _prune_history(self) -> None:
         if self._history_age_ms is not None:
@@ -275,7 +277,7 @@ class MemorySessionStore(SessionStore):
             self._prune_history()
         return rec
 
-    def _done(self, session_id: str) -> tuple[HistoryRecord, list[TraceEntry]]:
+    def _done(self, session_id: str) -> tuple[HistoryRecord, list[bytes]]:
         self._prune_history()
         found = self._history.get(session_id)
         if found is None:
@@ -296,8 +298,7 @@ class MemorySessionStore(SessionStore):
         return self._done(session_id)[0]
 
     async def history_trace(self, session_id: str, limit: int = 100_000) -> list[TraceEntry]:
-        trace = self._done(session_id)[1]
-        return trace[-limit:] if limit < len(trace) else list(trace)
+        return _unpack(self._done(session_id)[1], limit)
 
     async def set_label(self, session_id: str, label: Label | None) -> HistoryRecord:
         rec, trace = self._done(session_id)
@@ -307,6 +308,12 @@ class MemorySessionStore(SessionStore):
 
     async def ping(self) -> None:
         return None
+
+
+def _unpack(packed: collections.deque[bytes] | list[bytes], limit: int) -> list[TraceEntry]:
+    """The last ``limit`` packed trace entries, oldest first (as the stores always sliced)."""
+    items = list(packed)
+    return [TraceEntry.from_stored(b) for b in (items[-limit:] if limit < len(items) else items)]
 
 
 def check_retention(max_sessions: int, max_age_s: float | None) -> None:

@@ -325,3 +325,27 @@ async def test_alarm_hold_and_fallback_events(mode, overrides, jump_at, expected
         assert [r.getMessage() for r in logged] == [f"safeguard {e.event}" for e in events]
     finally:
         await server.stop(0)
+
+
+async def test_the_memory_store_keeps_its_traces_out_of_the_garbage_collectors_walk():
+    """A full collection walks every tracked object with the event loop stopped: 18 000 trace
+    entries per session as objects made it pause for 100 ms and more (every robot late). The
+    memory store keeps them packed (bytes, untracked) and gives back equal entries."""
+    import gc
+
+    store = MemorySessionStore(ttl_s=60, trace_length=5000)
+    m = meta("gc-1")
+    await run_session(store, m, 10)
+    live = store._entries["gc-1"].trace
+    assert len(live) == 10
+    assert not any(gc.is_tracked(e) for e in live)
+    entries = await store.trace("gc-1")
+    assert [e.step_index for e in entries] == list(range(10))
+    assert entries[3].detector == "tide"
+    assert entries[3].respawn_slot_name == "start"
+    assert entries[3].similarities == (0.5, 0.25)
+    assert [e.step_index for e in await store.trace("gc-1", limit=3)] == [7, 8, 9]
+    await store.archive("gc-1")
+    done = store._history["gc-1"][1]
+    assert not any(gc.is_tracked(e) for e in done)
+    assert [e.step_index for e in await store.history_trace("gc-1")] == list(range(10))
