@@ -198,6 +198,13 @@ class SafeguardConfig:
         but the decision stays ACT with the policy's action: no respawn, no hold, no respawn
         budget spent. What a session recording episodes for calibration needs: the policy's own
         rollout, scored by every detector.
+    scene_match_m: None (the default, and the paper) or a distance in metres. When set and the
+        caller passes ``scene`` to ``step`` (a (3P,) vector: P points in metres, e.g. object
+        positions from the privileged environment state), each slot keeps the scene seen at its
+        maximum, and the ladder skips a checkpoint whose recorded scene has a point more than
+        this far from where it is now (the scene no longer matches the checkpoint), falling
+        through to the next rung and finally the start pose. A checkpoint recorded without a
+        scene counts as matching. Ladder only; other targets are unaffected.
 
     Every duration times ``control_hz`` must stay below 2**31 steps (the state's step counters).
     """
@@ -227,6 +234,7 @@ class SafeguardConfig:
     retry_n_execute: int = 0
     max_respawn_s: float = 15.0
     intervene: bool = True
+    scene_match_m: float | None = None
 
     @classmethod
     def paper(cls, control_hz: float = 30.0, **kw: object) -> SafeguardConfig:
@@ -258,6 +266,11 @@ class SafeguardConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
+        if self.scene_match_m is not None:
+            v = float(self.scene_match_m)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"scene_match_m must be None or finite and > 0, got {self.scene_match_m}")
+            object.__setattr__(self, "scene_match_m", v)
         if not (math.isfinite(self.max_respawn_s) and self.max_respawn_s > 0):
             raise ValueError(f"max_respawn_s must be finite and > 0, got {self.max_respawn_s}")
         for name in ("peak_gap_s", "cooldown_s", "ladder_window_s", "max_respawn_s"):
@@ -333,6 +346,12 @@ def _coerce(key: str, raw: str | float | int | bool, current: object) -> object:
         if text == "piper":
             return None
         return tuple(int(p) for p in text.split(",") if p.strip())
+    if key == "scene_match_m":
+        if isinstance(raw, bool):
+            raise TypeError(f"expects a distance in metres or 'none', got {raw!r}")
+        if isinstance(raw, str) and raw.strip().lower() in ("", "none", "off"):
+            return None
+        return float(raw)
     if isinstance(current, bool):
         if isinstance(raw, bool):
             return raw
@@ -425,8 +444,11 @@ _MAGIC = b"RWSS"
 # rewritten to the store on every step of the trajectory).
 # v4: v3 followed by the open-loop retry (retry_n_execute): its flag, its position and, while it
 # runs, the chunk being executed. v3 states still load (no retry running).
-_VERSION = 4
-_READS = (3, 4)
+# v5: v4 followed by the scenes recorded at the slot maxima (scene_match_m): E, then (S, E) float32.
+# Written only while scenes are recorded; otherwise the state is v4, byte for byte as before.
+_VERSION = 5
+_VERSION_WITHOUT_SCENES = 4
+_READS = (3, 4, 5)
 # magic, version, K, D, S, d, aggregation, n_execute, step_index, agg_steps, queue_has_chunk,
 # phase, has_start, hold_code, traj_len, traj_pos, cooldown_left, pending_verify, hold_slot,
 # respawn_count, smoothed, hold_similarity, hold_gate,
@@ -434,6 +456,7 @@ _READS = (3, 4)
 # has_prev_grip, stage
 _HEADER = struct.Struct("<4sHIIIIBIqqBBBBIIiiiidddqqBiqqBi")
 _RETRY = struct.Struct("<Bi")  # (v4) replaying, plan position
+_SCENE = struct.Struct("<I")  # (v5) E, the scene dimension
 _CRC = struct.Struct("<I")
 
 
@@ -506,6 +529,8 @@ class SafeguardSession:
         self._prev_grip_act: F32 = np.zeros(len(self._grip), dtype=np.float32)
         self._grip_score = math.nan  # this step's, set by _note_motion
         self._hold_score = math.nan  # this step's: minus the smallest gripper opening (gate open)
+        self._scene: F32 | None = None  # this step's scene (scene_match_m), transient
+        self._scene_skipped = ""  # this step's note of the rungs the scene match skipped
         self._max_step: F64 = max_step
         self._nan_sims: F32 = np.full(self.n_slots, np.nan, dtype=np.float32)
         self._nan_sims.setflags(write=False)
@@ -578,17 +603,36 @@ class SafeguardSession:
         return self.needs_chunk or (self._phase is _Phase.RESPAWNING and self.config.track_during_respawn)
 
     # --- the step ---------------------------------------------------------------------------
-    def step(self, chunk: npt.NDArray[np.floating] | None, feature: F32 | None, position: F32) -> Decision:
+    def step(
+        self,
+        chunk: npt.NDArray[np.floating] | None,
+        feature: F32 | None,
+        position: F32,
+        scene: F32 | None = None,
+    ) -> Decision:
         """Decide control step ``step_index``.
 
         chunk: (K, D) float32 the policy's fresh chunk (None allowed when ``needs_chunk`` is False).
         feature: (d,) float32 encoder feature (eq. 6), or None (no slot update this step).
         position: (D,) float32 current joint state in the action layout.
+        scene: optional (3P,) float32/64, P points in metres (object positions); read only with
+            ``config.scene_match_m`` set and a checkpoint DB (ignored otherwise). Its size is
+            fixed by the first scene of the session.
         Raises ValueError/TypeError on bad input, leaving the session unchanged.
         """
         t = self.step_index
         # Validate everything before touching state.
         _check_vector(position, self.action_dim, "position")
+        if scene is not None and (self.config.scene_match_m is None or self._tracker is None):
+            scene = None  # the option is off: the scene is not read at all
+        if scene is not None:
+            assert self._tracker is not None
+            e = self._tracker.scene_dim
+            if not isinstance(scene, np.ndarray):
+                raise TypeError(f"scene must be a numpy array, got {type(scene).__name__}")
+            if e == 0 and (scene.ndim != 1 or scene.size == 0 or scene.size % 3):
+                raise ValueError(f"scene must be a (3P,) vector of P >= 1 points, got shape {scene.shape}")
+            _check_vector(scene, e or scene.size, "scene")
         needs = self.needs_chunk
         if chunk is not None:
             _check_chunk(chunk, self.chunk_size, self.action_dim)
@@ -603,6 +647,12 @@ class SafeguardSession:
         if not self._has_start:
             self._start[...] = position
             self._has_start = True
+        if scene is not None:
+            assert self._tracker is not None
+            if self._tracker.scene_dim == 0:
+                self._tracker.set_scene_dim(scene.size)
+        self._scene = scene  # this step's (None: unknown), for the ladder's scene match
+        self._scene_skipped = ""
         self._grip_score = math.nan  # scored by _note_motion, on the steps that call it
         self._hold_score = math.nan
 
@@ -617,7 +667,7 @@ class SafeguardSession:
             change = math.nan
             if feature is not None and self.config.track_during_respawn:
                 assert self._tracker is not None
-                self._tracker.record(sims, row, t)
+                self._tracker.record(sims, row, t, scene)
                 change = self._det.change(t, feature, self._tracker.unit_feature, self._tracker.inv_norm)
             self._note_motion(t, position, row)
             if self._traj_pos == n:
@@ -660,7 +710,7 @@ class SafeguardSession:
         if feature is not None:
             tracker = self._tracker
             assert tracker is not None
-            gained, best = tracker.record_gain(sims, action, t)
+            gained, best = tracker.record_gain(sims, action, t, scene)
             progress_steps = self._det.progress(t, gained, best)
             change = self._det.change(t, feature, tracker.unit_feature, tracker.inv_norm)
         steady = self._note_motion(t, position, action)
@@ -706,6 +756,8 @@ class SafeguardSession:
                 threshold, True, fired, progress_s, change,
             )  # fmt: skip
         k = self._pick_target(t)
+        if self._scene_skipped:
+            why += "; " + self._scene_skipped
         extra = (fired, progress_s, change)
         if k >= 0:
             assert self._tracker is not None
@@ -832,6 +884,23 @@ class SafeguardSession:
         rungs.append(-1)
         recent = self._last_respawn_end >= 0 and t - self._last_respawn_end <= cfg.ladder_window_steps
         rung = min(self._rung + 1, len(rungs) - 1) if recent else 0
+        tol = cfg.scene_match_m
+        if tol is not None and self._scene is not None and tracker is not None:
+            # On down past the checkpoints whose scene no longer matches this step's.
+            here = self._scene.astype(np.float64).reshape(-1, 3)
+            skipped: list[str] = []
+            while rungs[rung] >= 0:
+                k = rungs[rung]
+                then = tracker.scenes[k].astype(np.float64).reshape(-1, 3)
+                dist = float(np.max(np.sqrt(np.sum((here - then) ** 2, axis=1))))  # the farthest-moved point
+                if not dist > tol:  # NaN, a scene not recorded, counts as a match
+                    break
+                assert self.db is not None
+                skipped.append(f"{self.db.slot_names[k]!r} ({dist * 100:.3g} cm)")
+                rung += 1
+            if skipped:
+                names = ", ".join(skipped)
+                self._scene_skipped = f"the scene moved more than {tol * 100:.3g} cm since {names}: skipped"
         self._rung = rung
         return rungs[rung]
 
@@ -970,9 +1039,11 @@ class SafeguardSession:
         agg = self._agg
         is_queue = isinstance(agg, ActionQueue)
         last_progress, prev_step, has_prev, stage = self._det.state()
+        tr = self._tracker
+        scene_dim = 0 if tr is None else tr.scene_dim
         header = _HEADER.pack(
-            _MAGIC, _VERSION, self.chunk_size, self.action_dim, self.n_slots, self.feature_dim,
-            int(is_queue), self.calibration.tide.n_execute, self.step_index,
+            _MAGIC, _VERSION if scene_dim else _VERSION_WITHOUT_SCENES, self.chunk_size, self.action_dim,
+            self.n_slots, self.feature_dim, int(is_queue), self.calibration.tide.n_execute, self.step_index,
             agg.position if isinstance(agg, ActionQueue) else agg.steps,
             int(agg.has_chunk) if isinstance(agg, ActionQueue) else 0,
             int(self._phase), int(self._has_start), int(self._hold), self._traj.shape[0], self._traj_pos,
@@ -982,7 +1053,6 @@ class SafeguardSession:
             max(self._last_motion, -(2**62)), int(self._has_prev_grip), stage,
         )  # fmt: skip
         parts = [header, _RETRY.pack(int(self._replay), self._plan_pos), _le(agg.state_plan(), "<f8")]
-        tr = self._tracker
         if tr is not None:
             parts += [_le(tr.max_similarity, "<f4"), _le(tr.best_step, "<i8"), _le(tr.snapshots, "<f4")]
         # The trajectory as its two ends: the rows are rebuilt from them (`line_trajectory`).
@@ -996,6 +1066,9 @@ class SafeguardSession:
         ]
         if self._replay:
             parts.append(_le(self._plan, "<f4"))
+        if scene_dim:  # (v5) the scenes at the slot maxima
+            assert tr is not None
+            parts += [_SCENE.pack(scene_dim), _le(tr.scenes, "<f4")]
         body = b"".join(parts)
         return body + _CRC.pack(zlib.crc32(body))
 
@@ -1036,6 +1109,15 @@ class SafeguardSession:
             off + 8 * k * d + (4 * s + 8 * s + 4 * s * d) + 16 * d
             + 4 * fd + 8 * g + (4 * k * d if replay else 0) + _CRC.size
         )  # fmt: skip
+        scene_dim = 0
+        if version >= 5:
+            at = expected - _CRC.size
+            if len(view) < at + _SCENE.size + _CRC.size:
+                raise ValueError(f"session state too short ({len(view)} bytes)")
+            (scene_dim,) = _SCENE.unpack_from(view, at)
+            if s == 0 or scene_dim == 0 or scene_dim % 3:
+                raise ValueError("session state scene section out of range")
+            expected += _SCENE.size + 4 * s * scene_dim
         if len(view) != expected:
             raise ValueError(f"session state is {len(view)} bytes, expected {expected}")
         if not (
@@ -1058,6 +1140,8 @@ class SafeguardSession:
         grip_act, off = _take(view, off, "<f4", (g,))
         if replay:
             plan_rows, off = _take(view, off, "<f4", (k, d))
+        if scene_dim:
+            scenes, off = _take(view, off + _SCENE.size, "<f4", (s, scene_dim))
         # All parsed: now mutate.
         if isinstance(self._agg, ActionQueue):
             self._agg.load_state(plan.astype(np.float64), agg_steps, bool(has_chunk))
@@ -1068,6 +1152,9 @@ class SafeguardSession:
             self._tracker.max_similarity[...] = max_sim
             self._tracker.best_step[...] = best
             self._tracker.snapshots[...] = snaps
+            self._tracker.set_scene_dim(scene_dim)
+            if scene_dim:
+                self._tracker.scenes[...] = scenes
         self.step_index = step_index
         self._phase = _Phase(phase)
         self._has_start = bool(has_start)

@@ -3,7 +3,9 @@
 Per step one mat-vec gives the cosine similarity of the current encoder feature to every
 (pre-normalized) template; each slot keeps its running maximum, the step where it was reached
 and the action executed then (the respawn target). A slot is *peaked* once its maximum is older
-than ``peak_gap`` steps: the robot passed that checkpoint and moved on.
+than ``peak_gap`` steps: the robot passed that checkpoint and moved on. Optionally
+(``set_scene_dim``) each slot also keeps the scene vector (object positions) observed at its
+maximum, so a caller can tell whether the scene still matches the checkpoint.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ class SlotTracker:
         "gates",
         "max_similarity",
         "peak_gap",
+        "scenes",
         "snapshots",
         "templates",
     )
@@ -58,6 +61,8 @@ class SlotTracker:
         self.max_similarity: F32 = np.full(s, -np.inf, dtype=np.float32)
         self.best_step: I64 = np.full(s, -1, dtype=np.int64)  # t*_k; -1 = never observed
         self.snapshots: F32 = np.zeros((s, action_dim), dtype=np.float32)
+        # (S, E) the scene at each slot's maximum (NaN: unknown); E = 0 until set_scene_dim.
+        self.scenes: F32 = np.zeros((s, 0), dtype=np.float32)
         self._sims: F32 = np.empty(s, dtype=np.float32)
         self._feat: F32 = np.empty(templates.shape[1], dtype=np.float32)
         self._improved = np.empty(s, dtype=bool)
@@ -72,6 +77,23 @@ class SlotTracker:
     def inv_norm(self) -> float:
         """1 / |f| of the last feature ``similarities`` saw."""
         return self._inv_norm
+
+    @property
+    def scene_dim(self) -> int:
+        """E of the recorded scene vectors (0: scenes are not recorded)."""
+        return int(self.scenes.shape[1])
+
+    def set_scene_dim(self, dim: int) -> None:
+        """Start recording an (E,) scene vector at each slot's maximum (all unknown, NaN, so far).
+        0 stops recording."""
+        if dim < 0:
+            raise ValueError(f"scene dim must be >= 0, got {dim}")
+        self.scenes = np.full((self.n_slots, int(dim)), np.nan, dtype=np.float32)
+
+    def _record_scene(self, improved: npt.NDArray[np.bool_], scene: F32 | None) -> None:
+        if self.scenes.shape[1]:
+            src = np.float32(np.nan) if scene is None else scene[None, :]
+            np.copyto(self.scenes, src, where=improved[:, None])
 
     @property
     def n_slots(self) -> int:
@@ -91,13 +113,13 @@ class SlotTracker:
         np.dot(self.templates, self._feat, out=self._sims)
         return self._sims
 
-    def update(self, feature: F32, action: F32, step: int) -> F32:
+    def update(self, feature: F32, action: F32, step: int, scene: F32 | None = None) -> F32:
         """Eq. 9: fold step ``step``'s feature (d,) and executed action (D,) in; return s(t) (view)."""
         sims = self.similarities(feature)
-        self.record(sims, action, step)
+        self.record(sims, action, step, scene)
         return sims
 
-    def record_gain(self, sims: F32, action: F32, step: int) -> tuple[float, int]:
+    def record_gain(self, sims: F32, action: F32, step: int, scene: F32 | None = None) -> tuple[float, int]:
         """``record``, returning the largest gain of a slot over its previous maximum and that slot
         ((-inf, -1) when no slot improved: the common case once past the peaks, at no extra cost)."""
         improved = np.greater(sims, self.max_similarity, out=self._improved)
@@ -109,15 +131,19 @@ class SlotTracker:
         np.copyto(self.max_similarity, sims, where=improved)
         np.copyto(self.best_step, step, where=improved)
         np.copyto(self.snapshots, action[None, :], where=improved[:, None])
+        self._record_scene(improved, scene)
         return out, best
 
-    def record(self, sims: F32, action: F32, step: int) -> None:
+    def record(self, sims: F32, action: F32, step: int, scene: F32 | None = None) -> None:
+        """Fold a step in. scene: (E,) the scene this step, kept per improved slot while scenes are
+        recorded (``set_scene_dim``; None records it as unknown)."""
         # Strictly greater keeps the first step of a tie, as argmax over t' <= t does.
         improved = np.greater(sims, self.max_similarity, out=self._improved)
         if improved.any():  # rare once past the peaks: skip the masked writes
             np.copyto(self.max_similarity, sims, where=improved)
             np.copyto(self.best_step, step, where=improved)
             np.copyto(self.snapshots, action[None, :], where=improved[:, None])
+            self._record_scene(improved, scene)
 
     def peaked(self, step: int) -> npt.NDArray[np.bool_]:
         """(S,) eq. 10 at ``step``, restricted to observed slots that pass their gate."""
@@ -142,12 +168,14 @@ class SlotTracker:
             self.max_similarity[later] = -np.inf
             self.best_step[later] = -1
             self.snapshots[later] = 0.0
+            self.scenes[later] = np.nan
 
     def reset(self) -> None:
         """Forget all slot data (a new episode; respawns keep it)."""
         self.max_similarity.fill(-np.inf)
         self.best_step.fill(-1)
         self.snapshots.fill(0.0)
+        self.scenes.fill(np.nan)
 
 
 def calibrate_gates(max_similarities: npt.ArrayLike, alpha: float = 0.05) -> F32:

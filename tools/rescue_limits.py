@@ -25,12 +25,19 @@ its first 10 successes, then succeed. What led to the safeguard's ``retry_n_exec
 ``targets`` -- does the right respawn target depend on the disturbance? Per perturbation of the
 task's paper-protocol suite, on the tuning seeds that the suite gives it (alternating by seed),
 the product default runs once per respawn target (``--targets``, default the start pose and the
-ladder): successes against the plain policy's on the same seeds.
+ladder): successes against the plain policy's on the same seeds. Besides the session's targets,
+``scene`` is the ladder with ``scene_match_m`` (``--scene-match-m``): a checkpoint is skipped
+when the scene (the environment state's object positions, `rewind.eval.success.scene_points`;
+objects in the drawer's frame, and the drawer's handle) moved since it was reached;
+``scene_world`` the same with the positions in the world frame; ``scene_objects`` the objects
+alone, in the drawer's frame (the drawer's opening not compared). ``--first-seed`` starts elsewhere in the tuning range.
 
     .venv/bin/python tools/rescue_limits.py retry --model pick_place/act --episodes 20
     .venv/bin/python tools/rescue_limits.py gate --model handover/act --episodes 12
     .venv/bin/python tools/rescue_limits.py modes --model pick_place/act --episodes 50
     .venv/bin/python tools/rescue_limits.py targets --model drawer/act --episodes 16
+    .venv/bin/python tools/rescue_limits.py targets --model drawer/act --episodes 16 \
+        --targets start ladder scene scene_world
 """
 
 from __future__ import annotations
@@ -105,8 +112,8 @@ def _session_type():  # type: ignore[no-untyped-def]
 
         on_respawn = None
 
-        def step(self, chunk, feature, position):  # type: ignore[no-untyped-def]
-            d = super().step(chunk, feature, position)
+        def step(self, chunk, feature, position, scene=None):  # type: ignore[no-untyped-def]
+            d = super().step(chunk, feature, position, scene)
             if d.respawn is not None and self.on_respawn is not None:
                 self.on_respawn()
             return d
@@ -309,19 +316,25 @@ def modes(args: argparse.Namespace) -> dict[str, object]:
     return out
 
 
+# The ladder with scene_match_m, per scene frame (`rewind.eval.success.scene_points`).
+SCENE_TARGETS = {"scene": "fixture", "scene_world": "world", "scene_objects": "objects"}
+
+
 def targets(args: argparse.Namespace) -> dict[str, object]:
 
     from rewind.conformal import Calibration
     from rewind.eval.records import RolloutSet, make_env_for, rollouts
-    from rewind.eval.success import run_safeguarded
-    from rewind.safeguard import SafeguardConfig, SafeguardSession
+    from rewind.eval.success import run_safeguarded, scene_points
+    from rewind.safeguard import RespawnTarget, SafeguardConfig, SafeguardSession
     from rewind.sim.perturbations import suite_perturbation
     from rewind.templates import CheckpointDB
 
+    if args.first_seed < TUNE_SEEDS:
+        raise SystemExit(f"--first-seed must be a tuning seed (>= {TUNE_SEEDS})")
     console, task, pdir, policy = _shipped(args)
     cal = Calibration.load(pdir / "calibration" / "detectors.json")
     db = CheckpointDB.load(pdir / "recovery_db")
-    seeds = list(range(TUNE_SEEDS, TUNE_SEEDS + args.episodes))
+    seeds = list(range(args.first_seed, args.first_seed + args.episodes))
     by_pert: dict[str, list[int]] = {}
     for s in seeds:
         by_pert.setdefault(suite_perturbation(task, "paper", s), []).append(s)
@@ -330,19 +343,31 @@ def targets(args: argparse.Namespace) -> dict[str, object]:
         "detectors": list(cal.detectors.names) if cal.detectors is not None else ["tide"],
         "perturbations": {},
     }
+    if any(t in SCENE_TARGETS for t in args.targets):
+        out["scene_match_m"] = args.scene_match_m
     for pert, ss in by_pert.items():
         plain = rollouts(policy, task, RolloutSet(args.work, policy.spec.digest, pert, "tune"), ss)
         row: dict[str, object] = {"seeds": ss, "plain": sum(r.meta.success for r in plain)}
         env = make_env_for(task, policy, pert)
         try:
             for target in args.targets:
-                session = SafeguardSession(SafeguardConfig(respawn_target=target), cal, db)
+                scene = None
+                if target in SCENE_TARGETS:
+                    config = SafeguardConfig(
+                        respawn_target=RespawnTarget.LADDER, scene_match_m=args.scene_match_m
+                    )
+                    scene = scene_points(env.spec.env_state_names, SCENE_TARGETS[target])
+                else:
+                    config = SafeguardConfig(respawn_target=target)
+                session = SafeguardSession(config, cal, db)
                 eps = [
-                    run_safeguarded(env, policy, session, seed=s, max_steps=env.spec.max_steps) for s in ss
+                    run_safeguarded(env, policy, session, seed=s, max_steps=env.spec.max_steps, scene=scene)
+                    for s in ss
                 ]
                 row[target] = {
                     "success": sum(e.success for e in eps),
                     "first_targets": sorted({e.respawn_targets[0] for e in eps if e.respawn_targets}),
+                    "succeeded": [e.seed for e in eps if e.success],
                 }
                 console.print(f"{args.model} {pert} {target}: {row[target]} (plain {row['plain']}/{len(ss)})")
         finally:
@@ -363,6 +388,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument(
         "--targets", nargs="+", default=["start", "ladder"], help="targets: respawn targets to compare"
     )
+    p.add_argument(
+        "--scene-match-m", type=float, default=0.035,
+        help="targets scene/scene_world: the scene tolerance (m; default half the gripper's 7 cm stroke)",
+    )  # fmt: skip
+    p.add_argument("--first-seed", type=int, default=TUNE_SEEDS, help="targets: the first tuning seed")
     p.add_argument("--work", type=Path, default=Path("runs/eval"))
     p.add_argument("--out", type=Path, default=Path("results/rescue_limits.json"))
     args = p.parse_args(argv)
