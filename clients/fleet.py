@@ -70,17 +70,18 @@ class BatchEvaluator:
         if len(resp.decisions) != n:
             err = SafeguardError(f"EvaluateBatch answered {len(resp.decisions)} decisions for {n} robots")
             return [err] * n
-        out: list[Decision | SafeguardError] = [SafeguardError("unanswered")] * n
-        failed = {}
-        for e in resp.errors:
-            if e.index < n:
-                failed[e.index] = SafeguardError(f"{_CODES.get(e.code, e.code)}: {e.message}")
+        failed = {
+            e.index: SafeguardError(f"{_CODES.get(e.code, e.code)}: {e.message}")
+            for e in resp.errors
+            if e.index < n
+        }
+        out: list[Decision | SafeguardError] = []
         for i in range(n):
             if i in failed:
-                out[i] = failed[i]
+                out.append(failed[i])
                 continue
             try:
-                out[i] = decision_from_proto(resp.decisions[i], self._action_dim)
+                out.append(decision_from_proto(resp.decisions[i], self._action_dim))
             except SafeguardError as exc:  # a malformed wire decision: this robot holds
-                out[i] = exc
+                out.append(exc)
         return out

@@ -529,8 +529,6 @@ class SafeguardSession:
         self._prev_grip_act: F32 = np.zeros(len(self._grip), dtype=np.float32)
         self._grip_score = math.nan  # this step's, set by _note_motion
         self._hold_score = math.nan  # this step's: minus the smallest gripper opening (gate open)
-        self._scene: F32 | None = None  # this step's scene (scene_match_m), transient
-        self._scene_skipped = ""  # this step's note of the rungs the scene match skipped
         self._max_step: F64 = max_step
         self._nan_sims: F32 = np.full(self.n_slots, np.nan, dtype=np.float32)
         self._nan_sims.setflags(write=False)
@@ -651,8 +649,6 @@ class SafeguardSession:
             assert self._tracker is not None
             if self._tracker.scene_dim == 0:
                 self._tracker.set_scene_dim(scene.size)
-        self._scene = scene  # this step's (None: unknown), for the ladder's scene match
-        self._scene_skipped = ""
         self._grip_score = math.nan  # scored by _note_motion, on the steps that call it
         self._hold_score = math.nan
 
@@ -755,9 +751,9 @@ class SafeguardSession:
                 DecisionKind.HOLD, self._hold_pos, tide, t, sims, None, f"{why}; {self._hold_reason()}",
                 threshold, True, fired, progress_s, change,
             )  # fmt: skip
-        k = self._pick_target(t)
-        if self._scene_skipped:
-            why += "; " + self._scene_skipped
+        k, skipped = self._pick_target(t, scene)
+        if skipped:
+            why += "; " + skipped
         extra = (fired, progress_s, change)
         if k >= 0:
             assert self._tracker is not None
@@ -862,19 +858,21 @@ class SafeguardSession:
         assert self._tracker is not None
         return bool(np.all(self._tracker.snapshots[k, self._grip] >= self.config.gripper_open_min_m))
 
-    def _pick_target(self, t: int) -> int:
-        """-1: the start pose; >= 0: a slot; -2: none (no_peak_policy decides)."""
+    def _pick_target(self, t: int, scene: F32 | None) -> tuple[int, str]:
+        """The target: -1 the start pose; >= 0 a slot; -2 none (no_peak_policy decides); and the
+        note of the rungs the ladder's scene match skipped ("" when none). scene: this step's
+        (None: unknown)."""
         cfg = self.config
         tracker = self._tracker
         if cfg.respawn_target is RespawnTarget.START:
-            return -1
+            return -1, ""
         if cfg.respawn_target is RespawnTarget.LATEST_PEAKED:
             if tracker is None:
-                return -2
+                return -2, ""
             k = tracker.latest_peaked(t)
             if k >= 0 and not self._valid_target(k):
-                return -2
-            return k if k >= 0 else -2
+                return -2, ""
+            return (k if k >= 0 else -2), ""
         # The ladder: valid peaked slots, latest peak first, then the start pose.
         rungs: list[int] = []
         if tracker is not None:
@@ -885,9 +883,10 @@ class SafeguardSession:
         recent = self._last_respawn_end >= 0 and t - self._last_respawn_end <= cfg.ladder_window_steps
         rung = min(self._rung + 1, len(rungs) - 1) if recent else 0
         tol = cfg.scene_match_m
-        if tol is not None and self._scene is not None and tracker is not None:
+        note = ""
+        if tol is not None and scene is not None and tracker is not None:
             # On down past the checkpoints whose scene no longer matches this step's.
-            here = self._scene.astype(np.float64).reshape(-1, 3)
+            here = scene.astype(np.float64).reshape(-1, 3)
             skipped: list[str] = []
             while rungs[rung] >= 0:
                 k = rungs[rung]
@@ -900,9 +899,9 @@ class SafeguardSession:
                 rung += 1
             if skipped:
                 names = ", ".join(skipped)
-                self._scene_skipped = f"the scene moved more than {tol * 100:.3g} cm since {names}: skipped"
+                note = f"the scene moved more than {tol * 100:.3g} cm since {names}: skipped"
         self._rung = rung
-        return rungs[rung]
+        return rungs[rung], note
 
     def _finish(
         self,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import operator
 from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any, TypeVar
 
@@ -57,19 +58,27 @@ def _unary(
     return wrapper
 
 
+_DECISION = operator.attrgetter("decision")  # what a Step/Evaluate handler fills
+
+
+def _whole(resp: _T) -> _T:  # what a batch handler fills
+    return resp
+
+
 async def _streamed(
     requests: AsyncIterator[Any],
     context: grpc.aio.ServicerContext,
     response_type: Callable[[], Any],
     handle: Callable[[Any, Any], Awaitable[object]],
+    into: Callable[[Any], Any] = _DECISION,
 ) -> AsyncIterator[Any]:
     """One response per request, in order; the first bad request aborts the stream with its code
-    (the session is unchanged by it, as for the unary call). ``handle(request, response)`` fills
-    the response."""
+    (the session is unchanged by it, as for the unary call). ``handle(request, into(response))``
+    fills the response (by default its ``decision``)."""
     async for request in requests:
         resp = response_type()
         try:
-            await handle(request, resp)
+            await handle(request, into(resp))
         except Exception as exc:
             code, message = _status(exc)
             await context.abort(code, message)
@@ -121,10 +130,7 @@ class SafeguardServicer(sg_grpc.SafeguardServiceServicer):
     async def StreamSteps(
         self, request_iterator: AsyncIterator[sg_pb2.StreamStepsRequest], context: grpc.aio.ServicerContext
     ) -> AsyncIterator[sg_pb2.StreamStepsResponse]:
-        async def handle(request: sg_pb2.StreamStepsRequest, resp: sg_pb2.StreamStepsResponse) -> None:
-            await self._step(request, resp.decision)
-
-        async for resp in _streamed(request_iterator, context, sg_pb2.StreamStepsResponse, handle):
+        async for resp in _streamed(request_iterator, context, sg_pb2.StreamStepsResponse, self._step):
             yield resp
 
     async def _evaluate(
@@ -161,10 +167,7 @@ class SafeguardServicer(sg_grpc.SafeguardServiceServicer):
         request_iterator: AsyncIterator[sg_pb2.StreamEvaluateRequest],
         context: grpc.aio.ServicerContext,
     ) -> AsyncIterator[sg_pb2.StreamEvaluateResponse]:
-        async def handle(request: sg_pb2.StreamEvaluateRequest, resp: sg_pb2.StreamEvaluateResponse) -> None:
-            await self._evaluate(request, resp.decision)
-
-        async for resp in _streamed(request_iterator, context, sg_pb2.StreamEvaluateResponse, handle):
+        async for resp in _streamed(request_iterator, context, sg_pb2.StreamEvaluateResponse, self._evaluate):
             yield resp
 
     async def _evaluate_batch(
@@ -226,7 +229,7 @@ class SafeguardServicer(sg_grpc.SafeguardServiceServicer):
         context: grpc.aio.ServicerContext,
     ) -> AsyncIterator[sg_pb2.StreamEvaluateBatchResponse]:
         async for resp in _streamed(
-            request_iterator, context, sg_pb2.StreamEvaluateBatchResponse, self._evaluate_batch
+            request_iterator, context, sg_pb2.StreamEvaluateBatchResponse, self._evaluate_batch, _whole
         ):
             yield resp
 

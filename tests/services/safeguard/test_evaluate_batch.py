@@ -5,6 +5,8 @@ batch is refused whole."""
 
 from __future__ import annotations
 
+import contextlib
+
 import grpc
 import grpc.aio
 import numpy as np
@@ -29,10 +31,17 @@ def setup(tmp_path):
     return local_setup(tmp_path / "artifacts", DIGEST, chunk_size=8, action_dim=4, feature_dim=12)
 
 
-async def _stub(setup, state_url: str = "memory://"):  # type: ignore[no-untyped-def]
+@contextlib.asynccontextmanager
+async def _serving(setup, state_url: str = "memory://"):  # type: ignore[no-untyped-def]
+    """A real safeguard on port 0 and a stub to it."""
     server = create_server(SafeguardSettings(port=0, artifacts_dir=setup.root, state_url=state_url))
     await server.start()
-    return server, aio_channel(server.address)
+    channel = aio_channel(server.address)
+    try:
+        yield server, sg_grpc.SafeguardServiceStub(channel)
+    finally:
+        await channel.close()
+        await server.stop(0)
 
 
 def batch(sids, t: int, items) -> sg_pb2.EvaluateBatchRequest:  # type: ignore[no-untyped-def]
@@ -71,9 +80,7 @@ async def _steps(stub, sid: str) -> int:  # type: ignore[no-untyped-def]
 @pytest.mark.parametrize("store", ["memory", "redis"])
 async def test_a_batch_gives_every_robot_its_own_cores_decisions(setup, store, request):
     url = "memory://" if store == "memory" else request.getfixturevalue("redis_server").url
-    server, channel = await _stub(setup, url)
-    try:
-        stub = sg_grpc.SafeguardServiceStub(channel)
+    async with _serving(setup, url) as (_server, stub):
         sids = await _open(stub, ROBOTS)
         # Different episodes per robot: robot 1 fails (a TIDE jump) at step 30, robot 2 at 45.
         eps = [episode(setup, STEPS, seed=r, jump_at=(None, 30, 45)[r]) for r in range(ROBOTS)]
@@ -98,15 +105,10 @@ async def test_a_batch_gives_every_robot_its_own_cores_decisions(setup, store, r
         assert types_pb2.DECISION_KIND_RESPAWN in kinds[1]
         assert types_pb2.DECISION_KIND_RESPAWN in kinds[2]
         assert [await _steps(stub, s) for s in sids] == [STEPS] * ROBOTS
-    finally:
-        await channel.close()
-        await server.stop(0)
 
 
 async def test_a_failed_item_is_reported_alone_and_changes_nothing(setup):
-    server, channel = await _stub(setup)
-    try:
-        stub = sg_grpc.SafeguardServiceStub(channel)
+    async with _serving(setup) as (_server, stub):
         sids = await _open(stub, 3)
         ep = episode(setup, 4)
         first = await stub.EvaluateBatch(batch(sids, 0, [ep[0]] * 3))
@@ -140,15 +142,10 @@ async def test_a_failed_item_is_reported_alone_and_changes_nothing(setup):
         again = await stub.EvaluateBatch(batch(sids[1:], 1, [ep[1], ep[1]]))
         assert not again.errors
         assert [d.step_index for d in again.decisions] == [1, 1]
-    finally:
-        await channel.close()
-        await server.stop(0)
 
 
 async def test_a_malformed_batch_is_refused_whole(setup):
-    server, channel = await _stub(setup)
-    try:
-        stub = sg_grpc.SafeguardServiceStub(channel)
+    async with _serving(setup) as (_server, stub):
         sids = await _open(stub, 2)
         ep = episode(setup, 2)
         bad_count = batch(sids, 0, [ep[0]] * 2)
@@ -185,9 +182,6 @@ async def test_a_malformed_batch_is_refused_whole(setup):
         assert [e.code for e in resp.errors] == [grpc.StatusCode.INVALID_ARGUMENT.value[0]] * 2
         assert "chunk" in resp.errors[0].message
         assert [await _steps(stub, s) for s in sids] == [0, 0]
-    finally:
-        await channel.close()
-        await server.stop(0)
 
 
 async def test_the_fleet_client_gives_each_robot_its_decision_or_its_own_error(setup):
@@ -199,54 +193,48 @@ async def test_the_fleet_client_gives_each_robot_its_decision_or_its_own_error(s
     from clients.robot.control import DecisionKind
     from clients.robot.safeguard import SafeguardError
 
-    server, channel = await _stub(setup)
-    sync = grpc.insecure_channel(server.address)
-    try:
-        stub = sg_grpc.SafeguardServiceStub(channel)
-        sids = await _open(stub, 2)
-        eps = [episode(setup, 50, seed=r, jump_at=(None, 30)[r]) for r in range(2)]
-        refs = [reference(setup, ep) for ep in eps]
-        fleet = BatchEvaluator(sync, setup.action_dim)
+    async with _serving(setup) as (server, stub):
+        with grpc.insecure_channel(server.address) as sync:
+            sids = await _open(stub, 2)
+            eps = [episode(setup, 50, seed=r, jump_at=(None, 30)[r]) for r in range(2)]
+            refs = [reference(setup, ep) for ep in eps]
+            fleet = BatchEvaluator(sync, setup.action_dim)
 
-        def call(t: int, ids=sids, deadline_s: float = 10.0):  # type: ignore[no-untyped-def]
-            items = [ep[t] for ep in eps]
-            return fleet.evaluate(
-                ids, [t, t], [c for c, _, _ in items], [f for _, f, _ in items], [p for _, _, p in items],
-                deadline_s=deadline_s,
-            )  # fmt: skip
+            def call(t: int, ids=sids, deadline_s: float = 10.0):  # type: ignore[no-untyped-def]
+                items = [ep[t] for ep in eps]
+                return fleet.evaluate(
+                    ids, [t, t], [c for c, _, _ in items], [f for _, f, _ in items], [p for _, _, p in items],
+                    deadline_s=deadline_s,
+                )  # fmt: skip
 
-        kinds = set()
-        for t in range(50):
-            answers = await asyncio.to_thread(call, t)
-            for r in range(2):
-                d = answers[r]
-                assert not isinstance(d, SafeguardError), d
-                assert d.kind.name == refs[r][t].kind.name
-                assert d.step_index == t
-                if d.action is not None:
-                    np.testing.assert_array_equal(d.action, refs[r][t].action)
-                kinds.add((r, d.kind))
-        assert (1, DecisionKind.RESPAWN) in kinds
-        assert (0, DecisionKind.RESPAWN) not in kinds
-        # Robot 0 repeats step 49 (ABORTED), the second item names no session (NOT_FOUND): each
-        # gets its own error.
-        answers = await asyncio.to_thread(call, 49, [sids[0], "no-such-session"])
-        assert isinstance(answers[1], SafeguardError)
-        assert "NOT_FOUND" in str(answers[1])
-        assert isinstance(answers[0], SafeguardError)
-        assert "ABORTED" in str(answers[0])
-        # A safeguard that cannot be reached: every robot of the batch gets an error (and holds).
-        with grpc.insecure_channel(f"127.0.0.1:{_closed_port()}") as dead:
-            lost = BatchEvaluator(dead, setup.action_dim)
-            c, f, p = eps[0][0]
-            answers = await asyncio.to_thread(
-                lost.evaluate, sids, [0, 0], [c, c], [f, f], [p, p], deadline_s=0.5
-            )
-        assert len(answers) == 2
-        for a in answers:
-            assert isinstance(a, SafeguardError)
-            assert "EvaluateBatch failed" in str(a)
-    finally:
-        sync.close()
-        await channel.close()
-        await server.stop(0)
+            kinds = set()
+            for t in range(50):
+                answers = await asyncio.to_thread(call, t)
+                for r in range(2):
+                    d = answers[r]
+                    assert not isinstance(d, SafeguardError), d
+                    assert d.kind.name == refs[r][t].kind.name
+                    assert d.step_index == t
+                    if d.action is not None:
+                        np.testing.assert_array_equal(d.action, refs[r][t].action)
+                    kinds.add((r, d.kind))
+            assert (1, DecisionKind.RESPAWN) in kinds
+            assert (0, DecisionKind.RESPAWN) not in kinds
+            # Robot 0 repeats step 49 (ABORTED), the second item names no session (NOT_FOUND): each
+            # gets its own error.
+            answers = await asyncio.to_thread(call, 49, [sids[0], "no-such-session"])
+            assert isinstance(answers[1], SafeguardError)
+            assert "NOT_FOUND" in str(answers[1])
+            assert isinstance(answers[0], SafeguardError)
+            assert "ABORTED" in str(answers[0])
+            # A safeguard that cannot be reached: every robot of the batch gets an error (and holds).
+            with grpc.insecure_channel(f"127.0.0.1:{_closed_port()}") as dead:
+                lost = BatchEvaluator(dead, setup.action_dim)
+                c, f, p = eps[0][0]
+                answers = await asyncio.to_thread(
+                    lost.evaluate, sids, [0, 0], [c, c], [f, f], [p, p], deadline_s=0.5
+                )
+            assert len(answers) == 2
+            for a in answers:
+                assert isinstance(a, SafeguardError)
+                assert "EvaluateBatch failed" in str(a)
