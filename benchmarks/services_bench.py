@@ -17,6 +17,10 @@ d 128, 4 slots), i.e. the safeguard's own overhead:
 - sessions_30hz: the largest number of robots at 30 Hz each for which at most 0.1% of decisions
   came later than 33 ms after the robot's tick (the tick, not the send: a load generator that
   falls behind counts against the result). Found by doubling, then bisecting to 10 robots.
+- grpc_floor_cpu_us_per_decision: the same load against `benchmarks.grpc_floor`, the
+  safeguard's RPCs on the same aio server with handlers that answer a constant decision: what
+  the transport alone costs per decision, per call style, the lowest any Python handler behind
+  it can reach; grpc_floor_sessions_30hz: the robots it serves at 30 Hz over one stream each.
 - workers: the Redis stream figures with 1 and with 2 worker processes on one port.
 - replicas: two safeguard processes on one Redis, each robot's steps alternating between them,
   against one in-process core fed the same steps: identical decisions, no step lost or twice.
@@ -639,6 +643,39 @@ def measure_store(
     return out
 
 
+def measure_floor(plan: Plan, generators: int) -> dict[str, Any]:
+    """CPU per decision of the `benchmarks.grpc_floor` server per call style, and the robots it
+    serves at 30 Hz with one stream each."""
+    from benchmarks import grpc_floor
+
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe()
+    proc = ctx.Process(target=grpc_floor.run, args=(child,), daemon=True)
+    proc.start()
+    try:
+        if not parent.poll(60):
+            raise RuntimeError("the gRPC floor server did not start")
+        address = f"127.0.0.1:{parent.recv()}"
+        cpu: dict[str, float | None] = {}
+        for style in ("stream", "unary", "batch"):
+            load = run_load(address, plan.cpu_sessions, plan.cpu_seconds, style, server_pid=proc.pid,
+                            redis_pid=None, generators=generators)  # fmt: skip
+            if load.errors:
+                raise RuntimeError(f"gRPC floor, {style}: {load.errors[:2]}")
+            cpu[style] = _r(load.cpu_s / load.decisions * 1e6)
+            log.info("grpc floor %s: %.1f us of server CPU per decision", style, cpu[style])
+        log.info("grpc floor: largest robot count at 30 Hz, one stream each")
+        n, _ = largest_served(
+            lambda n: run_load(address, n, plan.probe_seconds, "stream", server_pid=proc.pid, redis_pid=None,
+                               generators=generators),
+            plan,
+        )  # fmt: skip
+        return {"cpu": cpu, "sessions_stream": n}
+    finally:
+        proc.kill()
+        proc.join(timeout=10)
+
+
 def _r(x: float | None, nd: int = 1) -> float | None:
     return None if x is None or not math.isfinite(x) else round(x, nd)
 
@@ -682,6 +719,17 @@ def readme_table(r: dict[str, Any]) -> str:
         label = f"robots served at 30 Hz with ≤ 0.1% of decisions > 33 ms, {store}, {style_label[style]}"
         target = "≥ 100" + mark(ses[key] >= 100) if key in ("redis_stream", "redis_batch") else "—"
         rows.append((label, str(ses[key]), target))
+    floor = r.get("grpc_floor_cpu_us_per_decision")
+    if floor:  # results written before the floor was measured have none
+        rows.append((
+            "gRPC floor: server CPU per decision with handlers that do no work, stream / unary / batch",
+            " / ".join(f"{floor[k]:.0f}" for k in ("stream", "unary", "batch")) + " µs",
+            "— (the lowest a Python handler can reach)",
+        ))  # fmt: skip
+        rows.append((
+            "gRPC floor: robots served at 30 Hz, one stream each",
+            str(r["grpc_floor_sessions_30hz"]["stream"]), "—",
+        ))  # fmt: skip
     w = r["workers"]
     rows.append((
         "Redis stream with 1 / 2 workers: robots at 30 Hz; CPU per decision",
@@ -799,6 +847,9 @@ def main(argv: list[str] | None = None) -> int:
         two = measure_store(waddr, sgw.proc.pid, redis_proc.pid, "redis", plan, gens, styles=("stream",))
         stop(sgw)
 
+        log.info("== the gRPC floor: the same RPCs, handlers that do no work")
+        floor = measure_floor(plan, gens)
+
         log.info("== Step with inference")
         inf, inf_addr = _spawn("inference", "services.inference", {
                                "REWIND_INFERENCE_POLICIES": str(shipped), "REWIND_INFERENCE_TORCH_THREADS": "1",
@@ -823,6 +874,8 @@ def main(argv: list[str] | None = None) -> int:
             },
             "sessions_30hz": {k: measured[k]["sessions"] for k in STYLES},
             "sessions_30hz_p99_late_ms": {k: _r(measured[k]["p99_ms"], 2) for k in STYLES},
+            "grpc_floor_cpu_us_per_decision": floor["cpu"],
+            "grpc_floor_sessions_30hz": {"stream": floor["sessions_stream"]},
             "workers": {
                 "1": {
                     "sessions_30hz": measured["redis_stream"]["sessions"],

@@ -31,6 +31,10 @@ def test_quick_services_bench_writes_every_key(tmp_path):
     assert all(v is not None and v > 0 for v in r["cpu_us_per_decision"].values())
     assert set(r["sessions_30hz"]) == STYLES
     assert all(isinstance(v, int) and v >= 0 for v in r["sessions_30hz"].values())
+    # the transport's own cost, measured with the same load: handlers that do no work
+    assert set(r["grpc_floor_cpu_us_per_decision"]) == {"stream", "unary", "batch"}
+    assert all(v is not None and v > 0 for v in r["grpc_floor_cpu_us_per_decision"].values())
+    assert isinstance(r["grpc_floor_sessions_30hz"]["stream"], int)
     assert set(r["workers"]) == {"1", "2"}
     assert r["workers"]["2"]["cpu_us_per_decision"] > 0
     rep = r["replicas"]
@@ -69,6 +73,7 @@ def test_readme_table_is_generated_from_the_results(tmp_path):
     assert "redis, one stream per robot | 90 | ≥ 100 (**missed**) |" in table
     assert "decisions equal to one core | yes (360 decisions, 0 differ) |" in table
     assert "batch" not in table  # results written before the batch call style: no such rows
+    assert "gRPC floor" not in table  # nor before the floor was measured
     r["cpu_us_per_decision"] |= {"memory_batch": 95.0, "redis_batch": 151.0}
     r["sessions_30hz"] |= {"memory_batch": 300, "redis_batch": 120}
     r["batch_size"] = 32
@@ -82,6 +87,11 @@ def test_readme_table_is_generated_from_the_results(tmp_path):
         in table
     )
     assert "redis, `StreamEvaluateBatch`, 32 robots per message | 120 | ≥ 100 |" in table
+    r["grpc_floor_cpu_us_per_decision"] = {"stream": 240.0, "unary": 410.0, "batch": 9.0}
+    r["grpc_floor_sessions_30hz"] = {"stream": 150}
+    table = readme_table(r)
+    assert "work, stream / unary / batch | 240 / 410 / 9 µs |" in table
+    assert "| gRPC floor: robots served at 30 Hz, one stream each | 150 | — |" in table
     page = tmp_path / "README.md"
     page.write_text(f"before\n{README_BEGIN}\nold table\n{README_END}\nafter\n")
     assert update_readme(page, table)
