@@ -11,6 +11,7 @@ from typing import Any, TypeVar
 import grpc
 import grpc.aio
 import numpy as np
+import numpy.typing as npt
 
 from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
 from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
@@ -85,6 +86,18 @@ async def _streamed(
         yield resp
 
 
+def _scene(
+    request: sg_pb2.StepRequest
+    | sg_pb2.StreamStepsRequest
+    | sg_pb2.EvaluateRequest
+    | sg_pb2.StreamEvaluateRequest,
+) -> npt.NDArray[np.float32] | None:
+    """The request's optional scene, (3P,) float32 and finite (the session checks its size)."""
+    if not request.HasField("scene"):
+        return None
+    return decode_tensor(request.scene, name="scene", dtype=np.float32, shape=(None,))  # type: ignore[return-value]
+
+
 class SafeguardServicer(sg_grpc.SafeguardServiceServicer):
     def __init__(self, manager: SessionManager, metrics: SafeguardMetrics | None = None) -> None:
         self._m = manager
@@ -110,7 +123,9 @@ class SafeguardServicer(sg_grpc.SafeguardServiceServicer):
         """Step with inference and encode the decision into ``out`` (the response's own field)."""
         if not request.HasField("observation"):
             raise ConversionError("observation is required")
-        result = await self._m.step(request.session_id, request.observation, request.deadline_ms)
+        result = await self._m.step(
+            request.session_id, request.observation, request.deadline_ms, scene=_scene(request)
+        )
         if self._metrics is not None:
             self._metrics.observe(result)
         convert.encode_decision(result, out, request.observation.step_index)
@@ -149,6 +164,7 @@ class SafeguardServicer(sg_grpc.SafeguardServiceServicer):
             chunk,  # type: ignore[arg-type]
             feature,  # type: ignore[arg-type]
             proprio,  # type: ignore[arg-type]
+            scene=_scene(request),
         )
         if self._metrics is not None:
             self._metrics.observe(result)
@@ -193,6 +209,11 @@ class SafeguardServicer(sg_grpc.SafeguardServiceServicer):
         proprios = decode_tensor(
             request.proprios, name="proprios", dtype=f32, shape=(n, None), allow_nonfinite=True
         )
+        scenes = None
+        if request.HasField("scenes"):
+            scenes = decode_tensor(
+                request.scenes, name="scenes", dtype=f32, shape=(n, None), allow_nonfinite=True
+            )
         steps = request.step_indices
         results = await self._m.evaluate_batch(
             request.session_ids,
@@ -200,6 +221,7 @@ class SafeguardServicer(sg_grpc.SafeguardServiceServicer):
             chunks,  # type: ignore[arg-type]  # float32, checked by decode_tensor
             features,  # type: ignore[arg-type]
             proprios,  # type: ignore[arg-type]
+            scenes,  # type: ignore[arg-type]
         )
         decisions = resp.decisions
         for i, result in enumerate(results):

@@ -477,8 +477,11 @@ class SessionManager:
         return ms / 1000.0
 
     # --- the step ---------------------------------------------------------------------------
-    async def step(self, session_id: str, observation: types_pb2.Observation, deadline_ms: int) -> StepResult:
-        """Step with inference: observation in, decision out (HOLD past the deadline)."""
+    async def step(
+        self, session_id: str, observation: types_pb2.Observation, deadline_ms: int, scene: F32 | None = None
+    ) -> StepResult:
+        """Step with inference: observation in, decision out (HOLD past the deadline). scene:
+        the step's optional (3P,) scene (`SafeguardSession.step`; read with scene_match_m)."""
         t0 = time.perf_counter()
         if self.inference is None:
             raise SessionError(
@@ -493,9 +496,11 @@ class SessionManager:
         async with self._session_lock(session_id):
             preds: list[Prediction] = []  # the first attempt's inference, reused by a redo
             try:
-                return await self._step(session_id, observation, budget, t0, preds)
+                return await self._step(session_id, observation, budget, t0, preds, scene)
             except _Superseded:
-                return await self._redo(session_id, self._step(session_id, observation, budget, t0, preds))
+                return await self._redo(
+                    session_id, self._step(session_id, observation, budget, t0, preds, scene)
+                )
 
     async def _redo(self, session_id: str, attempt: Awaitable[StepResult]) -> StepResult:
         """Redo a step once on the state another replica committed (the same decision one
@@ -519,6 +524,7 @@ class SessionManager:
         budget: float,
         t0: float,
         preds: list[Prediction],
+        scene: F32 | None,
     ) -> StepResult:
         assert self.inference is not None
         live, held = await self._acquire(session_id)
@@ -558,7 +564,7 @@ class SessionManager:
                     # Mid-trajectory the feature only feeds the tracker: the planned row
                     # does not depend on it, so the trajectory goes on without it.
                     return await self._advance(
-                    live, None, None, position, step_index, t0, inference_ms,
+                    live, None, None, position, step_index, t0, inference_ms, scene,
                     fallback=f"trajectory row without a feature: {exc}",
                 )  # fmt: skip
                 return await self._service_hold(live, position, step_index, str(exc), t0, inference_ms)
@@ -570,26 +576,40 @@ class SessionManager:
                 )  # fmt: skip
             chunk, feature = pred.chunk, pred.feature
         return await self._advance(
-            live, chunk, feature, position, step_index, t0, inference_ms, with_prediction=True
+            live, chunk, feature, position, step_index, t0, inference_ms, scene, with_prediction=True
         )
 
     async def evaluate(
-        self, session_id: str, step_index: int, chunk: F32, feature: F32, proprio: F32
+        self,
+        session_id: str,
+        step_index: int,
+        chunk: F32,
+        feature: F32,
+        proprio: F32,
+        scene: F32 | None = None,
     ) -> StepResult:
-        """Bring-your-own-policy step: chunk (K, D), feature (d,), proprio (D,) float32, validated here."""
+        """Bring-your-own-policy step: chunk (K, D), feature (d,), proprio (D,) float32, validated
+        here; scene: the optional (3P,) scene (`SafeguardSession.step`; read with scene_match_m)."""
         t0 = time.perf_counter()
         if step_index < 0:
             raise SessionError(ErrorKind.INVALID_ARGUMENT, f"step_index must be >= 0, got {step_index}")
         async with self._session_lock(session_id):
             try:
-                return await self._evaluate(session_id, step_index, chunk, feature, proprio, t0)
+                return await self._evaluate(session_id, step_index, chunk, feature, proprio, scene, t0)
             except _Superseded:
                 return await self._redo(
-                    session_id, self._evaluate(session_id, step_index, chunk, feature, proprio, t0)
+                    session_id, self._evaluate(session_id, step_index, chunk, feature, proprio, scene, t0)
                 )
 
     async def _evaluate(
-        self, session_id: str, step_index: int, chunk: F32, feature: F32, proprio: F32, t0: float
+        self,
+        session_id: str,
+        step_index: int,
+        chunk: F32,
+        feature: F32,
+        proprio: F32,
+        scene: F32 | None,
+        t0: float,
     ) -> StepResult:
         live, held = await self._acquire(session_id)
         a = live.artifacts
@@ -608,7 +628,7 @@ class SessionManager:
                 live, step_index, self._result(live, self._hold(live, proprio, held), t0, 0.0)
             )
         self._check_order(live, step_index)
-        return await self._advance(live, chunk, feature, proprio, step_index, t0, 0.0)
+        return await self._advance(live, chunk, feature, proprio, step_index, t0, 0.0, scene)
 
     async def evaluate_batch(
         self,
@@ -617,9 +637,11 @@ class SessionManager:
         chunks: F32,
         features: F32,
         proprios: F32,
+        scenes: F32 | None = None,
     ) -> list[StepResult | Exception]:
         """Many sessions' `evaluate` in one call (EvaluateBatch): item i is session_ids[i] at
-        step_indices[i] with chunks[i] (K, D), features[i] (d,) and proprios[i] (D,).
+        step_indices[i] with chunks[i] (K, D), features[i] (d,), proprios[i] (D,) and, when
+        ``scenes`` (N, 3P) is given, the scene scenes[i].
 
         Each item is answered on its own: a failed item's entry is its exception (a
         `SessionError` for a refused input, as the item's own Evaluate would raise) and leaves its
@@ -629,7 +651,9 @@ class SessionManager:
         commits share one round trip; otherwise one after another (there is nothing to overlap).
         """
         n = len(session_ids)
-        if not (len(step_indices) == chunks.shape[0] == features.shape[0] == proprios.shape[0] == n):
+        if not (len(step_indices) == chunks.shape[0] == features.shape[0] == proprios.shape[0] == n) or (
+            scenes is not None and scenes.shape[0] != n
+        ):
             raise SessionError(
                 ErrorKind.INVALID_ARGUMENT, "a batch's ids, step indices and tensors must agree in length"
             )
@@ -639,6 +663,8 @@ class SessionManager:
         finite = np.isfinite(np.add.reduce(chunks.reshape(n, -1), axis=1, dtype=np.float64))
         finite &= np.isfinite(np.add.reduce(features.reshape(n, -1), axis=1, dtype=np.float64))
         finite &= np.isfinite(np.add.reduce(proprios.reshape(n, -1), axis=1, dtype=np.float64))
+        if scenes is not None:
+            finite &= np.isfinite(np.add.reduce(scenes.reshape(n, -1), axis=1, dtype=np.float64))
         out: list[StepResult | Exception | None] = [None] * n
         first: dict[str, int] = {}
         todo: list[int] = []
@@ -652,14 +678,22 @@ class SessionManager:
                 )
             elif not finite[i]:
                 out[i] = SessionError(
-                    ErrorKind.INVALID_ARGUMENT, f"item {i}: chunk, feature or proprio contains NaN or Inf"
+                    ErrorKind.INVALID_ARGUMENT,
+                    f"item {i}: chunk, feature, proprio or scene contains NaN or Inf",
                 )
             else:
                 todo.append(i)
         if self.store.pipelines_commits:
             done = await asyncio.gather(
                 *(
-                    self._batch_item(session_ids[i], step_indices[i], chunks[i], features[i], proprios[i])
+                    self._batch_item(
+                        session_ids[i],
+                        step_indices[i],
+                        chunks[i],
+                        features[i],
+                        proprios[i],
+                        None if scenes is None else scenes[i],
+                    )
                     for i in todo
                 )
             )
@@ -668,15 +702,16 @@ class SessionManager:
         else:
             for i in todo:
                 out[i] = await self._batch_item(
-                    session_ids[i], step_indices[i], chunks[i], features[i], proprios[i]
-                )
+                    session_ids[i], step_indices[i], chunks[i], features[i], proprios[i],
+                    None if scenes is None else scenes[i],
+                )  # fmt: skip
         return out  # type: ignore[return-value]  # every entry is set above
 
     async def _batch_item(
-        self, session_id: str, step_index: int, chunk: F32, feature: F32, proprio: F32
+        self, session_id: str, step_index: int, chunk: F32, feature: F32, proprio: F32, scene: F32 | None
     ) -> StepResult | Exception:
         try:
-            return await self.evaluate(session_id, step_index, chunk, feature, proprio)
+            return await self.evaluate(session_id, step_index, chunk, feature, proprio, scene)
         except Exception as exc:  # the item's answer; a bug is logged where it is mapped to a status
             return exc
 
@@ -715,6 +750,7 @@ class SessionManager:
         step_index: int,
         t0: float,
         inference_ms: float,
+        scene: F32 | None = None,
         *,
         fallback: str = "",
         with_prediction: bool = False,
@@ -722,7 +758,7 @@ class SessionManager:
         """Step the core, commit, answer; ``with_prediction``: the result carries the chunk and
         feature (Step: for clients that record episodes)."""
         try:
-            decision = live.core.step(chunk, feature, position)
+            decision = live.core.step(chunk, feature, position, scene)
         except (ValueError, TypeError) as exc:
             # The core validates before it mutates: the session is unchanged.
             raise SessionError(ErrorKind.INVALID_ARGUMENT, str(exc)) from None

@@ -194,6 +194,7 @@ class StepRequest(_message.Message):
     OBSERVATION_FIELD_NUMBER: _builtins.int
     DEADLINE_MS_FIELD_NUMBER: _builtins.int
     INCLUDE_PREDICTION_FIELD_NUMBER: _builtins.int
+    SCENE_FIELD_NUMBER: _builtins.int
     session_id: _builtins.str
     deadline_ms: _builtins.int
     """Budget for inference + safeguard; past it the decision is HOLD. 0 means the service's
@@ -206,6 +207,18 @@ class StepRequest(_message.Message):
     """
     @_builtins.property
     def observation(self) -> _types_pb2.Observation: ...
+    @_builtins.property
+    def scene(self) -> _types_pb2.Tensor:
+        """Optional (3P,) float32: P points in metres, the scene this step sees (for example the
+        positions of the task's objects from an object tracker or a simulator's environment state,
+        in a frame fixed for the session). Read only when the session's config sets scene_match_m
+        (OpenSessionRequest.config_overrides), ignored otherwise: each slot keeps the scene seen at
+        its maximum, and the recovery ladder skips a checkpoint whose scene has a point further
+        than scene_match_m from where it is now. The first scene fixes P for the session; a scene
+        of another size, a non-finite value or P = 0 is INVALID_ARGUMENT and changes nothing. A
+        step without a scene records none (a checkpoint recorded without one counts as matching).
+        """
+
     def __init__(
         self,
         *,
@@ -213,10 +226,11 @@ class StepRequest(_message.Message):
         observation: _types_pb2.Observation | None = ...,
         deadline_ms: _builtins.int = ...,
         include_prediction: _builtins.bool = ...,
+        scene: _types_pb2.Tensor | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["observation", b"observation"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["observation", b"observation", "scene", b"scene"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["deadline_ms", b"deadline_ms", "include_prediction", b"include_prediction", "observation", b"observation", "session_id", b"session_id"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["deadline_ms", b"deadline_ms", "include_prediction", b"include_prediction", "observation", b"observation", "scene", b"scene", "session_id", b"session_id"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -261,21 +275,27 @@ class StreamStepsRequest(_message.Message):
     SESSION_ID_FIELD_NUMBER: _builtins.int
     OBSERVATION_FIELD_NUMBER: _builtins.int
     DEADLINE_MS_FIELD_NUMBER: _builtins.int
+    SCENE_FIELD_NUMBER: _builtins.int
     session_id: _builtins.str
     deadline_ms: _builtins.int
     """As StepRequest.deadline_ms (0: the service's default)."""
     @_builtins.property
     def observation(self) -> _types_pb2.Observation: ...
+    @_builtins.property
+    def scene(self) -> _types_pb2.Tensor:
+        """As StepRequest.scene."""
+
     def __init__(
         self,
         *,
         session_id: _builtins.str = ...,
         observation: _types_pb2.Observation | None = ...,
         deadline_ms: _builtins.int = ...,
+        scene: _types_pb2.Tensor | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["observation", b"observation"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["observation", b"observation", "scene", b"scene"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["deadline_ms", b"deadline_ms", "observation", b"observation", "session_id", b"session_id"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["deadline_ms", b"deadline_ms", "observation", b"observation", "scene", b"scene", "session_id", b"session_id"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -310,6 +330,7 @@ class EvaluateRequest(_message.Message):
     CHUNK_FIELD_NUMBER: _builtins.int
     FEATURE_FIELD_NUMBER: _builtins.int
     PROPRIO_FIELD_NUMBER: _builtins.int
+    SCENE_FIELD_NUMBER: _builtins.int
     session_id: _builtins.str
     step_index: _builtins.int
     """The client's control step, >= 0 and strictly increasing within a session (gaps are
@@ -329,6 +350,18 @@ class EvaluateRequest(_message.Message):
     def proprio(self) -> _types_pb2.Tensor:
         """(D,) float32 current joint position in the action layout."""
 
+    @_builtins.property
+    def scene(self) -> _types_pb2.Tensor:
+        """Optional (3P,) float32: P points in metres, the scene this step sees (for example the
+        positions of the task's objects from an object tracker or a simulator's environment state,
+        in a frame fixed for the session). Read only when the session's config sets scene_match_m
+        (OpenSessionRequest.config_overrides), ignored otherwise: each slot keeps the scene seen at
+        its maximum, and the recovery ladder skips a checkpoint whose scene has a point further
+        than scene_match_m from where it is now. The first scene fixes P for the session; a scene
+        of another size, a non-finite value or P = 0 is INVALID_ARGUMENT and changes nothing. A
+        step without a scene records none (a checkpoint recorded without one counts as matching).
+        """
+
     def __init__(
         self,
         *,
@@ -337,10 +370,11 @@ class EvaluateRequest(_message.Message):
         chunk: _types_pb2.Tensor | None = ...,
         feature: _types_pb2.Tensor | None = ...,
         proprio: _types_pb2.Tensor | None = ...,
+        scene: _types_pb2.Tensor | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["chunk", b"chunk", "feature", b"feature", "proprio", b"proprio"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["chunk", b"chunk", "feature", b"feature", "proprio", b"proprio", "scene", b"scene"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["chunk", b"chunk", "feature", b"feature", "proprio", b"proprio", "session_id", b"session_id", "step_index", b"step_index"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["chunk", b"chunk", "feature", b"feature", "proprio", b"proprio", "scene", b"scene", "session_id", b"session_id", "step_index", b"step_index"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -377,6 +411,7 @@ class StreamEvaluateRequest(_message.Message):
     CHUNK_FIELD_NUMBER: _builtins.int
     FEATURE_FIELD_NUMBER: _builtins.int
     PROPRIO_FIELD_NUMBER: _builtins.int
+    SCENE_FIELD_NUMBER: _builtins.int
     session_id: _builtins.str
     step_index: _builtins.int
     """As EvaluateRequest.step_index."""
@@ -386,6 +421,10 @@ class StreamEvaluateRequest(_message.Message):
     def feature(self) -> _types_pb2.Tensor: ...
     @_builtins.property
     def proprio(self) -> _types_pb2.Tensor: ...
+    @_builtins.property
+    def scene(self) -> _types_pb2.Tensor:
+        """As EvaluateRequest.scene."""
+
     def __init__(
         self,
         *,
@@ -394,10 +433,11 @@ class StreamEvaluateRequest(_message.Message):
         chunk: _types_pb2.Tensor | None = ...,
         feature: _types_pb2.Tensor | None = ...,
         proprio: _types_pb2.Tensor | None = ...,
+        scene: _types_pb2.Tensor | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["chunk", b"chunk", "feature", b"feature", "proprio", b"proprio"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["chunk", b"chunk", "feature", b"feature", "proprio", b"proprio", "scene", b"scene"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["chunk", b"chunk", "feature", b"feature", "proprio", b"proprio", "session_id", b"session_id", "step_index", b"step_index"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["chunk", b"chunk", "feature", b"feature", "proprio", b"proprio", "scene", b"scene", "session_id", b"session_id", "step_index", b"step_index"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -436,6 +476,7 @@ class EvaluateBatchRequest(_message.Message):
     CHUNKS_FIELD_NUMBER: _builtins.int
     FEATURES_FIELD_NUMBER: _builtins.int
     PROPRIOS_FIELD_NUMBER: _builtins.int
+    SCENES_FIELD_NUMBER: _builtins.int
     @_builtins.property
     def session_ids(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]:
         """At most one item per session (a second item of the same session is INVALID_ARGUMENT)."""
@@ -456,6 +497,12 @@ class EvaluateBatchRequest(_message.Message):
     def proprios(self) -> _types_pb2.Tensor:
         """(N, D) float32 joint positions in the action layout."""
 
+    @_builtins.property
+    def scenes(self) -> _types_pb2.Tensor:
+        """Optional (N, 3P) float32 scenes, each as EvaluateRequest.scene (every item's session must
+        use the same P). Without it no item passes a scene.
+        """
+
     def __init__(
         self,
         *,
@@ -464,10 +511,11 @@ class EvaluateBatchRequest(_message.Message):
         chunks: _types_pb2.Tensor | None = ...,
         features: _types_pb2.Tensor | None = ...,
         proprios: _types_pb2.Tensor | None = ...,
+        scenes: _types_pb2.Tensor | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["chunks", b"chunks", "features", b"features", "proprios", b"proprios"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["chunks", b"chunks", "features", b"features", "proprios", b"proprios", "scenes", b"scenes"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["chunks", b"chunks", "features", b"features", "proprios", b"proprios", "session_ids", b"session_ids", "step_indices", b"step_indices"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["chunks", b"chunks", "features", b"features", "proprios", b"proprios", "scenes", b"scenes", "session_ids", b"session_ids", "step_indices", b"step_indices"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -545,6 +593,7 @@ class StreamEvaluateBatchRequest(_message.Message):
     CHUNKS_FIELD_NUMBER: _builtins.int
     FEATURES_FIELD_NUMBER: _builtins.int
     PROPRIOS_FIELD_NUMBER: _builtins.int
+    SCENES_FIELD_NUMBER: _builtins.int
     @_builtins.property
     def session_ids(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]: ...
     @_builtins.property
@@ -555,6 +604,10 @@ class StreamEvaluateBatchRequest(_message.Message):
     def features(self) -> _types_pb2.Tensor: ...
     @_builtins.property
     def proprios(self) -> _types_pb2.Tensor: ...
+    @_builtins.property
+    def scenes(self) -> _types_pb2.Tensor:
+        """As EvaluateBatchRequest.scenes."""
+
     def __init__(
         self,
         *,
@@ -563,10 +616,11 @@ class StreamEvaluateBatchRequest(_message.Message):
         chunks: _types_pb2.Tensor | None = ...,
         features: _types_pb2.Tensor | None = ...,
         proprios: _types_pb2.Tensor | None = ...,
+        scenes: _types_pb2.Tensor | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["chunks", b"chunks", "features", b"features", "proprios", b"proprios"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["chunks", b"chunks", "features", b"features", "proprios", b"proprios", "scenes", b"scenes"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["chunks", b"chunks", "features", b"features", "proprios", b"proprios", "session_ids", b"session_ids", "step_indices", b"step_indices"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["chunks", b"chunks", "features", b"features", "proprios", b"proprios", "scenes", b"scenes", "session_ids", b"session_ids", "step_indices", b"step_indices"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
