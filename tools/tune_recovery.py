@@ -31,7 +31,7 @@ def main() -> int:
     from rewind.conformal import Calibration
     from rewind.detectors import DETECTOR_ORDER, Detector, DetectorSet, first_alarm_step
     from rewind.eval.records import RolloutSet, make_env_for, rollouts
-    from rewind.eval.success import median_alarm_delay_s, run_safeguarded
+    from rewind.eval.success import median_alarm_delay_s, run_safeguarded, scene_points
     from rewind.policies import load_policy
     from rewind.safeguard import SafeguardConfig, SafeguardSession, piper_gripper_dims
     from rewind.sim.perturbations import condition_perturbations
@@ -170,7 +170,12 @@ def main() -> int:
         # The shipped detectors on the same 100: hold_100's other bounds are these (each the
         # largest of 100 at either share), so the two differ by the hold score alone.
         "calibration_100": (lambda: recalibrated(base, n=100), {}),
+        # The ladder whose rungs must still match the scene: the objects' points within 3.5 cm of
+        # where the checkpoint saw them (`SafeguardConfig.scene_match_m`; the scene from the
+        # environment state, `rewind.eval.success.scene_points` in the ``objects`` frame).
+        "scene_objects": (lambda: cal, {"respawn_target": "ladder", "scene_match_m": 0.035}),
     }
+    scene_frames = {"scene_objects": "objects"}
     if "grip" in names:  # the grip detector left out, or with the change score's longer gate window
         variants["no_grip"] = (lambda: recalibrated([n for n in names if n != "grip"]), {})
         variants["grip_gate_15"] = (lambda: recalibrated(grip_gate_steps=shipped.gate_steps), {})
@@ -200,9 +205,13 @@ def main() -> int:
             eps = {}
             for pert in dict.fromkeys(perts):
                 env = make_env_for(task, policy, pert)
+                frame = scene_frames.get(name)
+                scene = None if frame is None else scene_points(env.spec.env_state_names, frame)
                 try:
                     for s in [s for s, q in zip(seeds, perts, strict=True) if q == pert]:
-                        eps[s] = run_safeguarded(env, policy, session, seed=s, max_steps=env.spec.max_steps)
+                        eps[s] = run_safeguarded(
+                            env, policy, session, seed=s, max_steps=env.spec.max_steps, scene=scene
+                        )
                 finally:
                     env.close()
             row[name] = {

@@ -79,6 +79,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     _safeguard_args(s)
     s.add_argument("--conditions", default="none,perturb,paper")
     s.add_argument("--arms", default="rewind,paper_mode", help="safeguarded arms beside the plain policy")
+    s.add_argument(
+        "--settings", default=None, metavar="PATH|none",
+        help="the rewind arm's model settings (default: <policy>/safeguard.json when it exists; none: the "
+        "plain default)",
+    )  # fmt: skip
 
     a = sub.add_parser("ablations", parents=[common, pol], help="Rewind-IL design choices")
     _safeguard_args(a)
@@ -428,14 +433,21 @@ def _config(policy, peak_gap_s: float, no_peak_policy: str, *, gates: bool = Fal
     )
 
 
-def _arm_rates(task: str, policy, perturbation: str | None, seeds: Sequence[int], session):  # type: ignore[no-untyped-def]
-    """Safeguarded episodes, one per seed, on one condition (perturbation or None)."""
+def _arm_rates(  # type: ignore[no-untyped-def]
+    task: str, policy, perturbation: str | None, seeds: Sequence[int], session, scene_frame: str | None = None
+):
+    """Safeguarded episodes, one per seed, on one condition (perturbation or None); with
+    ``scene_frame``, each step passes the environment state's points in that frame as its scene."""
     from rewind.eval.records import make_env_for
-    from rewind.eval.success import run_safeguarded
+    from rewind.eval.success import run_safeguarded, scene_points
 
     env = make_env_for(task, policy, perturbation)
+    scene = None if scene_frame is None else scene_points(env.spec.env_state_names, scene_frame)
     try:
-        return [run_safeguarded(env, policy, session, seed=s, max_steps=env.spec.max_steps) for s in seeds]
+        return [
+            run_safeguarded(env, policy, session, seed=s, max_steps=env.spec.max_steps, scene=scene)
+            for s in seeds
+        ]
     finally:
         env.close()
 
@@ -506,12 +518,16 @@ ARMS = ("rewind", "paper_mode")
 
 
 def _arm_safeguard(args: argparse.Namespace, policy, arm: str):  # type: ignore[no-untyped-def]
-    """(session, description) of one safeguarded arm: the product default or the paper's Algorithm 1."""
+    """(session, description, scene frame, model-settings overrides) of one safeguarded arm: the product default (with the
+    model's settings, `rewind.model_settings`) or the paper's Algorithm 1."""
     from rewind.conformal import Calibration
     from rewind.eval.success import make_session
+    from rewind.model_settings import ModelSettings
     from rewind.safeguard import SafeguardConfig
     from rewind.templates import CheckpointDB
 
+    frame = None
+    overrides: dict[str, object] = {}
     hz = policy.spec.control_hz
     if arm == "paper_mode":
         cal_path = args.policy / "calibration" / "pooled.json"
@@ -524,13 +540,26 @@ def _arm_safeguard(args: argparse.Namespace, policy, arm: str):  # type: ignore[
         cal_path = args.calibration or args.policy / "calibration" / "detectors.json"
         db_path = args.db or args.policy / "recovery_db"
         config = SafeguardConfig(control_hz=hz, peak_gap_s=args.peak_gap_s)
+        chosen = getattr(args, "settings", None)
+        if chosen is None:
+            settings = ModelSettings.of_model(args.policy)
+        elif chosen.strip().lower() == "none":
+            settings = None
+        else:
+            settings = ModelSettings.load(chosen)
+        extra = ""
+        if settings is not None:
+            config = settings.apply(config)
+            frame, overrides = settings.scene_frame, dict(settings.overrides)
+            extra = ", model settings " + ", ".join(f"{k} {v}" for k, v in settings.overrides.items())
+            extra += f", scene frame `{frame}`" if frame else ""
         what = (
             f"product default: detectors of `{cal_path.name}`, respawn target `{config.respawn_target.value}`, "
-            f"budget {config.max_respawns} respawns"
+            f"budget {config.max_respawns} respawns{extra}"
         )
     cal = Calibration.load(cal_path)
     db = CheckpointDB.load(db_path) if db_path.exists() else None
-    return make_session(policy, cal, db, config), f"{what} (`{cal_path}`, DB `{db_path}`)"
+    return make_session(policy, cal, db, config), f"{what} (`{cal_path}`, DB `{db_path}`)", frame, overrides
 
 
 def _grouped(task: str, policy, perts: Sequence[str | None], seeds: Sequence[int], run):  # type: ignore[no-untyped-def]
@@ -597,11 +626,11 @@ def _success(args: argparse.Namespace) -> int:
             f"| {cond} | plain | {b.rate:.1%} ({b.successes}/{b.n}) | [{lb:.1%}, {ub:.1%}] | | | | | | | | | |"
         )
         for arm in arms:
-            session = sessions[arm][0]
+            session, _, frame, overrides = sessions[arm]
             console.print(f"{key} / {cond}: {arm}")
 
-            def guarded(p, ss, session=session):  # type: ignore[no-untyped-def]
-                return _arm_rates(args.task, policy, p, ss, session)
+            def guarded(p, ss, session=session, frame=frame):  # type: ignore[no-untyped-def]
+                return _arm_rates(args.task, policy, p, ss, session, frame)
 
             eps = _grouped(args.task, policy, perts, seeds, guarded)
             r = Rate(sum(e.success for e in eps), len(eps))
@@ -633,6 +662,8 @@ def _success(args: argparse.Namespace) -> int:
                 arm_entry["detectors"] = (
                     "+".join(session.calibration.detectors.names) if session.calibration.detectors else ""
                 )
+                if overrides:  # the model's own settings (safeguard.json) on top of the default
+                    arm_entry["model_settings"] = {**overrides, **({"scene_frame": frame} if frame else {})}
                 entry["rescued"], entry["lost"] = rescued, lost
                 if cond != "none":
                     entry["median_alarm_delay_s"] = delay

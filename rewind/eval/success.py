@@ -19,6 +19,7 @@ import numpy.typing as npt
 from rewind.conformal import Calibration
 from rewind.ensembler import TemporalEnsembler
 from rewind.eval.metrics import wilson_interval
+from rewind.model_settings import SCENE_FRAMES
 from rewind.observation import Observation
 from rewind.policies.base import ChunkPolicy
 from rewind.policies.rollout import RolloutEnv, run_episode
@@ -68,7 +69,6 @@ class SafeguardEpisode:
         return bool((self.kinds == DecisionKind.HOLD).any())
 
 
-SCENE_FRAMES = ("world", "fixture", "objects")
 _QUAT = ("_qw", "_qx", "_qy", "_qz")
 
 
