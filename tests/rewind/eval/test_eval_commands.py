@@ -147,13 +147,20 @@ def test_success_and_ablations(dirs: tuple[Path, Path]) -> None:
         "--arms", "rewind", "--settings", str(settings), "--work", str(work), "--out", str(out),
     )  # fmt: skip
     tuned = json.loads((out / "success.json").read_text())["pick_place/act/paper"]["rewind"]
-    assert tuned["model_settings"] == {"respawn_target": "ladder", "scene_match_m": 0.035, "scene_frame": "objects"}
+    assert tuned["model_settings"] == {
+        "respawn_target": "ladder",
+        "scene_match_m": 0.035,
+        "scene_frame": "objects",
+    }
     assert "respawn target `ladder`" in (out / "success_pick_place_act.md").read_text()
     _run(
         "success", "--task", "pick_place", "--policy", str(POLICY), "--episodes", "1", "--conditions", "paper",
         "--arms", "rewind", "--settings", "none", "--work", str(work), "--out", str(out),
     )  # fmt: skip
-    assert "model_settings" not in json.loads((out / "success.json").read_text())["pick_place/act/paper"]["rewind"]
+    assert (
+        "model_settings"
+        not in json.loads((out / "success.json").read_text())["pick_place/act/paper"]["rewind"]
+    )
     _run(
         "ablations", "--task", "pick_place", "--policy", str(POLICY), "--episodes", "1",
         "--only", "peak_gap_s,respawn_target", "--work", str(work), "--out", str(out),
@@ -206,7 +213,14 @@ def test_tune_recovery_tool_writes_its_comparisons(dirs: tuple[Path, Path], tmp_
     shipped = Calibration.load(Path("rewind/artifacts/pick_place/act/calibration/detectors.json")).detectors
     assert shipped is not None
     grip = "grip" in shipped.names  # a suite with the grip detector: also compared without it
-    variants = ["default", "ladder", "per_stage", "retry_chunked", "scene_objects", *(["no_grip"] if grip else [])]
+    variants = [
+        "default",
+        "ladder",
+        "per_stage",
+        "retry_chunked",
+        "scene_objects",
+        *(["no_grip"] if grip else []),
+    ]
     subprocess.run(
         [
             sys.executable, "tools/tune_recovery.py", "--model", "pick_place/act", "--episodes", "1",
