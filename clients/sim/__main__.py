@@ -38,6 +38,8 @@ from clients.sim.link import LinkError, SafeguardLink, SessionRefs
 from clients.sim.runner import EpisodeRecord, RunOptions, policy_mismatch, run_episode
 from rewind.api.v1 import inference_service_pb2 as inf_pb2
 from rewind.api.v1 import types_pb2
+from rewind.eval.success import scene_points
+from rewind.model_settings import ModelSettings
 from rewind.sim import TASKS, TaskEnv, TaskSpec, make_env
 
 if TYPE_CHECKING:
@@ -65,6 +67,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--calibration", default="")
     p.add_argument("--cameras", action="store_true", help="render and send camera images")
     p.add_argument("--deadline-ms", type=int, default=30)
+    p.add_argument(
+        "--settings", type=Path, default=None, metavar="JSON",
+        help="a model's safeguard settings (its safeguard.json): the session's config overrides, and "
+        "the scene each step passes when the file names a scene frame",
+    )  # fmt: skip
     p.add_argument("--as-fast-as-possible", action="store_true", help="no real-time pacing")
     p.add_argument(
         "--out", type=Path, default=None, help="directory for per-episode records and summary.json"
@@ -154,12 +161,19 @@ def _run(args: argparse.Namespace) -> int:
         token=os.environ.get(args.token_env) or None,
         include_prediction=args.record is not None,
     )
+    settings = None
+    if args.settings is not None:
+        try:
+            settings = ModelSettings.load(args.settings)
+        except ValueError as exc:
+            return _fail(str(exc))
     refs = SessionRefs(
         robot_id=args.robot_id,
         policy_id=args.policy_id,
         checkpoint_db=args.checkpoint_db,
         calibration=args.calibration,
         guard=not args.monitor,
+        config_overrides=tuple(settings.overrides.items()) if settings is not None else (),
     )
     options = RunOptions(
         realtime=not args.as_fast_as_possible, deadline_ms=args.deadline_ms, max_steps=args.max_steps
@@ -198,6 +212,13 @@ def _run(args: argparse.Namespace) -> int:
                 + "; ".join(problems)
             )
         options = dataclasses.replace(options, cameras=tuple(c.name for c in cams))
+        if settings is not None and settings.scene_frame is not None:
+            try:
+                scene = scene_points(env.spec.env_state_names, settings.scene_frame)
+            except ValueError as exc:
+                link.close()
+                return _fail(f"--settings: {exc}")
+            options = dataclasses.replace(options, scene=scene)
         recorded = RecordedPolicy(
             policy_id=policy.policy_id, digest=policy.digest, chunk_size=policy.chunk_size,
             action_dim=policy.action_dim, feature_dim=policy.feature_dim, control_hz=policy.control_hz,

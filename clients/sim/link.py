@@ -20,7 +20,7 @@ from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
 from rewind.api.v1 import types_pb2
 from services.common.auth import auth_metadata
 from services.common.channel import sync_channel
-from services.common.tensors import TensorError, decode_tensor
+from services.common.tensors import TensorError, decode_tensor, encode_tensor
 
 log = logging.getLogger(__name__)
 F32 = npt.NDArray[np.float32]
@@ -39,6 +39,9 @@ class SessionRefs:
     checkpoint_db: str
     calibration: str
     guard: bool = True
+    # Safeguard settings for this session (OpenSessionRequest.config_overrides), e.g. a model's
+    # own settings (rewind.model_settings).
+    config_overrides: tuple[tuple[str, str | float | int | bool], ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -51,6 +54,19 @@ class OpenedSession:
     checkpoint_db_version: str
     calibration_version: str
     policy: inf_pb2.PolicyInfo | None = None
+
+
+def _override(key: str, value: str | float | int | bool) -> sg_pb2.ConfigOverride:
+    o = sg_pb2.ConfigOverride(key=key)
+    if isinstance(value, bool):
+        o.bool_value = value
+    elif isinstance(value, int):
+        o.int_value = value
+    elif isinstance(value, float):
+        o.number_value = value
+    else:
+        o.string_value = value
+    return o
 
 
 class SafeguardLink:
@@ -84,6 +100,7 @@ class SafeguardLink:
                     checkpoint_db=refs.checkpoint_db,
                     calibration=refs.calibration,
                     mode=mode,
+                    config_overrides=[_override(k, v) for k, v in refs.config_overrides],
                 ),
                 metadata=self._metadata,
                 timeout=self._timeout_s,
@@ -103,8 +120,14 @@ class SafeguardLink:
         )
         return self._session
 
-    def step(self, observation: types_pb2.Observation, deadline_ms: int) -> types_pb2.Decision | None:
-        """One control step; ``None`` means: hold (and the reason was logged)."""
+    def step(
+        self,
+        observation: types_pb2.Observation,
+        deadline_ms: int,
+        scene: npt.NDArray[np.float32] | None = None,
+    ) -> types_pb2.Decision | None:
+        """One control step; ``None`` means: hold (and the reason was logged). scene: the step's
+        (3P,) scene (StepRequest.scene), for a session with scene_match_m."""
         session = self._session
         if session is None:
             raise RuntimeError("open a session first")
@@ -112,6 +135,10 @@ class SafeguardLink:
         req.session_id = session.session_id
         req.observation.CopyFrom(observation)
         req.deadline_ms = deadline_ms
+        if scene is None:
+            req.ClearField("scene")
+        else:
+            encode_tensor(scene, out=req.scene)
         self._response = None
         try:
             resp = self._stub.Step(req, metadata=self._metadata, timeout=deadline_ms / 1000.0)

@@ -16,6 +16,7 @@ from clients.recording import DatasetBuffer, EpisodeBuffer
 from clients.sim.link import SafeguardLink
 from rewind.api.v1 import inference_service_pb2 as inf_pb2
 from rewind.api.v1 import types_pb2
+from rewind.observation import Observation
 from rewind.sim import TaskEnv, TaskSpec
 from services.common.convert import encode_observation
 from services.common.tensors import TensorError, decode_tensor
@@ -115,12 +116,15 @@ def _detector_bits(names: str) -> int:
 
 @dataclass(frozen=True, slots=True)
 class RunOptions:
-    """cameras: the camera images to send (the policy's; the sim may render more), None: all."""
+    """cameras: the camera images to send (the policy's; the sim may render more), None: all.
+    scene: the scene each step passes (StepRequest.scene) from the observation, for a session
+    with scene_match_m (`rewind.eval.success.scene_points`); None passes none."""
 
     realtime: bool = True
     deadline_ms: int = 30
     max_steps: int | None = None
     cameras: tuple[str, ...] | None = None
+    scene: Callable[[Observation], npt.NDArray[np.float32]] | None = None
 
 
 StepCallback = Callable[[EpisodeRecord, types_pb2.Decision | None], None]
@@ -194,7 +198,7 @@ def run_episode(
         msg.Clear()  # encode_observation appends the images: a reused message starts empty
         encode_observation(obs, out=msg)
         t0 = time.perf_counter()
-        decision = link.step(msg, options.deadline_ms)
+        decision = link.step(msg, options.deadline_ms, None if options.scene is None else options.scene(obs))
         tick_ms = (time.perf_counter() - t0) * 1e3
         position = obs.state[position_idx]
         action, kind = _execute(decision, position, dim)

@@ -12,12 +12,14 @@ import pytest
 from stack_helpers import make_policy, running_services, stage_session_artifacts
 
 from clients.sim.__main__ import main as sim_main
+from clients.sim.link import SafeguardLink, SessionRefs
 from rewind.cli import main as rewind_main
 from rewind.conformal import Calibration
 from rewind.data.lerobot import read_dataset
 from rewind.policies.rollout import read_rollouts
 from rewind.policies.spec import read_spec
 from services.common.artifacts import ArtifactKind
+from services.common.convert import encode_observation
 
 sim_env = pytest.importorskip("rewind.sim.env")
 STEPS = 40
@@ -205,3 +207,52 @@ def test_the_sim_renders_the_cameras_at_the_policys_size(tmp_path):
     assert episode.success is rec.meta.success
     assert rec.meta.labelled  # --label-sim: the sim's own success check
     assert (rec.meta.steps, bool(rec.queried.all())) == (5, True)
+
+
+def test_a_models_settings_open_the_session_and_every_step_passes_its_scene(
+    tmp_path, sim_policy, capsys, caplog
+):
+    """--settings: the file's overrides open the session (the scene-matched ladder) and each Step
+    carries the environment state's object points; the safeguard takes every one."""
+    settings = tmp_path / "safeguard.json"
+    settings.write_text(json.dumps({
+        "format": "rewind.safeguard_settings/1", "overrides": {"respawn_target": "ladder", "scene_match_m": 0.035},
+        "scene_frame": "objects",
+    }))  # fmt: skip
+    out = tmp_path / "out"
+    with running_services(sim_policy, tmp_path / "artifacts") as services:
+        rc = sim(services.safeguard, "--checkpoint-db", "db", "--calibration", "cal", "--settings", str(settings),
+                 "--seed", "5004", "--out", str(out))  # fmt: skip
+        assert rc == 0, capsys.readouterr().err
+        (episode,) = json.loads((out / "summary.json").read_text())["episodes"]
+        assert episode["steps"] == STEPS
+        assert episode["link_failures"] == 0
+        # The Step path reads the scene: a malformed one is refused (the link holds), a good one taken;
+        # a session without scene_match_m would ignore both.
+        link = SafeguardLink(services.safeguard)
+        try:
+            link.open(SessionRefs("r", "", "db", "cal", config_overrides=(("scene_match_m", 0.035),)))
+            with sim_env.make_env("pick_place") as env:
+                obs = env.reset(5005)
+            msg = encode_observation(obs)
+            assert link.step(msg, 2000, np.zeros(4, np.float32)) is None  # not 3P values
+            assert "INVALID_ARGUMENT" in caplog.text
+            assert "scene must be a (3P,) vector" in caplog.text
+            assert link.step(msg, 2000, np.zeros(6, np.float32)) is not None
+        finally:
+            link.close()
+        # A settings file a session would refuse is refused before one opens, in one line.
+        settings.write_text(json.dumps({"format": "rewind.safeguard_settings/1", "overrides": {"bogus": 1}}))
+        assert (
+            sim(
+                services.safeguard,
+                "--checkpoint-db",
+                "db",
+                "--calibration",
+                "cal",
+                "--settings",
+                str(settings),
+            )
+            == 2
+        )
+        assert "unknown safeguard setting" in capsys.readouterr().err
