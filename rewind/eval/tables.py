@@ -39,7 +39,9 @@ the suites calibrated since it exists, the grip score; on pick_place/act, handov
 pick_place/act_fm and pick_place/act_vision also the hold score; split-conformal on 60
 successful rollouts, or 200 (the first two) and 100 (the other two) for the suites with the hold
 score; episode-level budget 0.05; the table below lists each row's suite), respawns to the start
-pose, tracker on the model's `recovery_db` (docs/recovery.md). `paper` / `paper_mode` is the
+pose, tracker on the model's `recovery_db`, with the model's own settings where it ships a
+`safeguard.json` (drawer/act: the recovery ladder whose checkpoints must still match the scene;
+the table below marks the rows; docs/recovery.md). `paper` / `paper_mode` is the
 paper's Algorithm 1 exactly: raw TIDE with a per-step conformal threshold (alpha 0.001), the
 latest peaked slot's snapshot, slot data kept, on the heuristic `checkpoint_db`.
 
@@ -137,7 +139,9 @@ def suite_section(det: dict[str, dict[str, object]], succ: dict[str, dict[str, o
         "",
         "Each row ran with the detectors its model's `calibration/detectors.json` held at the time "
         "(docs/recovery.md); `*` marks a row whose `paper_mode` arm was kept from an earlier run on "
-        "the same seeds, with the same plain-policy outcomes.",
+        "the same seeds, with the same plain-policy outcomes; `+ settings` a row run with the model's "
+        "own settings (its `safeguard.json`: the overrides and scene frame are in `success.json`, "
+        "`model_settings`).",
         "",
         "| task/policy | detection | unperturbed | hard suite | paper protocol |",
         "|---|---|---|---|---|",
@@ -146,7 +150,8 @@ def suite_section(det: dict[str, dict[str, object]], succ: dict[str, dict[str, o
     def names(entry: object) -> str:
         if not isinstance(entry, dict):
             return "-"
-        return str(entry.get("detectors", _SUITE_BEFORE_GRIP)).replace("+", ", ")
+        out = str(entry.get("detectors", _SUITE_BEFORE_GRIP)).replace("+", ", ")
+        return out + (" + settings" if entry.get("model_settings") else "")
 
     for key in keys:
         cells = [key, names(det.get(key, {}).get("rewind"))]

@@ -99,7 +99,7 @@ def test_readme_checks_targets_from_the_json(tmp_path: Path) -> None:
         },
         "pick_place/act/paper": {
             "baseline": {"success_rate": 0.0, "n": 10},
-            "rewind": {**arm, "success_rate": 0.5, "lost": 0},
+            "rewind": {**arm, "success_rate": 0.5, "lost": 0, "model_settings": {"respawn_target": "ladder"}},
             "paper_mode": {**arm, "success_rate": 0.1, "lost": 0},
         },
     }
@@ -120,4 +120,9 @@ def test_readme_checks_targets_from_the_json(tmp_path: Path) -> None:
     assert "lost <= 2% of episodes on every row: missed (pick_place/act/none 10%)" in text
     assert "median alarm delay, paper protocol: 0.20 s" in text
     assert "| pick_place/act | paper protocol | 0.0% (0/10)" in text
+    # the suite table marks the row run with the model's own settings (safeguard.json)
+    suite_row = next(
+        line for line in text.splitlines() if line.startswith("| pick_place/act | ") and "settings" in line
+    )
+    assert suite_row.endswith("+ settings |")
     assert (tmp_path / "figures" / "success_bars.png").exists()
