@@ -108,6 +108,10 @@ class DetectorSet:
         divided by its stage's scale before it meets the threshold, so a stage that is slow or
         busy by nature (pushing a drawer, a grasp) does not set the bound for the quick ones.
         The thresholds of progress and change are then in units of their scale.
+    gate_from: gripper motion before this step does not close the gates: the startup transient
+        of an episode's first chunks (a flow-matching head's first samples disagree on the
+        gripper command by a few mm, which would blind the change score through the approach,
+        where a nudge comes). -1: every move counts (the calibrations made before it).
     """
 
     entries: tuple[DetectorThreshold, ...]
@@ -121,6 +125,7 @@ class DetectorSet:
     progress_scale: tuple[float, ...] = ()
     change_scale: tuple[float, ...] = ()
     grip_gate_steps: int = 4
+    gate_from: int = -1
 
     def __post_init__(self) -> None:
         for name in ("progress_scale", "change_scale"):
@@ -143,8 +148,8 @@ class DetectorSet:
             or min(self.gate_steps, self.grip_gate_steps) < 0
         ):
             raise ValueError("gate_eps, gate_steps and grip_gate_steps must be >= 0")
-        if self.change_from < -1:
-            raise ValueError("change_from must be >= -1")
+        if self.change_from < -1 or self.gate_from < -1:
+            raise ValueError("change_from and gate_from must be >= -1")
 
     def threshold(self, detector: Detector) -> float:
         """The threshold of ``detector``, +inf when it does not alarm."""
@@ -169,6 +174,7 @@ class DetectorSet:
             "progress_scale": list(self.progress_scale),
             "change_scale": list(self.change_scale),
             "grip_gate_steps": self.grip_gate_steps,
+            **({"gate_from": self.gate_from} if self.gate_from >= 0 else {}),
             "entries": [
                 {
                     "detector": e.detector.value,
@@ -214,6 +220,7 @@ class DetectorSet:
                 progress_scale=tuple(float(x) for x in doc.get("progress_scale", ())),
                 change_scale=tuple(float(x) for x in doc.get("change_scale", ())),
                 grip_gate_steps=int(doc.get("grip_gate_steps", 4)),
+                gate_from=int(doc.get("gate_from", -1)),
             )
         except (KeyError, TypeError) as exc:
             raise ValueError(f"malformed detectors: {exc!r}") from exc
@@ -322,10 +329,12 @@ def steps_since_gripper_motion(
     *,
     eps: float,
     use_position: bool = False,
+    from_step: int = -1,
 ) -> npt.NDArray[np.int64]:
     """(T,) steps since any gripper last moved by more than ``eps`` (its command, and its position
     with ``use_position``); a very large number before any move or without a gripper. A gate of
-    ``w`` steps is open where this exceeds ``w``."""
+    ``w`` steps is open where this exceeds ``w``. Moves before ``from_step`` do not count
+    (``DetectorSet.gate_from``; -1: all do)."""
     pos = np.asarray(positions, dtype=np.float32)
     act = np.asarray(actions, dtype=np.float32)
     t_total = pos.shape[0]
@@ -337,6 +346,8 @@ def steps_since_gripper_motion(
     moved[1:] = (np.abs(np.diff(act[:, idx], axis=0)) > eps).any(axis=1)
     if use_position:
         moved[1:] |= (np.abs(np.diff(pos[:, idx], axis=0)) > eps).any(axis=1)
+    if from_step > 0:
+        moved[:from_step] = False
     out = np.empty(t_total, dtype=np.int64)
     last = -never
     for t in range(t_total):
@@ -354,11 +365,14 @@ def steady_mask(
     eps: float,
     steps: int,
     use_position: bool = False,
+    from_step: int = -1,
 ) -> npt.NDArray[np.bool_]:
     """(T,) whether no gripper moved by more than ``eps`` (its command, and its position with
     ``use_position``) within the last ``steps`` steps: the change detector's gate, as
     `SafeguardSession` applies it online."""
-    since = steps_since_gripper_motion(positions, actions, gripper_dims, eps=eps, use_position=use_position)
+    since = steps_since_gripper_motion(
+        positions, actions, gripper_dims, eps=eps, use_position=use_position, from_step=from_step
+    )
     return since > steps
 
 
@@ -449,6 +463,7 @@ def suite_scores(
     progress_scale: Sequence[float] = (),
     change_scale: Sequence[float] = (),
     grip_gate_steps: int = 4,
+    gate_from: int = -1,
 ) -> dict[Detector, F64]:
     """Per-step score of every detector on one plain rollout, as the online session alarms on
     them: progress and change divided by their stage's scale (when scales are given), the change
@@ -456,8 +471,9 @@ def suite_scores(
     s = score_series(record.features, templates, control_hz=control_hz, margin=margin)
     # One pass over the gripper motion serves both gates (the change score's and the grip score's).
     since = steps_since_gripper_motion(
-        record.positions, record.actions, gripper_dims, eps=gate_eps, use_position=gate_position
-    )
+        record.positions, record.actions, gripper_dims, eps=gate_eps, use_position=gate_position,
+        from_step=gate_from,
+    )  # fmt: skip
     change = np.where(since > gate_steps, s.change, np.nan)
     grip = grip_series(record.positions, since > grip_gate_steps, gripper_dims)
     hold = hold_series(record.positions, since > grip_gate_steps, gripper_dims)
@@ -502,6 +518,7 @@ def calibrate_suite(
     gate_position: bool = False,
     change_from: int = 5,
     grip_gate_steps: int = 4,
+    gate_from: int = -1,
     per_stage: bool = False,
     fit_fraction: float = 0.5,
     progress_floor_s: float = 0.5,
@@ -537,6 +554,7 @@ def calibrate_suite(
                 eps=gate_eps,
                 steps=gate_steps,
                 use_position=gate_position,
+                from_step=gate_from,
             )
             for r in records[:n_fit]
         ]
@@ -553,13 +571,14 @@ def calibrate_suite(
     scores = [
         suite_scores(r, templates, control_hz=control_hz, gripper_dims=gripper_dims, margin=margin,
                      gate_eps=gate_eps, gate_steps=gate_steps, gate_position=gate_position,
-                     progress_scale=p_scale, change_scale=c_scale, grip_gate_steps=grip_gate_steps)
+                     progress_scale=p_scale, change_scale=c_scale, grip_gate_steps=grip_gate_steps,
+                     gate_from=gate_from)
         for r in records
     ]  # fmt: skip
     return suite_thresholds(
         scores, names, alpha_total=alpha_total, trim=trim, control_hz=control_hz, margin=margin,
         gate_eps=gate_eps, gate_steps=gate_steps, gate_position=gate_position, change_from=change_from,
-        progress_scale=p_scale, change_scale=c_scale, grip_gate_steps=grip_gate_steps,
+        progress_scale=p_scale, change_scale=c_scale, grip_gate_steps=grip_gate_steps, gate_from=gate_from,
     )  # fmt: skip
 
 
@@ -578,6 +597,7 @@ def suite_thresholds(
     progress_scale: Sequence[float] = (),
     change_scale: Sequence[float] = (),
     grip_gate_steps: int = 4,
+    gate_from: int = -1,
 ) -> tuple[DetectorSet, DetectorThreshold]:
     """The thresholds step of `calibrate_suite`, from per-step scores already computed: one
     mapping per successful episode, each detector's (T,) series as the session alarms on it
@@ -612,7 +632,7 @@ def suite_thresholds(
     tide = fit_threshold(Detector.TIDE, episode_maxima([s[Detector.TIDE] for s in scores], trim), tide_alpha)
     dset = DetectorSet(
         tuple(entries), alpha_total, margin, control_hz, gate_eps, gate_steps, gate_position, change_from,
-        tuple(progress_scale), tuple(change_scale), grip_gate_steps,
+        tuple(progress_scale), tuple(change_scale), grip_gate_steps, gate_from,
     )  # fmt: skip
     return dset, tide
 

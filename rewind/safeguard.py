@@ -519,6 +519,7 @@ class SafeguardSession:
         self._gate_steps = 15 if dets is None else dets.gate_steps
         self._gate_position = False if dets is None else dets.gate_position
         self._grip_gate_steps = 4 if dets is None else dets.grip_gate_steps
+        self._gate_from = -1 if dets is None else dets.gate_from
         self._alarm_from = calibration.trim if config.alarm_from_step < 0 else config.alarm_from_step
         self._change_from = self._alarm_from
         if config.alarm_from_step < 0 and dets is not None and dets.change_from >= 0:
@@ -833,7 +834,7 @@ class SafeguardSession:
             prev_pos[j] = p
         if self._grip:
             self._has_prev_grip = True
-        if moved:
+        if moved and t >= self._gate_from:  # moves in the startup transient do not count
             self._last_motion = t
         if t - self._last_motion > self._grip_gate_steps:
             self._grip_score = grip

@@ -75,7 +75,7 @@ def main() -> int:
             SuiteRecord(tide_series(r.chunks, cal.tide), r.features, r.positions, r.actions), db.templates,
             control_hz=spec.control_hz, gripper_dims=piper_gripper_dims(spec.action_size),
             gate_eps=cal.detectors.gate_eps, gate_steps=cal.detectors.gate_steps, gate_position=cal.detectors.gate_position,
-            grip_gate_steps=cal.detectors.grip_gate_steps,
+            grip_gate_steps=cal.detectors.grip_gate_steps, gate_from=cal.detectors.gate_from,
         )
         for r in test
     ]  # fmt: skip
@@ -170,6 +170,10 @@ def main() -> int:
         # The shipped detectors on the same 100: hold_100's other bounds are these (each the
         # largest of 100 at either share), so the two differ by the hold score alone.
         "calibration_100": (lambda: recalibrated(base, n=100), {}),
+        # The gates opened by gripper moves from step 10 on only: the first chunks' disagreement
+        # on the gripper command (a flow-matching head's) no longer blinds the change score
+        # through the approach. On the shipped suite's calibration successes.
+        "gate_from_10": (lambda: recalibrated(gate_from=10), {}),
         # The ladder whose rungs must still match the scene: the objects' points within 3.5 cm of
         # where the checkpoint saw them (`SafeguardConfig.scene_match_m`; the scene from the
         # environment state, `rewind.eval.success.scene_points` in the ``objects`` frame).

@@ -236,6 +236,7 @@ def suite_calibration(
     per_stage: bool = False,
     gate_position: bool = False,
     grip_gate_steps: int = 4,
+    gate_from: int = -1,
 ) -> Calibration:
     """A `Calibration` holding the detector suite, from successful rollout records (every step
     queried) and the checkpoint DB the session will track."""
@@ -250,7 +251,7 @@ def suite_calibration(
     dset, tide_thr = calibrate_suite(
         recs, db.templates, detectors, alpha_total=alpha_total, trim=trim, control_hz=spec.control_hz,
         gripper_dims=piper_gripper_dims(spec.action_size), per_stage=per_stage, gate_position=gate_position,
-        grip_gate_steps=grip_gate_steps,
+        grip_gate_steps=grip_gate_steps, gate_from=gate_from,
     )  # fmt: skip
     return holding(
         dset,

@@ -74,6 +74,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     q.add_argument(
         "--gate-position", action="store_true", help="the change gate also counts measured gripper motion"
     )
+    q.add_argument(
+        "--gate-from", type=int, default=-1, metavar="STEP",
+        help="gripper moves before this step do not close the gates (the first chunks' startup transient; "
+        "-1: every move counts)",
+    )  # fmt: skip
 
     s = sub.add_parser("success", parents=[common, pol], help="plain policy vs Rewind-IL success rates")
     _safeguard_args(s)
@@ -501,6 +506,7 @@ def _suite(args: argparse.Namespace) -> int:
         tide=tide,
         per_stage=args.per_stage,
         gate_position=args.gate_position,
+        gate_from=args.gate_from,
     )
     out = args.save or args.policy / "calibration" / "detectors.json"
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -262,7 +262,7 @@ def evaluate_suite(
             rec, templates, control_hz=fps, gripper_dims=gripper_dims, margin=detectors.progress_margin,
             gate_eps=detectors.gate_eps, gate_steps=detectors.gate_steps, gate_position=detectors.gate_position,
             progress_scale=detectors.progress_scale, change_scale=detectors.change_scale,
-            grip_gate_steps=detectors.grip_gate_steps,
+            grip_gate_steps=detectors.grip_gate_steps, gate_from=detectors.gate_from,
         )  # fmt: skip
         t, _ = first_alarm_step(sc, detectors, trim)
         alarms.append(t)

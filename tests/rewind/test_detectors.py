@@ -1,5 +1,6 @@
 """The detector suite (rewind.detectors) and the product default's recovery in SafeguardSession."""
 
+import dataclasses
 import json
 import math
 
@@ -162,6 +163,37 @@ def test_the_decision_says_whether_the_gate_was_open_as_the_offline_mask() -> No
     assert steady == offline.tolist()
     assert not all(steady)
     assert any(steady)
+
+
+def test_gate_from_leaves_the_startup_transient_out_of_the_gate_online_as_offline() -> None:
+    """``gate_from``: gripper-command moves before that step (the first chunks' disagreement)
+    do not close the gates; later moves do, as before. The session and the offline mask agree,
+    and the setting survives the calibration file."""
+    feats, _, _ = _trace()
+    grip = [0.05, 0.06, 0.05, 0.07] + [0.07] * 8 + [0.08] + [0.07] * 17  # wobbles at 1..3, a blip at 12
+    base = detset(progress_s=100.0, change=100.0)
+    for gate_from in (-1, 8):
+        dets = dataclasses.replace(base, gate_from=gate_from)
+        assert DetectorSet.from_dict(dets.to_dict()) == dets
+        s = SafeguardSession(cfg(), suite_cal(dets), db3())
+        steady, executed = [], []
+        for t in range(feats.shape[0]):
+            d = s.step(chunk(0.0, g=grip[t]), feats[t], pos(0.0, g=grip[t]))
+            steady.append(d.steady)
+            executed.append(d.action)
+        offline = steady_mask(
+            np.stack([pos(0.0, g=g) for g in grip]), np.stack(executed), (2,), eps=1e-3, steps=3,
+            from_step=gate_from,
+        )  # fmt: skip
+        assert steady == offline.tolist()
+        # The executed (ensembled) command moves at 1..6 (the wobble), then at 12 and 16.
+        if gate_from < 0:  # the wobble blinds the gate through the approach
+            assert not any(steady[1:10])
+        else:  # open through the approach
+            assert all(steady[:12])
+        assert not any(steady[12:20])  # a move after gate_from closes it as before
+        assert all(steady[20:])
+    assert "gate_from" not in base.to_dict()  # a file made before the setting reads as before
 
 
 def _with_grip(dets: DetectorSet, grip_m: float) -> DetectorSet:
