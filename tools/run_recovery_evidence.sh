@@ -21,12 +21,17 @@ for m in "$@"; do
   # handover/act_fm and drawer/act the hold score lost or changed nothing on tuning seeds).
   case "$m" in
     pick_place/act|handover/act) suite_args=(--calibration-episodes 200 --detectors progress,change,grip,hold) ;;
-    pick_place/act_fm|pick_place/act_vision)
+    # pick_place/act_fm's gate also leaves its first chunks' startup transient out (--gate-from
+    # 10, chosen on tuning seeds, results/tuning_gate.json, docs/recovery.md).
+    pick_place/act_fm)
+      suite_args=(--calibration-episodes 100 --detectors progress,change,grip,hold --gate-from 10) ;;
+    pick_place/act_vision)
       suite_args=(--calibration-episodes 100 --detectors progress,change,grip,hold) ;;
     *) suite_args=() ;;
   esac
   $R eval suite --task "$task" --policy "$ART/$m" "${suite_args[@]}"
   $R eval detection --task "$task" --policy "$ART/$m" --episodes "$DETECTION_EPISODES"
+  # The product default with the model's own settings where it ships them ($ART/$m/safeguard.json).
   $R eval success --task "$task" --policy "$ART/$m" --episodes "$EPISODES"
 done
 echo "== done ($(date +%T))"
