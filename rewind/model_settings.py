@@ -8,6 +8,7 @@ measurement that made it, and the command that measured it:
 ```json
 {
   "format": "rewind.safeguard_settings/1",
+  "policy_digest": "2eb53d4b...",
   "overrides": {"respawn_target": "ladder", "scene_match_m": 0.035},
   "scene_frame": "objects",
   "why": "...",
@@ -15,6 +16,8 @@ measurement that made it, and the command that measured it:
 }
 ```
 
+``policy_digest`` pins the policy the choice was measured on (as a calibration does): a
+retrained policy is a new one, whose settings are chosen again on its own tuning seeds.
 ``overrides`` are `SafeguardConfig` settings, as a session's ``config_overrides`` carries them
 on the wire (a service session takes them there: OpenSessionRequest.config_overrides).
 ``scene_frame`` (optional) says which points of the environment state form the scene a step
@@ -45,6 +48,7 @@ class ModelSettings:
     scene_frame: str | None = None
     why: str = ""
     command: str = ""
+    policy_digest: str = ""
 
     def __post_init__(self) -> None:
         if self.scene_frame is not None and self.scene_frame not in SCENE_FRAMES:
@@ -53,12 +57,22 @@ class ModelSettings:
         if self.scene_frame is not None and config.scene_match_m is None:
             raise ValueError("scene_frame without scene_match_m: the scene would never be read")
 
+    def check_policy(self, digest: str) -> None:
+        """Refuse settings measured on another policy (ValueError)."""
+        if self.policy_digest and self.policy_digest != digest:
+            raise ValueError(
+                f"these settings were chosen for policy {self.policy_digest[:12]}, not {digest[:12]}"
+            )
+
     def apply(self, base: SafeguardConfig) -> SafeguardConfig:
         """``base`` with the overrides applied."""
         return base.with_overrides(self.overrides)
 
     def to_dict(self) -> dict[str, Any]:
-        doc: dict[str, Any] = {"format": FORMAT, "overrides": dict(self.overrides)}
+        doc: dict[str, Any] = {"format": FORMAT}
+        if self.policy_digest:
+            doc["policy_digest"] = self.policy_digest
+        doc["overrides"] = dict(self.overrides)
         if self.scene_frame is not None:
             doc["scene_frame"] = self.scene_frame
         doc["why"], doc["command"] = self.why, self.command
@@ -68,7 +82,7 @@ class ModelSettings:
     def from_dict(cls, doc: Any) -> ModelSettings:
         if not isinstance(doc, dict) or doc.get("format") != FORMAT:
             raise ValueError(f"not a {FORMAT} document")
-        unknown = set(doc) - {"format", "overrides", "scene_frame", "why", "command"}
+        unknown = set(doc) - {"format", "policy_digest", "overrides", "scene_frame", "why", "command"}
         if unknown:
             raise ValueError(f"unknown key(s) {sorted(unknown)}")
         overrides = doc.get("overrides", {})
@@ -79,7 +93,10 @@ class ModelSettings:
         frame = doc.get("scene_frame")
         if frame is not None and not isinstance(frame, str):
             raise ValueError("scene_frame must be a string")
-        return cls(dict(overrides), frame, str(doc.get("why", "")), str(doc.get("command", "")))
+        return cls(
+            dict(overrides), frame, str(doc.get("why", "")), str(doc.get("command", "")),
+            str(doc.get("policy_digest", "")),
+        )  # fmt: skip
 
     @classmethod
     def load(cls, path: str | Path) -> ModelSettings:

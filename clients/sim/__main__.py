@@ -212,6 +212,12 @@ def _run(args: argparse.Namespace) -> int:
                 + "; ".join(problems)
             )
         options = dataclasses.replace(options, cameras=tuple(c.name for c in cams))
+        if settings is not None:
+            try:
+                settings.check_policy(opened.policy_digest)
+            except ValueError as exc:
+                link.close()
+                return _fail(f"--settings: {exc}")
         if settings is not None and settings.scene_frame is not None:
             try:
                 scene = scene_points(env.spec.env_state_names, settings.scene_frame)

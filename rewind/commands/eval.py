@@ -555,6 +555,7 @@ def _arm_safeguard(args: argparse.Namespace, policy, arm: str):  # type: ignore[
             settings = ModelSettings.load(chosen)
         extra = ""
         if settings is not None:
+            settings.check_policy(policy.spec.digest)
             config = settings.apply(config)
             frame, overrides = settings.scene_frame, dict(settings.overrides)
             extra = ", model settings " + ", ".join(f"{k} {v}" for k, v in settings.overrides.items())

@@ -50,8 +50,21 @@ def test_a_malformed_file_is_refused_naming_it(tmp_path: Path, doc: dict[str, ob
     assert str(p) in str(err.value)
 
 
-def test_every_shipped_settings_file_loads() -> None:
+def test_settings_pinned_to_a_policy_refuse_another() -> None:
+    s = ModelSettings.from_dict(_doc(policy_digest="ab" * 32))
+    s.check_policy("ab" * 32)
+    with pytest.raises(ValueError, match="chosen for policy abababababab, not cdcdcdcdcdcd"):
+        s.check_policy("cd" * 32)
+    ModelSettings.from_dict(_doc()).check_policy("cd" * 32)  # unpinned: any policy
+    assert ModelSettings.from_dict(s.to_dict()) == s
+
+
+def test_every_shipped_settings_file_loads_and_pins_its_own_model() -> None:
     files = sorted(ARTIFACTS.glob(f"*/*/{FILENAME}"))
     for f in files:
-        ModelSettings.load(f)
+        s = ModelSettings.load(f)
+        digest = json.loads((f.parent / "manifest.json").read_text())["digest"]
+        assert s.policy_digest == digest, f
+        assert s.why, f  # the measurement
+        assert s.command, f  # and the command that made it
     assert ARTIFACTS / "drawer" / "act" / FILENAME in files
