@@ -186,7 +186,13 @@ def run(
                 checkpoint_db=sg.checkpoint_db,
                 calibration=sg.calibration,
                 mode=sg.mode,
+                config_overrides=sg.config_overrides,
             )
+            if sg.model_settings is not None:
+                try:
+                    sg.model_settings.check_policy(session.policy_digest)
+                except ValueError as exc:  # before the arms are enabled, as the layout check
+                    raise ConfigError(f"safeguard.settings {sg.settings}: {exc}") from None
             layout = _layout(config, session)  # before the arms are enabled: a mismatch never moves them
             if episode == 0:
                 for arm in arms:

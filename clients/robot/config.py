@@ -15,6 +15,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, TypeVar
 
+from rewind.model_settings import ModelSettings
+
 # python-can interface names this client has been written against; others may work but the
 # operator should know they are off the beaten path, so they are refused rather than guessed at.
 SUPPORTED_INTERFACES = ("socketcan", "slcan", "gs_usb", "virtual", "udp_multicast", "pcan", "kvaser")
@@ -120,6 +122,15 @@ class SafeguardConfig:
     token_env: environment variable holding the bearer token ("" for an unauthenticated local demo).
     checkpoint_db / calibration: artifact references, "name", "name@alias" or "name@<sha256>".
     mode: "guard" (detect and respawn) or "monitor" (detect and report only).
+    settings: a model's safeguard settings (its ``safeguard.json``, `rewind.model_settings`; a
+        relative path is taken from the configuration file's folder), "" for none. Its overrides
+        open every session, and the session's policy must be the one they were measured on
+        (checked when the session opens, before the arms are enabled). Settings that need a
+        scene (``scene_frame``) are refused: this client sends none.
+    overrides: safeguard configuration settings for the session (``OpenSessionRequest.
+        config_overrides``: e.g. ``preset: paper`` for the paper's Algorithm 1, or
+        ``respawn_target: ladder``), applied after the settings file's; scalars only. The
+        safeguard checks the keys and values when the session opens.
     """
 
     target: str = "localhost:50052"
@@ -129,6 +140,9 @@ class SafeguardConfig:
     calibration: str = ""
     mode: str = "guard"
     max_message_bytes: int = 8 * 1024 * 1024
+    settings: str = ""
+    overrides: Mapping[str, str | int | float | bool] = field(default_factory=dict)
+    model_settings: ModelSettings | None = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not self.target:
@@ -137,6 +151,40 @@ class SafeguardConfig:
             raise ConfigError(f"safeguard.mode must be one of {SESSION_MODES}, got {self.mode!r}")
         if self.max_message_bytes <= 0:
             raise ConfigError("safeguard.max_message_bytes must be positive")
+        if not isinstance(self.overrides, Mapping):
+            raise ConfigError(f"safeguard.overrides must be a mapping, got {type(self.overrides).__name__}")
+        for key, value in self.overrides.items():
+            if not isinstance(key, str) or not key:
+                raise ConfigError(f"safeguard.overrides: keys must be non-empty strings, got {key!r}")
+            if not isinstance(value, str | int | float | bool):
+                raise ConfigError(
+                    f"safeguard.overrides.{key}: a value must be a string, number or boolean, "
+                    f"got {type(value).__name__}"
+                )
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ConfigError(f"safeguard.overrides.{key}: must be finite, got {value}")
+        object.__setattr__(self, "overrides", dict(self.overrides))
+        if self.settings:
+            try:
+                loaded = ModelSettings.load(self.settings)
+            except ValueError as exc:
+                raise ConfigError(f"safeguard.settings: {exc}") from None
+            if loaded.scene_frame is not None:
+                raise ConfigError(
+                    f"safeguard.settings: {self.settings} needs a scene each step (scene frame "
+                    f"{loaded.scene_frame!r}, object points from a tracker); this client sends none. "
+                    "Use its overrides without scene_match_m under safeguard.overrides instead"
+                )
+            object.__setattr__(self, "model_settings", loaded)
+
+    @property
+    def config_overrides(self) -> tuple[tuple[str, str | int | float | bool], ...]:
+        """What the session opens with: the settings file's overrides, then ``overrides``."""
+        merged: dict[str, str | int | float | bool] = {}
+        if self.model_settings is not None:
+            merged.update(self.model_settings.overrides)
+        merged.update(self.overrides)
+        return tuple(merged.items())
 
     def token(self) -> str | None:
         """The bearer token from the environment; None when ``token_env`` is empty or unset."""
@@ -348,7 +396,7 @@ _T = TypeVar("_T")
 def _build(cls: type[_T], data: Any, where: str) -> _T:
     if not isinstance(data, Mapping):
         raise ConfigError(f"{where} must be a mapping, got {type(data).__name__}")
-    known = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+    known = {f.name for f in fields(cls) if f.init}  # type: ignore[arg-type]
     unknown = sorted(set(data) - known)
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
@@ -358,8 +406,9 @@ def _build(cls: type[_T], data: Any, where: str) -> _T:
         raise ConfigError(f"{where}: {exc}") from None
 
 
-def config_from_mapping(data: Any) -> RobotConfig:
-    """Build and validate a RobotConfig from parsed YAML/JSON."""
+def config_from_mapping(data: Any, base_dir: Path | None = None) -> RobotConfig:
+    """Build and validate a RobotConfig from parsed YAML/JSON; ``base_dir``: the folder relative
+    paths in it (``safeguard.settings``) are taken from (None: the working directory)."""
     if not isinstance(data, Mapping):
         raise ConfigError("the configuration must be a mapping at the top level")
     data = dict(data)
@@ -373,7 +422,12 @@ def config_from_mapping(data: Any) -> RobotConfig:
     cameras = tuple(_build(CameraConfig, c, f"cameras[{i}]") for i, c in enumerate(cameras_raw))
     observation = ObservationConfig.from_file(data.pop("observation", None), tuple(a.name for a in arms))
     control = _build(ControlConfig, data.pop("control", {}) or {}, "control")
-    safeguard = _build(SafeguardConfig, data.pop("safeguard", {}) or {}, "safeguard")
+    safeguard_raw = data.pop("safeguard", {}) or {}
+    if isinstance(safeguard_raw, Mapping) and base_dir is not None and safeguard_raw.get("settings"):
+        settings = safeguard_raw["settings"]
+        if isinstance(settings, str) and not Path(settings).is_absolute():
+            safeguard_raw = {**safeguard_raw, "settings": str(base_dir / settings)}
+    safeguard = _build(SafeguardConfig, safeguard_raw, "safeguard")
     return _build(
         RobotConfig,
         {
@@ -414,4 +468,4 @@ def load_config(path: str | Path) -> RobotConfig:
             raise ConfigError(f"{p}: invalid YAML: {exc}") from None
     else:
         raise ConfigError(f"{p}: config must end in .yaml, .yml or .json")
-    return config_from_mapping(data)
+    return config_from_mapping(data, p.parent)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import grpc
@@ -24,6 +25,7 @@ from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
 from rewind.api.v1 import types_pb2
 from rewind.observation import Observation
 from services.common.auth import auth_metadata
+from services.common.convert import encode_config_override
 from services.common.tensors import decode_tensor, encode_tensor
 
 log = logging.getLogger(__name__)
@@ -160,8 +162,11 @@ class SafeguardClient:
         checkpoint_db: str = "",
         calibration: str = "",
         mode: str = "guard",
+        config_overrides: Sequence[tuple[str, str | int | float | bool]] = (),
         timeout_s: float = 30.0,
     ) -> Session:
+        """Open a session; ``config_overrides``: safeguard settings (the server checks them: a bad
+        one is a `SafeguardError` naming it, with nothing opened)."""
         if mode not in _MODES:
             raise ValueError(f"mode must be one of {sorted(_MODES)}, got {mode!r}")
         request = sg.OpenSessionRequest(
@@ -170,6 +175,7 @@ class SafeguardClient:
             checkpoint_db=checkpoint_db,
             calibration=calibration,
             mode=_MODES[mode],
+            config_overrides=[encode_config_override(k, v) for k, v in config_overrides],
         )
         try:
             resp = self._stub.OpenSession(request, timeout=timeout_s, metadata=self._metadata)

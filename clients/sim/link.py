@@ -20,6 +20,7 @@ from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
 from rewind.api.v1 import types_pb2
 from services.common.auth import auth_metadata
 from services.common.channel import sync_channel
+from services.common.convert import encode_config_override
 from services.common.tensors import TensorError, decode_tensor, encode_tensor
 
 log = logging.getLogger(__name__)
@@ -56,19 +57,6 @@ class OpenedSession:
     policy: inf_pb2.PolicyInfo | None = None
 
 
-def _override(key: str, value: str | float | int | bool) -> sg_pb2.ConfigOverride:
-    o = sg_pb2.ConfigOverride(key=key)
-    if isinstance(value, bool):
-        o.bool_value = value
-    elif isinstance(value, int):
-        o.int_value = value
-    elif isinstance(value, float):
-        o.number_value = value
-    else:
-        o.string_value = value
-    return o
-
-
 class SafeguardLink:
     """A blocking gRPC link to the safeguard service (one per robot)."""
 
@@ -100,7 +88,7 @@ class SafeguardLink:
                     checkpoint_db=refs.checkpoint_db,
                     calibration=refs.calibration,
                     mode=mode,
-                    config_overrides=[_override(k, v) for k, v in refs.config_overrides],
+                    config_overrides=[encode_config_override(k, v) for k, v in refs.config_overrides],
                 ),
                 metadata=self._metadata,
                 timeout=self._timeout_s,

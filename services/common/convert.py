@@ -13,6 +13,7 @@ import numpy as np
 import numpy.typing as npt
 
 from rewind.api.v1 import inference_service_pb2 as inf_pb2
+from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
 from rewind.api.v1 import types_pb2
 from rewind.observation import Observation
 from rewind.policies.base import CameraSpec, PolicyKind, PolicySpec
@@ -34,6 +35,23 @@ _PIL_FORMATS: dict[int, str] = {types_pb2.IMAGE_ENCODING_PNG: "PNG", types_pb2.I
 
 class ConversionError(ValueError):
     """A message does not match the policy spec or is malformed."""
+
+
+def encode_config_override(key: str, value: str | float | int | bool) -> sg_pb2.ConfigOverride:
+    """One ``OpenSessionRequest.config_overrides`` entry, its oneof chosen by the value's type
+    (bool before int: a bool is an int in Python). The safeguard validates key and value."""
+    o = sg_pb2.ConfigOverride(key=key)
+    if isinstance(value, bool):
+        o.bool_value = value
+    elif isinstance(value, int):
+        o.int_value = value
+    elif isinstance(value, float):
+        o.number_value = value
+    elif isinstance(value, str):
+        o.string_value = value
+    else:
+        raise ConversionError(f"config override {key!r}: a value must be a bool, int, float or string")
+    return o
 
 
 def policy_info_to_proto(spec: PolicySpec, out: inf_pb2.PolicyInfo | None = None) -> inf_pb2.PolicyInfo:

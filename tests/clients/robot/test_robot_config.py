@@ -112,3 +112,63 @@ def test_the_example_in_docs_robot_md_is_a_valid_config():
     cfg = config_from_mapping(yaml.safe_load(block))
     assert [a.name for a in cfg.arms] == ["left", "right"]
     assert cfg.cameras[0].name == "cam_high"
+
+
+def _settings(path, **fields):
+    from rewind.model_settings import ModelSettings
+
+    ModelSettings(**fields).save(path)
+    return path
+
+
+def test_a_models_settings_and_overrides_open_the_session(tmp_path):
+    (tmp_path / "models").mkdir()
+    _settings(
+        tmp_path / "models" / "safeguard.json", overrides={"respawn_target": "ladder", "peak_gap_s": 2.0}
+    )
+    path = tmp_path / "robot.yaml"
+    path.write_text(
+        "robot_id: r\narms: [{name: a, channel: can0}]\n"
+        "safeguard: {settings: models/safeguard.json, overrides: {peak_gap_s: 0.5, preset: default}}\n"
+    )
+    sg = load_config(path).safeguard  # the settings path is taken from the file's folder
+    assert sg.model_settings is not None
+    # The file's overrides first, the config's own after them (they win on a shared key).
+    assert sg.config_overrides == (("respawn_target", "ladder"), ("peak_gap_s", 0.5), ("preset", "default"))
+    assert (
+        load_config(
+            _write(tmp_path, "robot_id: r\narms: [{name: a, channel: can0}]\n")
+        ).safeguard.config_overrides
+        == ()
+    )
+
+
+def _write(tmp_path, text, name="plain.yaml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize(
+    ("safeguard", "match"),
+    [
+        ("{overrides: [peak_gap_s]}", "overrides must be a mapping"),
+        (
+            "{overrides: {peak_gap_s: [1, 2]}}",
+            r"overrides\.peak_gap_s: a value must be a string, number or boolean",
+        ),
+        ("{overrides: {peak_gap_s: .nan}}", "must be finite"),
+        ("{settings: missing.json}", r"safeguard\.settings: .*missing\.json"),
+        ("{settings: scene.json}", "needs a scene each step"),
+        ("{model_settings: x}", "unknown key"),
+    ],
+)
+def test_bad_safeguard_settings_are_clear_errors(tmp_path, safeguard, match):
+    _settings(
+        tmp_path / "scene.json",
+        overrides={"respawn_target": "ladder", "scene_match_m": 0.035},
+        scene_frame="objects",
+    )
+    path = _write(tmp_path, f"robot_id: r\narms: [{{name: a, channel: can0}}]\nsafeguard: {safeguard}\n")
+    with pytest.raises(ConfigError, match=match):
+        load_config(path)

@@ -261,3 +261,24 @@ def test_dropped_safeguard_connection_makes_the_loop_hold(rig):
             loop.close()
     assert report.hold_reason in (HoldReason.DECIDER_ERROR, HoldReason.DEADLINE_MISSED)
     np.testing.assert_array_equal(report.commands[0].joints_rad, report.feedback[0].positions_rad)
+
+
+def test_open_session_sends_the_config_overrides_with_their_types(safeguard):
+    servicer, target = safeguard
+    overrides = [("preset", "paper"), ("peak_gap_s", 0.5), ("max_respawns", 3), ("intervene", False)]
+    with sync_channel(target) as channel:
+        client = SafeguardClient(channel, action_dim=7, token=TOKEN)
+        client.open_session(
+            robot_id="piper-1", checkpoint_db="cube", calibration="cube", config_overrides=overrides
+        )
+        client.close_session()
+    sent = [
+        (o.key, o.WhichOneof("value"), getattr(o, o.WhichOneof("value")))
+        for o in servicer.opened[0].config_overrides
+    ]
+    assert sent == [
+        ("preset", "string_value", "paper"),
+        ("peak_gap_s", "number_value", 0.5),
+        ("max_respawns", "int_value", 3),
+        ("intervene", "bool_value", False),
+    ]

@@ -171,3 +171,48 @@ def test_a_camera_is_cropped_and_resized_to_what_the_policy_reads(tmp_path):
         path = robot_file(tmp_path, services.safeguard, observation={"state": "positions"},
                           cameras=[{**camera, "resize": None}], safeguard={**sg, "mode": "monitor"})  # fmt: skip
         assert main(["--config", str(path), "--simulate", "--max-steps", "10"]) == 2
+
+
+def _errors(caplog):
+    return [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
+
+
+def test_the_config_overrides_reach_the_safeguard_which_refuses_a_bad_one(tmp_path, positions_policy, caplog):
+    services, _ = positions_policy
+    sg = {"target": services.safeguard, "token_env": "", "checkpoint_db": "db", "calibration": "cal"}
+    obs = {"state": "positions"}
+    good = robot_file(
+        tmp_path, services.safeguard, observation=obs, safeguard={**sg, "overrides": {"preset": "paper"}}
+    )
+    assert main(["--config", str(good), "--simulate", "--max-steps", "5"]) == 0
+    bad = robot_file(
+        tmp_path, services.safeguard, observation=obs, safeguard={**sg, "overrides": {"no_such_knob": 1}}
+    )
+    with caplog.at_level(logging.INFO):
+        assert main(["--config", str(bad), "--simulate", "--max-steps", "5"]) == 2
+    (error,) = _errors(caplog)
+    assert "OpenSession failed: INVALID_ARGUMENT" in error
+    assert "no_such_knob" in error
+    assert not [r for r in caplog.records if "stopped after" in r.getMessage()]  # the loop never ran
+
+
+def test_settings_measured_on_another_policy_stop_the_client_before_the_first_tick(
+    tmp_path, positions_policy, caplog
+):
+    from rewind.model_settings import ModelSettings
+
+    services, policy = positions_policy
+    ModelSettings(overrides={"respawn_target": "start"}, policy_digest="0" * 64).save(tmp_path / "other.json")
+    sg = {"target": services.safeguard, "token_env": "", "checkpoint_db": "db", "calibration": "cal",
+          "settings": str(tmp_path / "other.json")}  # fmt: skip
+    path = robot_file(tmp_path, services.safeguard, observation={"state": "positions"}, safeguard=sg)
+    with caplog.at_level(logging.INFO):
+        assert main(["--config", str(path), "--simulate", "--max-steps", "5"]) == 2
+    (error,) = _errors(caplog)
+    assert "these settings were chosen for policy 000000000000" in error
+    assert not [r for r in caplog.records if "stopped after" in r.getMessage()]
+    # The same settings pinned to this policy run.
+    ModelSettings(overrides={"respawn_target": "start"}, policy_digest=read_spec(policy).digest).save(
+        tmp_path / "other.json"
+    )
+    assert main(["--config", str(path), "--simulate", "--max-steps", "5"]) == 0
