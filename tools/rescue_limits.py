@@ -316,6 +316,9 @@ def modes(args: argparse.Namespace) -> dict[str, object]:
     return out
 
 
+# targets' "oracle": no detector, one start-pose respawn this many steps after the perturbation
+# fires (`rewind.eval.success.run_oracle_respawn`): what the recovery buys when detection is perfect.
+ORACLE_DELAY_STEPS = 5
 # The ladder with scene_match_m, per scene frame (`rewind.eval.success.scene_points`).
 SCENE_TARGETS = {"scene": "fixture", "scene_world": "world", "scene_objects": "objects"}
 
@@ -324,7 +327,7 @@ def targets(args: argparse.Namespace) -> dict[str, object]:
 
     from rewind.conformal import Calibration
     from rewind.eval.records import RolloutSet, make_env_for, rollouts
-    from rewind.eval.success import run_safeguarded, scene_points
+    from rewind.eval.success import run_oracle_respawn, run_safeguarded, scene_points
     from rewind.safeguard import RespawnTarget, SafeguardConfig, SafeguardSession
     from rewind.sim.perturbations import suite_perturbation
     from rewind.templates import CheckpointDB
@@ -351,6 +354,23 @@ def targets(args: argparse.Namespace) -> dict[str, object]:
         env = make_env_for(task, policy, pert)
         try:
             for target in args.targets:
+                if target == "oracle":  # the recovery alone: a start-pose respawn 5 steps after the fire
+                    hits = [
+                        run_oracle_respawn(
+                            env, policy, SafeguardConfig(), seed=s, max_steps=env.spec.max_steps,
+                            delay_steps=ORACLE_DELAY_STEPS,
+                        )[0]
+                        for s in ss
+                    ]  # fmt: skip
+                    row[target] = {
+                        "success": sum(hits),
+                        "delay_steps": ORACLE_DELAY_STEPS,
+                        "succeeded": [s for s, ok in zip(ss, hits, strict=True) if ok],
+                    }
+                    console.print(
+                        f"{args.model} {pert} oracle: {row[target]} (plain {row['plain']}/{len(ss)})"
+                    )
+                    continue
                 scene = None
                 if target in SCENE_TARGETS:
                     config = SafeguardConfig(
@@ -386,7 +406,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--widths", type=int, nargs="+", default=[2, 4, 6, 10, 15], help="gate: widths (steps)")
     p.add_argument("--n-execute", type=int, nargs="+", default=[10, 25], help="modes: steps per chunk")
     p.add_argument(
-        "--targets", nargs="+", default=["start", "ladder"], help="targets: respawn targets to compare"
+        "--targets",
+        nargs="+",
+        default=["start", "ladder"],
+        help="targets: respawn targets to compare (oracle: a start-pose respawn 5 steps after the perturbation, no detector)",
     )
     p.add_argument(
         "--scene-match-m", type=float, default=0.035,

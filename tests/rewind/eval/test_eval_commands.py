@@ -251,7 +251,7 @@ def test_rescue_limits_tool_measures_retries_and_the_gate(dirs: tuple[Path, Path
         ["retry", "--episodes", "1"],
         ["gate", "--episodes", "2", "--calibration-episodes", "2", "--widths", "4", "15"],
         ["modes", "--episodes", "2", "--n-execute", "25"],
-        ["targets", "--episodes", "2", "--targets", "start", "ladder", "scene"],
+        ["targets", "--episodes", "2", "--targets", "start", "ladder", "scene", "oracle"],
     ):
         subprocess.run(
             [sys.executable, "tools/rescue_limits.py", *part, "--model", "pick_place/act",
@@ -278,7 +278,9 @@ def test_rescue_limits_tool_measures_retries_and_the_gate(dirs: tuple[Path, Path
     assert {k: v["seeds"] for k, v in per.items()} == {"reset_cube": [500000], "nudge_cube": [500001]}
     assert doc["targets"]["scene_match_m"] == 0.035
     for row in per.values():
-        assert set(row) == {"seeds", "plain", "start", "ladder", "scene"}
-        assert all(0 <= row[t]["success"] <= 1 for t in ("start", "ladder", "scene"))
+        assert set(row) == {"seeds", "plain", "start", "ladder", "scene", "oracle"}
+        assert all(0 <= row[t]["success"] <= 1 for t in ("start", "ladder", "scene", "oracle"))
+        assert row["oracle"]["delay_steps"] == 5
+        assert row["oracle"]["succeeded"] == (row["seeds"] if row["oracle"]["success"] else [])
         assert set(row["start"]["first_targets"]) <= {"start"}
         assert row["scene"]["succeeded"] == (row["seeds"] if row["scene"]["success"] else [])
