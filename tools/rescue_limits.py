@@ -31,6 +31,11 @@ when the scene (the environment state's object positions, `rewind.eval.success.s
 objects in the drawer's frame, and the drawer's handle) moved since it was reached;
 ``scene_world`` the same with the positions in the world frame; ``scene_objects`` the objects
 alone, in the drawer's frame (the drawer's opening not compared). ``--first-seed`` starts elsewhere in the tuning range.
+``oracle`` as a target: no detector, one start-pose respawn 5 steps after the perturbation fires.
+
+``oracle`` -- how much does detection cost, against what the recovery can buy? ``targets`` with
+the start pose (the product default's detectors) beside the ``oracle`` target, per paper-protocol
+perturbation, kept under its own key.
 
     .venv/bin/python tools/rescue_limits.py retry --model pick_place/act --episodes 20
     .venv/bin/python tools/rescue_limits.py gate --model handover/act --episodes 12
@@ -38,6 +43,7 @@ alone, in the drawer's frame (the drawer's opening not compared). ``--first-seed
     .venv/bin/python tools/rescue_limits.py targets --model drawer/act --episodes 16
     .venv/bin/python tools/rescue_limits.py targets --model drawer/act --episodes 16 \
         --targets start ladder scene scene_world
+    .venv/bin/python tools/rescue_limits.py oracle --model pick_place/act_fm --episodes 20
 """
 
 from __future__ import annotations
@@ -398,7 +404,7 @@ def targets(args: argparse.Namespace) -> dict[str, object]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("part", choices=("retry", "gate", "modes", "targets"))
+    p.add_argument("part", choices=("retry", "gate", "modes", "targets", "oracle"))
     p.add_argument("--model", default="pick_place/act", help="<task>/<name> under rewind/artifacts")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--latent-scale", type=float, default=1.0, help="retry: std of the redrawn latent")
@@ -419,7 +425,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--work", type=Path, default=Path("runs/eval"))
     p.add_argument("--out", type=Path, default=Path("results/rescue_limits.json"))
     args = p.parse_args(argv)
-    result = {"retry": retry, "gate": gate, "modes": modes, "targets": targets}[args.part](args)
+    if args.part == "oracle":  # targets' start pose beside the oracle, kept under its own key
+        args.targets = ["start", "oracle"]
+    parts = {"retry": retry, "gate": gate, "modes": modes, "targets": targets, "oracle": targets}
+    result = parts[args.part](args)
     doc = json.loads(args.out.read_text()) if args.out.exists() else {}
     doc.setdefault(args.model, {})[args.part] = result
     args.out.write_text(json.dumps(dict(sorted(doc.items())), indent=2, allow_nan=False) + "\n")

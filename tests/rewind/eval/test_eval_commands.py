@@ -252,6 +252,7 @@ def test_rescue_limits_tool_measures_retries_and_the_gate(dirs: tuple[Path, Path
         ["gate", "--episodes", "2", "--calibration-episodes", "2", "--widths", "4", "15"],
         ["modes", "--episodes", "2", "--n-execute", "25"],
         ["targets", "--episodes", "2", "--targets", "start", "ladder", "scene", "oracle"],
+        ["oracle", "--episodes", "2"],
     ):
         subprocess.run(
             [sys.executable, "tools/rescue_limits.py", *part, "--model", "pick_place/act",
@@ -284,3 +285,7 @@ def test_rescue_limits_tool_measures_retries_and_the_gate(dirs: tuple[Path, Path
         assert row["oracle"]["succeeded"] == (row["seeds"] if row["oracle"]["success"] else [])
         assert set(row["start"]["first_targets"]) <= {"start"}
         assert row["scene"]["succeeded"] == (row["seeds"] if row["scene"]["success"] else [])
+    # the oracle part: the same rows with the start pose and the oracle alone, under its own key
+    oracle = doc["oracle"]["perturbations"]
+    assert {k: set(v) for k, v in oracle.items()} == {k: {"seeds", "plain", "start", "oracle"} for k in per}
+    assert {k: v["oracle"] for k, v in oracle.items()} == {k: v["oracle"] for k, v in per.items()}
