@@ -37,6 +37,10 @@ alone, in the drawer's frame (the drawer's opening not compared). ``--first-seed
 the start pose (the product default's detectors) beside the ``oracle`` target, per paper-protocol
 perturbation, kept under its own key.
 
+``trace`` -- what did the detectors see when a perturbation fired? Per episode of one
+paper-protocol perturbation (``--perturbation``) under the product default: the change gate for
+15 steps from the fire, the change score for 8, and how many steps later which detector alarmed.
+
     .venv/bin/python tools/rescue_limits.py retry --model pick_place/act --episodes 20
     .venv/bin/python tools/rescue_limits.py gate --model handover/act --episodes 12
     .venv/bin/python tools/rescue_limits.py modes --model pick_place/act --episodes 50
@@ -44,6 +48,7 @@ perturbation, kept under its own key.
     .venv/bin/python tools/rescue_limits.py targets --model drawer/act --episodes 16 \
         --targets start ladder scene scene_world
     .venv/bin/python tools/rescue_limits.py oracle --model pick_place/act_fm --episodes 20
+    .venv/bin/python tools/rescue_limits.py trace --model pick_place/act_fm --episodes 20 --perturbation nudge_cube
 """
 
 from __future__ import annotations
@@ -52,6 +57,7 @@ import argparse
 import json
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -402,9 +408,65 @@ def targets(args: argparse.Namespace) -> dict[str, object]:
     return out
 
 
+def trace(args: argparse.Namespace) -> dict[str, object]:
+    """Per episode of one paper-protocol perturbation: what the detectors saw when it fired."""
+    import math
+
+    from rewind.conformal import Calibration
+    from rewind.eval.records import make_env_for
+    from rewind.eval.success import run_safeguarded
+    from rewind.safeguard import Decision, SafeguardConfig, SafeguardSession
+    from rewind.sim.perturbations import suite_perturbation
+    from rewind.templates import CheckpointDB
+
+    if args.first_seed < TUNE_SEEDS:
+        raise SystemExit(f"--first-seed must be a tuning seed (>= {TUNE_SEEDS})")
+    console, task, pdir, policy = _shipped(args)
+    cal = Calibration.load(pdir / "calibration" / "detectors.json")
+    db = CheckpointDB.load(pdir / "recovery_db")
+    seeds = range(args.first_seed, args.first_seed + args.episodes)
+    pert = args.perturbation or suite_perturbation(task, "paper", args.first_seed)
+    ss = [s for s in seeds if suite_perturbation(task, "paper", s) == pert]
+    if not ss:
+        raise SystemExit(f"no seed among {seeds[0]}..{seeds[-1]} has the paper perturbation {pert!r}")
+    session = SafeguardSession(SafeguardConfig(), cal, db)
+    seen: list[Decision] = []
+    step = session.step
+
+    def recording_step(*a: Any, **k: Any) -> Decision:
+        d = step(*a, **k)
+        seen.append(d)
+        return d
+
+    session.step = recording_step  # type: ignore[method-assign]
+    env = make_env_for(task, policy, pert)
+    episodes = []
+    try:
+        for s in ss:
+            seen.clear()
+            e = run_safeguarded(env, policy, session, seed=s, max_steps=env.spec.max_steps)
+            p = e.perturbation_step
+            row: dict[str, object] = {"seed": s, "success": e.success, "fired_at": p}
+            if p is not None:
+                after = seen[p:]
+                first = next((i for i, d in enumerate(after) if d.failing), None)
+                row |= {
+                    "gate_open": [bool(d.steady) for d in after[:15]],
+                    "change": [None if math.isnan(d.change) else round(d.change, 4) for d in after[:8]],
+                    "first_alarm_steps": first,
+                    "first_alarm_by": after[first].detector if first is not None else "",
+                }
+            episodes.append(row)
+            console.print(row)
+    finally:
+        env.close()
+    thresholds = {e.detector.value: e.threshold for e in cal.detectors.entries} if cal.detectors else {}
+    return {"perturbation": pert, "thresholds": thresholds, "episodes": episodes}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("part", choices=("retry", "gate", "modes", "targets", "oracle"))
+    p.add_argument("part", choices=("retry", "gate", "modes", "targets", "oracle", "trace"))
     p.add_argument("--model", default="pick_place/act", help="<task>/<name> under rewind/artifacts")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--latent-scale", type=float, default=1.0, help="retry: std of the redrawn latent")
@@ -422,12 +484,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="targets scene/scene_world: the scene tolerance (m; default half the gripper's 7 cm stroke)",
     )  # fmt: skip
     p.add_argument("--first-seed", type=int, default=TUNE_SEEDS, help="targets: the first tuning seed")
+    p.add_argument(
+        "--perturbation", default=None, help="trace: the paper perturbation (default: the first seed's)"
+    )
     p.add_argument("--work", type=Path, default=Path("runs/eval"))
     p.add_argument("--out", type=Path, default=Path("results/rescue_limits.json"))
     args = p.parse_args(argv)
     if args.part == "oracle":  # targets' start pose beside the oracle, kept under its own key
         args.targets = ["start", "oracle"]
-    parts = {"retry": retry, "gate": gate, "modes": modes, "targets": targets, "oracle": targets}
+    parts = {
+        "retry": retry,
+        "gate": gate,
+        "modes": modes,
+        "targets": targets,
+        "oracle": targets,
+        "trace": trace,
+    }
     result = parts[args.part](args)
     doc = json.loads(args.out.read_text()) if args.out.exists() else {}
     doc.setdefault(args.model, {})[args.part] = result

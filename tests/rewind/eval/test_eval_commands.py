@@ -253,6 +253,7 @@ def test_rescue_limits_tool_measures_retries_and_the_gate(dirs: tuple[Path, Path
         ["modes", "--episodes", "2", "--n-execute", "25"],
         ["targets", "--episodes", "2", "--targets", "start", "ladder", "scene", "oracle"],
         ["oracle", "--episodes", "2"],
+        ["trace", "--episodes", "2", "--perturbation", "nudge_cube"],
     ):
         subprocess.run(
             [sys.executable, "tools/rescue_limits.py", *part, "--model", "pick_place/act",
@@ -289,3 +290,12 @@ def test_rescue_limits_tool_measures_retries_and_the_gate(dirs: tuple[Path, Path
     oracle = doc["oracle"]["perturbations"]
     assert {k: set(v) for k, v in oracle.items()} == {k: {"seeds", "plain", "start", "oracle"} for k in per}
     assert {k: v["oracle"] for k, v in oracle.items()} == {k: v["oracle"] for k, v in per.items()}
+    # the trace: the one nudge_cube seed of the two, what the detectors saw from its fire on
+    tr = doc["trace"]
+    assert tr["perturbation"] == "nudge_cube"
+    assert set(tr["thresholds"]) == {"progress", "change", "grip", "hold"}
+    (ep,) = tr["episodes"]
+    assert ep["seed"] == 500001
+    if ep["fired_at"] is not None:
+        assert len(ep["gate_open"]) <= 15 and len(ep["change"]) <= 8
+        assert (ep["first_alarm_steps"] is None) == (ep["first_alarm_by"] == "")
