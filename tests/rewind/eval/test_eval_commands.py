@@ -297,5 +297,6 @@ def test_rescue_limits_tool_measures_retries_and_the_gate(dirs: tuple[Path, Path
     (ep,) = tr["episodes"]
     assert ep["seed"] == 500001
     if ep["fired_at"] is not None:
-        assert len(ep["gate_open"]) <= 15 and len(ep["change"]) <= 8
+        assert len(ep["gate_open"]) <= 15
+        assert len(ep["change"]) <= 8
         assert (ep["first_alarm_steps"] is None) == (ep["first_alarm_by"] == "")
