@@ -335,20 +335,25 @@ ORACLE_DELAY_STEPS = 5
 SCENE_TARGETS = {"scene": "fixture", "scene_world": "world", "scene_objects": "objects"}
 
 
-def targets(args: argparse.Namespace) -> dict[str, object]:
-
+def _shipped_suite(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    """`_shipped` plus the model's detector suite and recovery DB, on tuning seeds only."""
     from rewind.conformal import Calibration
-    from rewind.eval.records import RolloutSet, make_env_for, rollouts
-    from rewind.eval.success import run_oracle_respawn, run_safeguarded, scene_points
-    from rewind.safeguard import RespawnTarget, SafeguardConfig, SafeguardSession
-    from rewind.sim.perturbations import suite_perturbation
     from rewind.templates import CheckpointDB
 
     if args.first_seed < TUNE_SEEDS:
         raise SystemExit(f"--first-seed must be a tuning seed (>= {TUNE_SEEDS})")
     console, task, pdir, policy = _shipped(args)
     cal = Calibration.load(pdir / "calibration" / "detectors.json")
-    db = CheckpointDB.load(pdir / "recovery_db")
+    return console, task, policy, cal, CheckpointDB.load(pdir / "recovery_db")
+
+
+def targets(args: argparse.Namespace) -> dict[str, object]:
+    from rewind.eval.records import RolloutSet, make_env_for, rollouts
+    from rewind.eval.success import run_oracle_respawn, run_safeguarded, scene_points
+    from rewind.safeguard import RespawnTarget, SafeguardConfig, SafeguardSession
+    from rewind.sim.perturbations import suite_perturbation
+
+    console, task, policy, cal, db = _shipped_suite(args)
     seeds = list(range(args.first_seed, args.first_seed + args.episodes))
     by_pert: dict[str, list[int]] = {}
     for s in seeds:
@@ -412,18 +417,12 @@ def trace(args: argparse.Namespace) -> dict[str, object]:
     """Per episode of one paper-protocol perturbation: what the detectors saw when it fired."""
     import math
 
-    from rewind.conformal import Calibration
     from rewind.eval.records import make_env_for
     from rewind.eval.success import run_safeguarded
     from rewind.safeguard import Decision, SafeguardConfig, SafeguardSession
     from rewind.sim.perturbations import suite_perturbation
-    from rewind.templates import CheckpointDB
 
-    if args.first_seed < TUNE_SEEDS:
-        raise SystemExit(f"--first-seed must be a tuning seed (>= {TUNE_SEEDS})")
-    console, task, pdir, policy = _shipped(args)
-    cal = Calibration.load(pdir / "calibration" / "detectors.json")
-    db = CheckpointDB.load(pdir / "recovery_db")
+    console, task, policy, cal, db = _shipped_suite(args)
     seeds = range(args.first_seed, args.first_seed + args.episodes)
     pert = args.perturbation or suite_perturbation(task, "paper", args.first_seed)
     ss = [s for s in seeds if suite_perturbation(task, "paper", s) == pert]
