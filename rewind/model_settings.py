@@ -21,7 +21,7 @@ retrained policy is a new one, whose settings are chosen again on its own tuning
 ``overrides`` are `SafeguardConfig` settings, as a session's ``config_overrides`` carries them
 on the wire (a service session takes them there: OpenSessionRequest.config_overrides).
 ``scene_frame`` (optional) says which points of the environment state form the scene a step
-passes (`rewind.eval.success.scene_points`; ``world``, ``fixture`` or ``objects``); a robot
+passes (`rewind.scene.scene_points`; ``world``, ``fixture`` or ``objects``); a robot
 client computes the same points from its object tracker. The product default of `rewind eval
 success` is the default `SafeguardConfig` with the model's file applied when it has one.
 """

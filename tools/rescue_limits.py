@@ -27,7 +27,7 @@ task's paper-protocol suite, on the tuning seeds that the suite gives it (altern
 the product default runs once per respawn target (``--targets``, default the start pose and the
 ladder): successes against the plain policy's on the same seeds. Besides the session's targets,
 ``scene`` is the ladder with ``scene_match_m`` (``--scene-match-m``): a checkpoint is skipped
-when the scene (the environment state's object positions, `rewind.eval.success.scene_points`;
+when the scene (the environment state's object positions, `rewind.scene.scene_points`;
 objects in the drawer's frame, and the drawer's handle) moved since it was reached;
 ``scene_world`` the same with the positions in the world frame; ``scene_objects`` the objects
 alone, in the drawer's frame (the drawer's opening not compared). ``--first-seed`` starts elsewhere in the tuning range.
@@ -331,7 +331,7 @@ def modes(args: argparse.Namespace) -> dict[str, object]:
 # targets' "oracle": no detector, one start-pose respawn this many steps after the perturbation
 # fires (`rewind.eval.success.run_oracle_respawn`): what the recovery buys when detection is perfect.
 ORACLE_DELAY_STEPS = 5
-# The ladder with scene_match_m, per scene frame (`rewind.eval.success.scene_points`).
+# The ladder with scene_match_m, per scene frame (`rewind.scene.scene_points`).
 SCENE_TARGETS = {"scene": "fixture", "scene_world": "world", "scene_objects": "objects"}
 
 
@@ -349,8 +349,9 @@ def _shipped_suite(args: argparse.Namespace):  # type: ignore[no-untyped-def]
 
 def targets(args: argparse.Namespace) -> dict[str, object]:
     from rewind.eval.records import RolloutSet, make_env_for, rollouts
-    from rewind.eval.success import run_oracle_respawn, run_safeguarded, scene_points
+    from rewind.eval.success import run_oracle_respawn, run_safeguarded
     from rewind.safeguard import RespawnTarget, SafeguardConfig, SafeguardSession
+    from rewind.scene import scene_points
     from rewind.sim.perturbations import suite_perturbation
 
     console, task, policy, cal, db = _shipped_suite(args)

@@ -31,9 +31,10 @@ def main() -> int:
     from rewind.conformal import Calibration
     from rewind.detectors import DETECTOR_ORDER, Detector, DetectorSet, first_alarm_step
     from rewind.eval.records import RolloutSet, make_env_for, rollouts
-    from rewind.eval.success import median_alarm_delay_s, run_safeguarded, scene_points
+    from rewind.eval.success import median_alarm_delay_s, run_safeguarded
     from rewind.policies import load_policy
     from rewind.safeguard import SafeguardConfig, SafeguardSession, piper_gripper_dims
+    from rewind.scene import scene_points
     from rewind.sim.perturbations import condition_perturbations
     from rewind.templates import CheckpointDB
 
@@ -176,7 +177,7 @@ def main() -> int:
         "gate_from_10": (lambda: recalibrated(gate_from=10), {}),
         # The ladder whose rungs must still match the scene: the objects' points within 3.5 cm of
         # where the checkpoint saw them (`SafeguardConfig.scene_match_m`; the scene from the
-        # environment state, `rewind.eval.success.scene_points` in the ``objects`` frame).
+        # environment state, `rewind.scene.scene_points` in the ``objects`` frame).
         "scene_objects": (lambda: cal, {"respawn_target": "ladder", "scene_match_m": 0.035}),
     }
     scene_frames = {"scene_objects": "objects"}

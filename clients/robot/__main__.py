@@ -36,6 +36,7 @@ from clients.robot.cameras import CameraError, OpenCVCamera, SimulatedCamera
 from clients.robot.config import ConfigError, RobotConfig, load_config
 from clients.robot.control import ControlLoop, Outcome, TickReport
 from clients.robot.mapping import MappingError, ObservationLayout, PolicyInputs, observation_layout
+from clients.robot.objects import ObjectStateReceiver
 from clients.robot.piper import ARM_ACTION_DIM, ArmError, PiperArm, PiperBus
 from clients.robot.recording import LabelPrompt, TickRecorder, recorded_policy
 from clients.robot.resume import (
@@ -167,6 +168,15 @@ def run(
             stack.callback(cam.close)
             cameras.append(cam)
 
+        receiver = None
+        if config.objects is not None:
+            host, port = config.objects.address
+            receiver = stack.enter_context(
+                ObjectStateReceiver(host, port, len(config.objects.names), max_age_s=config.objects.max_age_s)
+            )
+            log.info("object state: listening on %s:%d for %d values", *receiver.address, receiver.size)
+        scene = config.scene()
+
         sg = config.safeguard
         channel = stack.enter_context(sync_channel(sg.target, max_message_bytes=sg.max_message_bytes))
         client = SafeguardClient(
@@ -194,6 +204,12 @@ def run(
                 except ValueError as exc:  # before the arms are enabled, as the layout check
                     raise ConfigError(f"safeguard.settings {sg.settings}: {exc}") from None
             layout = _layout(config, session)  # before the arms are enabled: a mismatch never moves them
+            client.set_step_inputs(environment_state=layout.environment_state, scene=scene)
+            objects = receiver if layout.environment_state or scene is not None else None
+            if receiver is not None and objects is None and episode == 0:
+                log.warning(
+                    "objects: neither the policy nor the safeguard settings read object state; unused"
+                )
             if episode == 0:
                 for arm in arms:
                     timeout = config.control.enable_timeout_s
@@ -224,6 +240,7 @@ def run(
                 cameras=cameras,
                 layout=layout,
                 on_tick=on_tick,
+                objects=objects,
             )
             stopped = _run_episode(loop, max_steps, stop_all_on_int=record is None or episode == episodes - 1)
             client.close_session()

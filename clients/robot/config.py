@@ -10,12 +10,19 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, TypeVar
 
+import numpy as np
+import numpy.typing as npt
+
 from rewind.model_settings import ModelSettings
+from rewind.observation import Observation
+from rewind.scene import scene_points as scene_of
+
+FloatArray = npt.NDArray[np.float32]
 
 # python-can interface names this client has been written against; others may work but the
 # operator should know they are off the beaten path, so they are refused rather than guessed at.
@@ -126,7 +133,7 @@ class SafeguardConfig:
         relative path is taken from the configuration file's folder), "" for none. Its overrides
         open every session, and the session's policy must be the one they were measured on
         (checked when the session opens, before the arms are enabled). Settings that need a
-        scene (``scene_frame``) are refused: this client sends none.
+        scene (``scene_frame``) need ``objects`` too: the scene is made from the tracker's values.
     overrides: safeguard configuration settings for the session (``OpenSessionRequest.
         config_overrides``: e.g. ``preset: paper`` for the paper's Algorithm 1, or
         ``respawn_target: ladder``), applied after the settings file's; scalars only. The
@@ -169,12 +176,6 @@ class SafeguardConfig:
                 loaded = ModelSettings.load(self.settings)
             except ValueError as exc:
                 raise ConfigError(f"safeguard.settings: {exc}") from None
-            if loaded.scene_frame is not None:
-                raise ConfigError(
-                    f"safeguard.settings: {self.settings} needs a scene each step (scene frame "
-                    f"{loaded.scene_frame!r}, object points from a tracker); this client sends none. "
-                    "Use its overrides without scene_match_m under safeguard.overrides instead"
-                )
             object.__setattr__(self, "model_settings", loaded)
 
     @property
@@ -191,6 +192,53 @@ class SafeguardConfig:
         if not self.token_env:
             return None
         return os.environ.get(self.token_env) or None
+
+
+@dataclass(frozen=True, slots=True)
+class ObjectsConfig:
+    """Object state from a tracker (`clients.robot.objects`: one UDP datagram per estimate).
+
+    listen: "host:port" the client receives the tracker's datagrams on ("127.0.0.1:5600" when the
+        tracker runs on the robot computer).
+    names: the values each datagram carries, in its order: for a policy that reads
+        ``environment_state``, that vector's names in the policy's order; for a scene
+        (``safeguard.settings`` with a ``scene_frame``), ``<object>_x, _y[, _z]`` positions in metres.
+    max_age_ms: an estimate older than this is none: a tick that needs one holds the arm.
+    """
+
+    listen: str
+    names: tuple[str, ...]
+    max_age_ms: float = 100.0
+
+    def __post_init__(self) -> None:
+        host, sep, port = self.listen.rpartition(":")
+        if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+            raise ConfigError(f"objects.listen must be host:port, got {self.listen!r}")
+        names = self.names
+        if (
+            not isinstance(names, list | tuple)
+            or not names
+            or not all(isinstance(n, str) and n for n in names)
+        ):
+            raise ConfigError(f"objects.names must be a non-empty list of names, got {names!r}")
+        if len(set(names)) != len(names):
+            raise ConfigError("objects.names lists a name twice")
+        object.__setattr__(self, "names", tuple(names))
+        if not (
+            isinstance(self.max_age_ms, int | float)
+            and math.isfinite(self.max_age_ms)
+            and self.max_age_ms > 0
+        ):
+            raise ConfigError(f"objects.max_age_ms must be positive, got {self.max_age_ms!r}")
+
+    @property
+    def address(self) -> tuple[str, int]:
+        host, _, port = self.listen.rpartition(":")
+        return host, int(port)
+
+    @property
+    def max_age_s(self) -> float:
+        return float(self.max_age_ms) / 1000.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -282,9 +330,9 @@ class ObservationConfig:
         preset for every arm ("positions": 7 per arm; "positions_velocities_efforts": 21 per arm,
         the default), a mapping arm -> preset, or the list of names itself.
     presets: per arm, the preset the state came from ("" when it was a list of names), for messages.
-    Cameras are mapped by name with their own crop/resize (``CameraConfig``). A robot has no
-    ``environment_state`` (privileged object state exists only in a simulator): a policy that
-    reads it is refused when the session opens.
+    Cameras are mapped by name with their own crop/resize (``CameraConfig``). A policy that
+    reads ``environment_state`` (object state) gets it from a tracker (``objects``,
+    `ObjectsConfig`); without one it is refused when the session opens.
     """
 
     state: tuple[str, ...]
@@ -360,6 +408,7 @@ class RobotConfig:
     safeguard: SafeguardConfig = field(default_factory=SafeguardConfig)
     cameras: tuple[CameraConfig, ...] = ()
     observation: ObservationConfig | None = None  # None: the default preset for every arm
+    objects: ObjectsConfig | None = None  # object state from a tracker; None: no tracker
 
     def __post_init__(self) -> None:
         if not self.robot_id:
@@ -378,6 +427,26 @@ class RobotConfig:
             raise ConfigError(f"camera names must be unique, got {cams}")
         if self.observation is None:
             object.__setattr__(self, "observation", ObservationConfig.from_file(None, self.arm_names))
+        settings = self.safeguard.model_settings
+        if settings is not None and settings.scene_frame is not None:
+            if self.objects is None:
+                raise ConfigError(
+                    f"safeguard.settings: {self.safeguard.settings} needs a scene each step (scene frame "
+                    f"{settings.scene_frame!r}: object points from a tracker); add an objects section "
+                    "(docs/robot.md), or put its overrides without scene_match_m under safeguard.overrides"
+                )
+            try:
+                scene_of(self.objects.names, settings.scene_frame)
+            except ValueError as exc:
+                raise ConfigError(f"objects.names cannot make the scene settings need: {exc}") from None
+
+    def scene(self) -> Callable[[Observation], FloatArray] | None:
+        """The scene each step sends (from the tracker's values), None when the settings need none."""
+        settings = self.safeguard.model_settings
+        if settings is None or settings.scene_frame is None:
+            return None
+        assert self.objects is not None
+        return scene_of(self.objects.names, settings.scene_frame)
 
     @property
     def arm_names(self) -> tuple[str, ...]:
@@ -428,10 +497,13 @@ def config_from_mapping(data: Any, base_dir: Path | None = None) -> RobotConfig:
         if isinstance(settings, str) and not Path(settings).is_absolute():
             safeguard_raw = {**safeguard_raw, "settings": str(base_dir / settings)}
     safeguard = _build(SafeguardConfig, safeguard_raw, "safeguard")
+    objects_raw = data.pop("objects", None)
+    objects = None if objects_raw is None else _build(ObjectsConfig, objects_raw, "objects")
     return _build(
         RobotConfig,
         {
             **data,
+            "objects": objects,
             "arms": arms,
             "cameras": cameras,
             "control": control,

@@ -13,6 +13,8 @@ Hold (command the measured joints) happens when
 - any arm's feedback is older than ``feedback_timeout_ms``, or an arm reports a disabled motor
   or an error code (no observation is sent then: the policy must not act on a stale or faulty
   state; motors are never re-enabled automatically);
+- the loop reads object state from a tracker (``objects``) and has no estimate younger than its
+  ``max_age_ms`` (no observation is sent either: not where the objects used to be);
 - a respawn trajectory row is farther than ``respawn_tolerance_rad`` from the measured joints.
 The motors are never disabled (that drops the arm). The emergency stop is a separate, latched path.
 
@@ -96,6 +98,16 @@ class Camera(Protocol):
     def latest(self) -> ImageArray | None: ...
 
 
+class ObjectSource(Protocol):
+    """The tracker's newest estimate (`clients.robot.objects.ObjectStateReceiver`)."""
+
+    max_age_s: float
+
+    def latest(self, now: float | None = None) -> FloatArray | None: ...
+
+    def age_s(self, now: float | None = None) -> float | None: ...
+
+
 class Outcome(enum.Enum):
     ACT = "act"
     RESPAWN = "respawn"
@@ -112,6 +124,7 @@ class HoldReason(enum.Enum):
     NO_DECISION = "no_decision"
     STALE_DECISION = "stale_decision"
     INVALID_DECISION = "invalid_decision"
+    OBJECTS_LOST = "objects_lost"
     SAFEGUARD_HOLD = "safeguard_hold"
     RESPAWN_REJECTED = "respawn_rejected"
     COMMAND_FAILED = "command_failed"
@@ -158,7 +171,11 @@ class ControlLoop:
         layout: ObservationLayout | None = None,
         on_tick: Callable[[TickReport], None] | None = None,
         clock: Callable[[], float] = time.monotonic,
+        objects: ObjectSource | None = None,
     ) -> None:
+        """objects: the tracker whose estimate every observation carries as its
+        environment_state (what the decider sends of it is the decider's business); a tick
+        without a fresh one holds."""
         if not 1 <= len(arms) <= 2:
             raise ValueError(f"one or two arms, got {len(arms)}")
         self.arms = tuple(arms)
@@ -167,6 +184,7 @@ class ControlLoop:
         self._epoch = session_epoch
         self.config = config
         self._cameras = tuple(cameras)
+        self._objects = objects
         # Without a checked layout: every reading of every arm, frames as the cameras give them.
         self._layout = layout
         self._decision: Decision | None = None  # the decision this tick received in time
@@ -270,9 +288,22 @@ class ControlLoop:
             # Never re-enabled automatically: the cause may be the hardware e-stop button.
             return self._hold(feedback, None, HoldReason.ARM_FAULT, "; ".join(f for f in faults if f))
 
+        objects = None
+        if self._objects is not None:
+            objects = self._objects.latest(now)
+            if objects is None:
+                age = self._objects.age_s(now)
+                last = "none received yet" if age is None else f"the last is {age * 1000:.0f} ms old"
+                return self._hold(
+                    feedback,
+                    None,
+                    HoldReason.OBJECTS_LOST,
+                    f"no object estimate younger than {self._objects.max_age_s * 1000:.0f} ms ({last})",
+                )
+
         step = self._next_step
         self._next_step += 1
-        observation = self._observation(feedback, step)
+        observation = self._observation(feedback, step, objects)
         self._sent = observation
         decision, reason, detail = self._await_decision(observation)
         self._decision = decision
@@ -296,7 +327,9 @@ class ControlLoop:
     def _feedback(self) -> tuple[ArmFeedback, ...]:
         return tuple(arm.feedback() for arm in self.arms)
 
-    def _observation(self, feedback: Sequence[ArmFeedback], step: int) -> Observation:
+    def _observation(
+        self, feedback: Sequence[ArmFeedback], step: int, objects: FloatArray | None = None
+    ) -> Observation:
         layout = self._layout
         if layout is None:
             state = np.concatenate([fb.state_vector() for fb in feedback]).astype(np.float32)
@@ -309,7 +342,13 @@ class ControlLoop:
                 img = layout.image(cam.name, img)
             if img is not None:
                 images[cam.name] = img
-        return Observation(state=state, images=images, timestamp_ns=time.monotonic_ns(), step_index=step)
+        return Observation(
+            state=state,
+            environment_state=objects,
+            images=images,
+            timestamp_ns=time.monotonic_ns(),
+            step_index=step,
+        )
 
     def _await_decision(self, observation: Observation) -> tuple[Decision | None, HoldReason | None, str]:
         if self._inflight is not None and not self._inflight.done():

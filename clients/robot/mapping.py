@@ -103,10 +103,12 @@ def _bilinear_tables(
 @dataclass(frozen=True, slots=True)
 class ObservationLayout:
     """The checked mapping. state_index: (S,) indices into the arms' concatenated 21-value
-    feedback vectors; cameras: one transform per camera the policy reads."""
+    feedback vectors; cameras: one transform per camera the policy reads; environment_state:
+    whether the policy reads the tracker's values (``objects``) as its environment_state."""
 
     state_index: npt.NDArray[np.intp]
     cameras: dict[str, FrameTransform] = field(default_factory=dict)
+    environment_state: bool = False
 
     def state(self, feedback: Sequence[ArmFeedback]) -> FloatArray:
         full = np.concatenate([fb.state_vector() for fb in feedback])
@@ -183,11 +185,17 @@ def observation_layout(config: RobotConfig, policy: PolicyInputs) -> Observation
                 )
 
     if policy.environment_state_size:
-        problems.append(
-            f"the policy reads environment_state ({policy.environment_state_size} values of privileged "
-            "object state, which only a simulator has): a robot cannot provide it; use a policy "
-            "trained without environment_state"
-        )
+        if config.objects is None:
+            problems.append(
+                f"the policy reads environment_state ({policy.environment_state_size} values of object "
+                "state): add an objects section, the tracker that sends them (docs/robot.md), or use a "
+                "policy trained without environment_state"
+            )
+        elif len(config.objects.names) != policy.environment_state_size:
+            problems.append(
+                f"the policy reads {policy.environment_state_size} environment_state values, "
+                f"objects.names lists {len(config.objects.names)} {_short(config.objects.names)}"
+            )
 
     configured = {c.name: c for c in config.cameras}
     wanted = {name: (h, w) for name, h, w in policy.cameras}
@@ -221,4 +229,8 @@ def observation_layout(config: RobotConfig, policy: PolicyInputs) -> Observation
             f"robot.yaml does not match policy {policy.policy_id or '(default)'} "
             f"({policy.digest[:12]}): " + "; ".join(problems)
         )
-    return ObservationLayout(np.asarray([readings[n] for n in mapped], dtype=np.intp), transforms)
+    return ObservationLayout(
+        np.asarray([readings[n] for n in mapped], dtype=np.intp),
+        transforms,
+        policy.environment_state_size > 0,
+    )

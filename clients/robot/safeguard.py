@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import grpc
 import numpy as np
+import numpy.typing as npt
 
 from clients.robot.control import Decision, DecisionKind
 from clients.robot.mapping import PolicyInputs
@@ -29,6 +30,8 @@ from services.common.convert import encode_config_override
 from services.common.tensors import decode_tensor, encode_tensor
 
 log = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float32]
 
 # Left for the reply to travel back: the server's budget is the call deadline minus this.
 NETWORK_MARGIN_S = 0.003
@@ -74,9 +77,16 @@ def policy_inputs_from_proto(msg: inf_pb2.PolicyInfo) -> PolicyInputs:
     )
 
 
-def observation_to_proto(observation: Observation) -> types_pb2.Observation:
+def observation_to_proto(
+    observation: Observation, *, environment_state: bool = False
+) -> types_pb2.Observation:
+    """The wire observation; environment_state: include the observation's (the policy reads it)."""
     msg = types_pb2.Observation(timestamp_ns=observation.timestamp_ns, step_index=observation.step_index)
     encode_tensor(np.asarray(observation.state, dtype=np.float32), out=msg.state)
+    if environment_state:
+        if observation.environment_state is None:
+            raise SafeguardError("the policy reads environment_state and the observation has none")
+        encode_tensor(np.asarray(observation.environment_state, dtype=np.float32), out=msg.environment_state)
     for name, image in observation.images.items():
         h, w, _ = image.shape
         msg.images.append(
@@ -152,7 +162,18 @@ class SafeguardClient:
         self._metadata = auth_metadata(token)
         self._action_dim = action_dim
         self._include_prediction = include_prediction
+        self._environment_state = False
+        self._scene: Callable[[Observation], FloatArray] | None = None
         self.session: Session | None = None
+
+    def set_step_inputs(
+        self, *, environment_state: bool = False, scene: Callable[[Observation], FloatArray] | None = None
+    ) -> None:
+        """What each Step sends beyond the state and images, from the observation's
+        environment_state (a tracker's values): that vector itself (the policy reads it), and/or
+        ``scene(observation)`` as ``StepRequest.scene`` (settings with a scene frame)."""
+        self._environment_state = environment_state
+        self._scene = scene
 
     def open_session(
         self,
@@ -207,10 +228,12 @@ class SafeguardClient:
         budget_ms = max(1, int((deadline_s - NETWORK_MARGIN_S) * 1000))
         request = sg.StepRequest(
             session_id=self.session.session_id,
-            observation=observation_to_proto(observation),
+            observation=observation_to_proto(observation, environment_state=self._environment_state),
             deadline_ms=budget_ms,
             include_prediction=self._include_prediction,
         )
+        if self._scene is not None:
+            encode_tensor(self._scene(observation), out=request.scene)
         try:
             resp = self._stub.Step(request, timeout=deadline_s, metadata=self._metadata)
         except grpc.RpcError as exc:

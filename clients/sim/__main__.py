@@ -38,8 +38,8 @@ from clients.sim.link import LinkError, SafeguardLink, SessionRefs
 from clients.sim.runner import EpisodeRecord, RunOptions, policy_mismatch, run_episode
 from rewind.api.v1 import inference_service_pb2 as inf_pb2
 from rewind.api.v1 import types_pb2
-from rewind.eval.success import scene_points
 from rewind.model_settings import ModelSettings
+from rewind.scene import scene_points
 from rewind.sim import TASKS, TaskEnv, TaskSpec, make_env
 
 if TYPE_CHECKING:

@@ -118,7 +118,7 @@ def _detector_bits(names: str) -> int:
 class RunOptions:
     """cameras: the camera images to send (the policy's; the sim may render more), None: all.
     scene: the scene each step passes (StepRequest.scene) from the observation, for a session
-    with scene_match_m (`rewind.eval.success.scene_points`); None passes none."""
+    with scene_match_m (`rewind.scene.scene_points`); None passes none."""
 
     realtime: bool = True
     deadline_ms: int = 30

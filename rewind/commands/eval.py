@@ -444,7 +444,8 @@ def _arm_rates(  # type: ignore[no-untyped-def]
     """Safeguarded episodes, one per seed, on one condition (perturbation or None); with
     ``scene_frame``, each step passes the environment state's points in that frame as its scene."""
     from rewind.eval.records import make_env_for
-    from rewind.eval.success import run_safeguarded, scene_points
+    from rewind.eval.success import run_safeguarded
+    from rewind.scene import scene_points
 
     env = make_env_for(task, policy, perturbation)
     scene = None if scene_frame is None else scene_points(env.spec.env_state_names, scene_frame)

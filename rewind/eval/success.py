@@ -19,7 +19,6 @@ import numpy.typing as npt
 from rewind.conformal import Calibration
 from rewind.ensembler import TemporalEnsembler
 from rewind.eval.metrics import wilson_interval
-from rewind.model_settings import SCENE_FRAMES
 from rewind.observation import Observation
 from rewind.policies.base import ChunkPolicy
 from rewind.policies.rollout import RolloutEnv, run_episode
@@ -67,70 +66,6 @@ class SafeguardEpisode:
     @property
     def held(self) -> bool:
         return bool((self.kinds == DecisionKind.HOLD).any())
-
-
-_QUAT = ("_qw", "_qx", "_qy", "_qz")
-
-
-def scene_points(names: Sequence[str], frame: str = "world") -> Callable[[Observation], F32]:
-    """A function from an observation to its scene, for ``SafeguardConfig.scene_match_m``: the
-    points (in metres) of the task's privileged environment state (``environment_state``, named
-    by ``names``, the sim's ``env_state_names``), as a (3P,) float32 vector.
-
-    Each ``<name>_x, _y[, _z]`` group is a point (a fixture without z at height 0); orientations
-    (``_qw`` ... ``_qz``) are left out; any other value is a prismatic joint's coordinate in
-    metres (``drawer_opening``), a point ``(value, 0, 0)``: how far the part it moves (the
-    drawer's handle) has slid. frame: ``world``, the positions as observed; ``fixture``, the
-    objects' positions relative to the moving part of an articulated fixture where the task has
-    one (the drawer: the cabinet's xy minus the opening along x, the drawer sliding along -x of
-    its cabinet), so an object riding in the drawer stays where it was when the drawer moves
-    (its own point still records the move). Without such a fixture both frames are the same.
-    ``objects``: as ``fixture``, but the objects' points alone (no fixture, no joint): the
-    drawer's own opening, which the robot changes as it closes it, is not compared.
-    """
-    if frame not in SCENE_FRAMES:
-        raise ValueError(f"unknown scene frame {frame!r}: {', '.join(SCENE_FRAMES)}")
-    index = {n: i for i, n in enumerate(names)}
-    used: set[str] = set()
-    points: list[tuple[int, int, int | None]] = []  # (x, y, z or None) indices
-    objects: list[int] = []  # the points that are objects (with a z)
-    for n in names:
-        if n.endswith("_x") and n[:-2] + "_y" in index:
-            stem = n[:-2]
-            z = index.get(stem + "_z")
-            if z is not None:
-                objects.append(len(points))
-            points.append((index[n], index[stem + "_y"], z))
-            used |= {n, stem + "_y"} | ({stem + "_z"} if z is not None else set())
-    joints = [index[n] for n in names if n not in used and not n.endswith(_QUAT)]
-    if frame == "objects":
-        points, joints = [points[j] for j in objects], []
-        objects = list(range(len(points)))
-    drawer = None
-    if frame != "world" and {"drawer_opening", "cabinet_x", "cabinet_y"} <= index.keys():
-        drawer = (index["drawer_opening"], index["cabinet_x"], index["cabinet_y"])
-    n_points = len(points) + len(joints)
-    if n_points == 0:
-        raise ValueError(f"no positions among the environment state names {tuple(names)}")
-
-    def scene(obs: Observation) -> F32:
-        e = obs.environment_state
-        if e is None:
-            raise ValueError("the observation has no environment state")
-        out = np.zeros((n_points, 3), np.float32)
-        for j, (x, y, z) in enumerate(points):
-            out[j, 0], out[j, 1] = e[x], e[y]
-            if z is not None:
-                out[j, 2] = e[z]
-        for j, i in enumerate(joints):
-            out[len(points) + j, 0] = e[i]
-        if drawer is not None:
-            opening, cx, cy = (float(e[i]) for i in drawer)
-            origin = np.array([cx - opening, cy, 0.0], np.float32)
-            out[objects] -= origin
-        return out.reshape(-1)
-
-    return scene
 
 
 def run_safeguarded(

@@ -8,9 +8,9 @@ import pytest
 
 from rewind.conformal import Calibration
 from rewind.detectors import Detector, DetectorSet, DetectorThreshold
-from rewind.eval.success import scene_points
 from rewind.observation import Observation
 from rewind.safeguard import DecisionKind, RespawnTarget, SafeguardConfig, SafeguardSession
+from rewind.scene import scene_points
 from rewind.sim.tasks import Drawer
 from rewind.slots import SlotTracker
 from rewind.templates import CheckpointDB

@@ -78,7 +78,7 @@ def test_a_policy_that_needs_environment_state_is_refused(tmp_path, caplog):
     assert rc == 2
     (error,) = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
     assert "the policy reads environment_state (9 values" in error
-    assert "a robot cannot provide it" in error
+    assert "add an objects section, the tracker that sends them" in error
     assert not [r for r in caplog.records if "stopped after" in r.getMessage()]
 
 
