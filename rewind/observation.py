@@ -38,7 +38,7 @@ class Observation:
 
     state: (S,) float32, proprioception in the LeRobot ``observation.state`` layout
         (per arm: 6 joint positions [rad], gripper opening [m], 7 velocities, 7 efforts).
-    environment_state: (E,) float32 privileged object state (sim only), or None.
+    environment_state: (E,) float32 object state (the sim's, or a tracker's on a robot), or None.
     images: camera name -> (H, W, 3) uint8 RGB, possibly empty.
     timestamp_ns: capture time on the producer's monotonic clock.
     step_index: 0-based control step within the episode.

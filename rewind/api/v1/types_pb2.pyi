@@ -175,7 +175,9 @@ class Observation(_message.Message):
 
     @_builtins.property
     def environment_state(self) -> Global___Tensor:
-        """(E,) float32 privileged object state (simulation only); absent on a real robot."""
+        """(E,) float32 object state: the simulator's, or on a robot a tracker's estimate
+        (robot.yaml objects); absent when the policy does not read it.
+        """
 
     @_builtins.property
     def images(self) -> _containers.RepeatedCompositeFieldContainer[Global___Image]: ...
