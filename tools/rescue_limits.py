@@ -37,6 +37,11 @@ alone, in the drawer's frame (the drawer's opening not compared). ``--first-seed
 the start pose (the product default's detectors) beside the ``oracle`` target, per paper-protocol
 perturbation, kept under its own key.
 
+``oracle_time`` -- does the episode's step limit stop the oracle's rescues? The ``oracle`` target
+per paper-protocol perturbation, as evaluated and with twice the task's step limit: what the
+start-pose respawn rescues when neither detection nor time is in the way; beside it the plain
+policy on the same seeds undisturbed (``plain_unperturbed``): how often a fresh attempt succeeds.
+
 ``trace`` -- what did the detectors see when a perturbation fired? Per episode of one
 paper-protocol perturbation (``--perturbation``) under the product default: the change gate for
 15 steps from the fire, the change score for 8, and how many steps later which detector alarmed.
@@ -48,6 +53,7 @@ paper-protocol perturbation (``--perturbation``) under the product default: the 
     .venv/bin/python tools/rescue_limits.py targets --model drawer/act --episodes 16 \
         --targets start ladder scene scene_world
     .venv/bin/python tools/rescue_limits.py oracle --model pick_place/act_fm --episodes 20
+    .venv/bin/python tools/rescue_limits.py oracle_time --model pick_place/act --episodes 20
     .venv/bin/python tools/rescue_limits.py trace --model pick_place/act_fm --episodes 20 --perturbation nudge_cube
 """
 
@@ -464,9 +470,53 @@ def trace(args: argparse.Namespace) -> dict[str, object]:
     return {"perturbation": pert, "thresholds": thresholds, "episodes": episodes}
 
 
+def oracle_time(args: argparse.Namespace) -> dict[str, object]:
+    from rewind.eval.records import RolloutSet, make_env_for, rollouts
+    from rewind.eval.success import run_oracle_respawn
+    from rewind.safeguard import SafeguardConfig
+    from rewind.sim.perturbations import suite_perturbation
+    from rewind.sim.tasks import TASK_TYPES
+
+    if args.first_seed < TUNE_SEEDS:
+        raise SystemExit(f"--first-seed must be a tuning seed (>= {TUNE_SEEDS})")
+    console, task, _pdir, policy = _shipped(args)
+    seeds = list(range(args.first_seed, args.first_seed + args.episodes))
+    by_pert: dict[str, list[int]] = {}
+    for s in seeds:
+        by_pert.setdefault(suite_perturbation(task, "paper", s), []).append(s)
+    task_type = TASK_TYPES[task]
+    base_limit = task_type.max_steps
+    out: dict[str, object] = {"seeds": [seeds[0], seeds[-1]], "step_limit": base_limit, "delay_steps": ORACLE_DELAY_STEPS,
+                              "perturbations": {}}  # fmt: skip
+    fresh = {
+        r.meta.seed: r.meta.success
+        for r in rollouts(policy, task, RolloutSet(args.work, policy.spec.digest, None, "tune"), seeds)
+    }
+    for pert, ss in by_pert.items():
+        row: dict[str, object] = {"seeds": ss, "plain_unperturbed": sum(fresh[s] for s in ss)}
+        for name, factor in (("as_evaluated", 1), ("twice_the_limit", 2)):
+            task_type.max_steps = base_limit * factor
+            env = make_env_for(task, policy, pert)
+            try:
+                hits = [
+                    run_oracle_respawn(
+                        env, policy, SafeguardConfig(), seed=s, max_steps=env.spec.max_steps,
+                        delay_steps=ORACLE_DELAY_STEPS,
+                    )[0]
+                    for s in ss
+                ]  # fmt: skip
+            finally:
+                env.close()
+                task_type.max_steps = base_limit
+            row[name] = {"success": sum(hits), "succeeded": [s for s, ok in zip(ss, hits, strict=True) if ok]}
+            console.print(f"{args.model} {pert} oracle, {name}: {sum(hits)} of {len(ss)}")
+        out["perturbations"][pert] = row  # type: ignore[index]
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("part", choices=("retry", "gate", "modes", "targets", "oracle", "trace"))
+    p.add_argument("part", choices=("retry", "gate", "modes", "targets", "oracle", "oracle_time", "trace"))
     p.add_argument("--model", default="pick_place/act", help="<task>/<name> under rewind/artifacts")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--latent-scale", type=float, default=1.0, help="retry: std of the redrawn latent")
@@ -498,6 +548,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "modes": modes,
         "targets": targets,
         "oracle": targets,
+        "oracle_time": oracle_time,
         "trace": trace,
     }
     result = parts[args.part](args)

@@ -253,6 +253,7 @@ def test_rescue_limits_tool_measures_retries_and_the_gate(dirs: tuple[Path, Path
         ["modes", "--episodes", "2", "--n-execute", "25"],
         ["targets", "--episodes", "2", "--targets", "start", "ladder", "scene", "oracle"],
         ["oracle", "--episodes", "2"],
+        ["oracle_time", "--episodes", "2"],
         ["trace", "--episodes", "2", "--perturbation", "nudge_cube"],
     ):
         subprocess.run(
@@ -290,6 +291,14 @@ def test_rescue_limits_tool_measures_retries_and_the_gate(dirs: tuple[Path, Path
     oracle = doc["oracle"]["perturbations"]
     assert {k: set(v) for k, v in oracle.items()} == {k: {"seeds", "plain", "start", "oracle"} for k in per}
     assert {k: v["oracle"] for k, v in oracle.items()} == {k: v["oracle"] for k, v in per.items()}
+    # the oracle with twice the step limit: the same seeds, as evaluated matching the oracle part
+    timed = doc["oracle_time"]
+    assert timed["step_limit"] == 300
+    for k, row in timed["perturbations"].items():
+        assert row["seeds"] == per[k]["seeds"]
+        assert row["as_evaluated"]["success"] == per[k]["oracle"]["success"]
+        assert 0 <= row["twice_the_limit"]["success"] <= len(row["seeds"])
+        assert 0 <= row["plain_unperturbed"] <= len(row["seeds"])
     # the trace: the one nudge_cube seed of the two, what the detectors saw from its fire on
     tr = doc["trace"]
     assert tr["perturbation"] == "nudge_cube"
