@@ -152,6 +152,11 @@ class SafeguardConfig:
     control_hz: control rate; converts the *_s durations to steps.
     peak_gap_s: Delta_peak in seconds (the paper: 30 steps at 30 Hz).
     max_joint_speed_rad_s, max_gripper_speed_m_s: respawn trajectory speed limits.
+    respawn_settle_s: after the trajectory's last row, the target is commanded this long more
+        before the policy resumes, so the arm comes to rest there (the speed-limited line ends
+        with the arm still moving: its measured joints lag the last row, and its velocities and
+        efforts are not those of a start). Part of the RESPAWN trajectory (more rows, all the
+        target). 0: the policy resumes on the step after the last row, as in the paper.
     gripper_dims: action indices that are grippers; None = Piper layout (index 6 of each 7-dim arm).
     cooldown_s: after a respawn trajectory, flagged failures do not respawn again for this long
         (0, the default, is Algorithm 1: every flagged failure acts).
@@ -213,6 +218,7 @@ class SafeguardConfig:
     peak_gap_s: float = 1.0
     max_joint_speed_rad_s: float = 0.5
     max_gripper_speed_m_s: float = 0.05
+    respawn_settle_s: float = 0.0
     gripper_dims: tuple[int, ...] | None = None
     cooldown_s: float = 0.0
     execution: Aggregation = Aggregation.ENSEMBLE
@@ -243,7 +249,7 @@ class SafeguardConfig:
         base: dict[str, object] = {
             "control_hz": control_hz, "respawn_target": RespawnTarget.LATEST_PEAKED, "valid_targets_only": False,
             "forget_later_slots": False, "max_respawns": 0, "cooldown_s": 0.0, "no_peak_policy": NoPeakPolicy.ACT,
-            "retry_n_execute": 0,
+            "retry_n_execute": 0, "respawn_settle_s": 0.0,
         }  # fmt: skip
         base.update(kw)
         return cls(**base)  # type: ignore[arg-type]
@@ -262,7 +268,7 @@ class SafeguardConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be finite and > 0, got {v}")
-        for name in ("peak_gap_s", "cooldown_s"):
+        for name in ("peak_gap_s", "cooldown_s", "respawn_settle_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
@@ -273,7 +279,7 @@ class SafeguardConfig:
             object.__setattr__(self, "scene_match_m", v)
         if not (math.isfinite(self.max_respawn_s) and self.max_respawn_s > 0):
             raise ValueError(f"max_respawn_s must be finite and > 0, got {self.max_respawn_s}")
-        for name in ("peak_gap_s", "cooldown_s", "ladder_window_s", "max_respawn_s"):
+        for name in ("peak_gap_s", "cooldown_s", "ladder_window_s", "max_respawn_s", "respawn_settle_s"):
             # round(inf) raises and the state packs step counts as int32: refuse here, not mid-episode.
             if getattr(self, name) * self.control_hz >= _MAX_STEPS:
                 raise ValueError(
@@ -306,6 +312,10 @@ class SafeguardConfig:
         return round(self.cooldown_s * self.control_hz)
 
     @property
+    def settle_steps(self) -> int:
+        return round(self.respawn_settle_s * self.control_hz)
+
+    @property
     def ladder_window_steps(self) -> int:
         return round(self.ladder_window_s * self.control_hz)
 
@@ -334,6 +344,7 @@ _BOOL_WORDS = {"true": True, "1": True, "yes": True, "false": False, "0": False,
 _FLOAT_FIELDS = {
     "control_hz", "peak_gap_s", "max_joint_speed_rad_s", "max_gripper_speed_m_s", "cooldown_s",
     "verify_min_similarity", "gripper_open_min_m", "ladder_window_s", "retry_jitter_rad", "max_respawn_s",
+    "respawn_settle_s",
 }  # fmt: skip
 _INT_FIELDS = {"n_execute", "max_respawns", "alarm_from_step", "retry_n_execute"}
 
@@ -412,16 +423,18 @@ def plan_trajectory(start: F32, target: F32, max_step: F64) -> F32:
     return line_trajectory(start, target, int(n))
 
 
-def line_trajectory(start: F32, target: F32, n: int) -> F32:
-    """(n, D) float32: ``n`` evenly spaced rows from one step past ``start`` to exactly ``target``.
+def line_trajectory(start: F32, target: F32, n: int, settle: int = 0) -> F32:
+    """(n + settle, D) float32: ``n`` evenly spaced rows from one step past ``start`` to exactly
+    ``target``, then ``settle`` more rows of ``target`` (the arm comes to rest there).
 
-    The session keeps only the two ends and ``n`` in its state and rebuilds the rows from them,
-    bit for bit.
+    The session keeps only the two ends and the row count in its state and rebuilds the rows
+    from them (the settle rows from its config), bit for bit.
     """
     delta = target.astype(np.float64) - start.astype(np.float64)
     frac = np.arange(1, n + 1, dtype=np.float64)[:, None] / n
-    traj = (start.astype(np.float64) + frac * delta).astype(np.float32)
-    traj[-1] = target
+    traj = np.empty((n + settle, target.shape[0]), dtype=np.float32)
+    traj[:n] = start.astype(np.float64) + frac * delta
+    traj[n - 1 :] = target
     return traj
 
 
@@ -961,7 +974,7 @@ class SafeguardSession:
                 DecisionKind.HOLD, self._hold_pos, tide, t, sims, None, f"{why}; {self._hold_reason()}",
                 threshold, True, *extra,
             )  # fmt: skip
-        traj = line_trajectory(origin, target, int(n))
+        traj = line_trajectory(origin, target, int(n), self.config.settle_steps)
         reason = (
             f"{why}; respawn to {'slot ' + str(k) + ' ' if k >= 0 else ''}{name!r} in {traj.shape[0]} steps"
         )
@@ -1105,6 +1118,7 @@ class SafeguardSession:
                 raise ValueError(f"session state too short ({len(view)} bytes)")
             replay, plan_pos = _RETRY.unpack_from(view, off)
             off += _RETRY.size
+        settle = self.config.settle_steps  # the trajectory's last rows: its target, held
         expected = (
             off + 8 * k * d + (4 * s + 8 * s + 4 * s * d) + 16 * d
             + 4 * fd + 8 * g + (4 * k * d if replay else 0) + _CRC.size
@@ -1122,8 +1136,8 @@ class SafeguardSession:
             raise ValueError(f"session state is {len(view)} bytes, expected {expected}")
         if not (
             0 <= phase <= 2 and 0 <= hold <= 4 and traj_pos <= traj_len and step_index >= 0
-            and 0 <= stage < max(1, s) and traj_len <= self.config.max_respawn_steps
-            and replay in (0, 1) and 0 <= plan_pos <= k
+            and 0 <= stage < max(1, s) and traj_len <= self.config.max_respawn_steps + settle
+            and (traj_len == 0 or traj_len > settle) and replay in (0, 1) and 0 <= plan_pos <= k
         ):  # fmt: skip
             raise ValueError("session state fields out of range")
         plan, off = _take(view, off, "<f8", (k, d))
@@ -1161,7 +1175,7 @@ class SafeguardSession:
         self._hold = _Hold(hold)
         self._traj_from[...] = traj_from
         self._traj = (
-            line_trajectory(self._traj_from, traj_to.astype(np.float32), traj_len)
+            line_trajectory(self._traj_from, traj_to.astype(np.float32), traj_len - settle, settle)
             if traj_len
             else np.zeros((0, d), dtype=np.float32)
         )

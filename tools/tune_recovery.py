@@ -2,8 +2,8 @@
 
 Two parts: which detectors (balanced accuracy of every subset on unperturbed tuning rollouts),
 and which variant of the default (respawn target, change gate, per-stage scales, retry jitter,
-the grip detector left out or given the change score's longer gate window) rescues most, per
-condition.
+the grip detector left out or given the change score's longer gate window, the arm settled at
+the respawn target before the policy resumes) rescues most, per condition.
 
 These seeds are never used to calibrate, fit baselines or evaluate (`rewind.eval.records`): this
 script is where the default's choices (respawn target, detector set) were measured, and it writes
@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 TUNE_SEEDS = 500_000
+SETTLE_S = 1 / 3  # the ``settle`` variant's SafeguardConfig.respawn_settle_s (10 steps at 30 Hz)
 
 
 def main() -> int:
@@ -179,6 +180,9 @@ def main() -> int:
         # where the checkpoint saw them (`SafeguardConfig.scene_match_m`; the scene from the
         # environment state, `rewind.scene.scene_points` in the ``objects`` frame).
         "scene_objects": (lambda: cal, {"respawn_target": "ladder", "scene_match_m": 0.035}),
+        # After the respawn trajectory, its target held 10 steps (1/3 s at 30 Hz) before the policy
+        # resumes: the speed-limited line ends with the arm still moving, far from a start's state.
+        "settle": (lambda: cal, {"respawn_settle_s": SETTLE_S}),
     }
     scene_frames = {"scene_objects": "objects"}
     if "grip" in names:  # the grip detector left out, or with the change score's longer gate window

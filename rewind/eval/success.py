@@ -150,7 +150,7 @@ def run_oracle_respawn(
 
     The plain policy runs with temporal ensembling; ``delay_steps`` after the sim reports the
     perturbation, the arm returns to the episode's start pose along the session's speed-limited
-    trajectory (``plan_trajectory``), the stale plan is dropped and the policy resumes, as a
+    trajectory (``plan_trajectory``, then the config's settle rows), the stale plan is dropped and the policy resumes, as a
     start-pose respawn of `SafeguardSession` does. Returns (success, respawned). An upper bound
     on what a detector can buy with start-pose respawns: it separates "the detector did not
     fire" from "the respawn did not help".
@@ -168,7 +168,7 @@ def run_oracle_respawn(
     for t in range(max_steps):
         position = obs.state[pos_idx].astype(np.float32)
         if fired_at is not None and not respawned and t >= fired_at + delay_steps:
-            trajectory = list(plan_trajectory(position, start, max_step))
+            trajectory = list(plan_trajectory(position, start, max_step)) + [start] * config.settle_steps
             respawned = True
         if trajectory:
             action = trajectory.pop(0)

@@ -265,6 +265,37 @@ def test_state_keeps_a_trajectory_as_its_ends_and_rebuilds_it_exactly() -> None:
     np.testing.assert_array_equal(np.array(rows), traj)  # bit for bit the planned rows
 
 
+def test_respawn_settle_holds_the_target_before_the_policy_resumes() -> None:
+    settled = CFG.with_overrides({"respawn_settle_s": "0.3"})  # 3 steps at 10 Hz
+    assert (settled.settle_steps, CFG.settle_steps, SafeguardConfig.paper().settle_steps) == (3, 0, 0)
+    plain, s = SafeguardSession(CFG, cal(), db()), SafeguardSession(settled, cal(), db())
+    target = np.array([2.0, -1.0, 0.05], np.float32)
+    for session in (plain, s):
+        for t in range(5):
+            session.step(const(0.1 * t), FA if t == 0 else FB if t == 1 else (FA + FB), ZERO + 0.1 * t)
+    line = plain.step(const(5.0), FA + FB, target).respawn
+    d = s.step(const(5.0), FA + FB, target)
+    assert d.respawn is not None
+    assert line is not None
+    traj, n = d.respawn.trajectory, line.trajectory.shape[0]
+    assert traj.shape[0] == n + 3
+    np.testing.assert_array_equal(traj[:n], line.trajectory)  # the same line, then the target held
+    np.testing.assert_array_equal(traj[n:], np.repeat(traj[n - 1 : n], 3, axis=0))
+    rows = [d.action]
+    while len(rows) < traj.shape[0]:  # the state round trip rebuilds the settle rows too
+        restored = SafeguardSession(settled, cal(), db())
+        restored.load_bytes(s.to_bytes())
+        a, b = s.step(None, None, rows[-1]), restored.step(None, None, rows[-1])
+        assert a.kind is DecisionKind.RESPAWN
+        np.testing.assert_array_equal(a.action, b.action)
+        rows.append(a.action)
+    np.testing.assert_array_equal(np.array(rows), traj)
+    assert s.needs_chunk
+    assert s.step(const(0.0), FA + FB, rows[-1]).kind is DecisionKind.ACT  # then the policy again
+    with pytest.raises(ValueError, match="respawn_settle_s must be finite and >= 0"):
+        SafeguardConfig(respawn_settle_s=-0.1)
+
+
 @pytest.mark.parametrize("key", ["peak_gap_s", "cooldown_s", "ladder_window_s", "max_respawn_s"])
 def test_durations_that_overflow_the_step_counters_are_refused(key: str) -> None:
     with pytest.raises(ValueError, match=key):
