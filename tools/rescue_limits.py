@@ -42,6 +42,10 @@ per paper-protocol perturbation, as evaluated and with twice the task's step lim
 start-pose respawn rescues when neither detection nor time is in the way; beside it the plain
 policy on the same seeds undisturbed (``plain_unperturbed``): how often a fresh attempt succeeds.
 
+``oracle_settle`` -- the ``oracle`` target with the arm settled at the start pose before the
+policy resumes (``SafeguardConfig.respawn_settle_s`` 1/3 s): does the state the arm arrives in,
+still moving, cost the fresh attempt? Compare with ``oracle``'s as-evaluated column.
+
 ``trace`` -- what did the detectors see when a perturbation fired? Per episode of one
 paper-protocol perturbation (``--perturbation``) under the product default: the change gate for
 15 steps from the fire, the change score for 8, and how many steps later which detector alarmed.
@@ -54,6 +58,7 @@ paper-protocol perturbation (``--perturbation``) under the product default: the 
         --targets start ladder scene scene_world
     .venv/bin/python tools/rescue_limits.py oracle --model pick_place/act_fm --episodes 20
     .venv/bin/python tools/rescue_limits.py oracle_time --model pick_place/act --episodes 20
+    .venv/bin/python tools/rescue_limits.py oracle_settle --model handover/act --episodes 20
     .venv/bin/python tools/rescue_limits.py trace --model pick_place/act_fm --episodes 20 --perturbation nudge_cube
 """
 
@@ -470,6 +475,45 @@ def trace(args: argparse.Namespace) -> dict[str, object]:
     return {"perturbation": pert, "thresholds": thresholds, "episodes": episodes}
 
 
+SETTLE_S = 1 / 3  # oracle_settle's respawn_settle_s: 10 steps at 30 Hz
+
+
+def oracle_settle(args: argparse.Namespace) -> dict[str, object]:
+    from rewind.eval.records import make_env_for
+    from rewind.eval.success import run_oracle_respawn
+    from rewind.safeguard import SafeguardConfig
+    from rewind.sim.perturbations import suite_perturbation
+
+    if args.first_seed < TUNE_SEEDS:
+        raise SystemExit(f"--first-seed must be a tuning seed (>= {TUNE_SEEDS})")
+    console, task, _pdir, policy = _shipped(args)
+    seeds = list(range(args.first_seed, args.first_seed + args.episodes))
+    by_pert: dict[str, list[int]] = {}
+    for s in seeds:
+        by_pert.setdefault(suite_perturbation(task, "paper", s), []).append(s)
+    config = SafeguardConfig(control_hz=policy.spec.control_hz, respawn_settle_s=SETTLE_S)
+    out: dict[str, object] = {
+        "seeds": [seeds[0], seeds[-1]], "delay_steps": ORACLE_DELAY_STEPS, "respawn_settle_s": SETTLE_S,
+        "settle_steps": config.settle_steps, "perturbations": {},
+    }  # fmt: skip
+    for pert, ss in by_pert.items():
+        env = make_env_for(task, policy, pert)
+        try:
+            hits = [
+                run_oracle_respawn(
+                    env, policy, config, seed=s, max_steps=env.spec.max_steps, delay_steps=ORACLE_DELAY_STEPS
+                )[0]
+                for s in ss
+            ]
+        finally:
+            env.close()
+        out["perturbations"][pert] = {  # type: ignore[index]
+            "seeds": ss, "success": sum(hits), "succeeded": [s for s, ok in zip(ss, hits, strict=True) if ok],
+        }  # fmt: skip
+        console.print(f"{args.model} {pert} oracle, settled: {sum(hits)} of {len(ss)}")
+    return out
+
+
 def oracle_time(args: argparse.Namespace) -> dict[str, object]:
     from rewind.eval.records import RolloutSet, make_env_for, rollouts
     from rewind.eval.success import run_oracle_respawn
@@ -516,7 +560,10 @@ def oracle_time(args: argparse.Namespace) -> dict[str, object]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("part", choices=("retry", "gate", "modes", "targets", "oracle", "oracle_time", "trace"))
+    p.add_argument(
+        "part",
+        choices=("retry", "gate", "modes", "targets", "oracle", "oracle_time", "oracle_settle", "trace"),
+    )
     p.add_argument("--model", default="pick_place/act", help="<task>/<name> under rewind/artifacts")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--latent-scale", type=float, default=1.0, help="retry: std of the redrawn latent")
@@ -549,6 +596,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "targets": targets,
         "oracle": targets,
         "oracle_time": oracle_time,
+        "oracle_settle": oracle_settle,
         "trace": trace,
     }
     result = parts[args.part](args)

@@ -254,6 +254,7 @@ def test_rescue_limits_tool_measures_retries_and_the_gate(dirs: tuple[Path, Path
         ["targets", "--episodes", "2", "--targets", "start", "ladder", "scene", "oracle"],
         ["oracle", "--episodes", "2"],
         ["oracle_time", "--episodes", "2"],
+        ["oracle_settle", "--episodes", "2"],
         ["trace", "--episodes", "2", "--perturbation", "nudge_cube"],
     ):
         subprocess.run(
@@ -299,6 +300,12 @@ def test_rescue_limits_tool_measures_retries_and_the_gate(dirs: tuple[Path, Path
         assert row["as_evaluated"]["success"] == per[k]["oracle"]["success"]
         assert 0 <= row["twice_the_limit"]["success"] <= len(row["seeds"])
         assert 0 <= row["plain_unperturbed"] <= len(row["seeds"])
+    # the oracle with the arm settled at the start pose: the same seeds, 10 settle steps
+    settled = doc["oracle_settle"]
+    assert settled["settle_steps"] == 10
+    assert {k: v["seeds"] for k, v in settled["perturbations"].items()} == {
+        k: v["seeds"] for k, v in per.items()
+    }
     # the trace: the one nudge_cube seed of the two, what the detectors saw from its fire on
     tr = doc["trace"]
     assert tr["perturbation"] == "nudge_cube"
