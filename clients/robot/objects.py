@@ -185,3 +185,74 @@ class ObjectStateReceiver:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m clients.robot.objects``: send fixed estimates at a rate, or listen and print.
+
+    A stand-in tracker for a dry run (``--simulate``) of a policy that reads environment_state, and
+    a way to see what a real tracker sends before the robot runs on it.
+    """
+    import argparse
+    import sys
+
+    p = argparse.ArgumentParser(
+        prog="python -m clients.robot.objects",
+        description="send fixed object estimates, or listen and print them",
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+    send = sub.add_parser("send", help="send the same estimate at --rate Hz until interrupted")
+    send.add_argument("--to", required=True, help="host:port, robot.yaml's objects.listen")
+    send.add_argument("--values", required=True, help="comma-separated floats, in objects.names order")
+    send.add_argument("--rate", type=float, default=30.0, help="estimates per second (default 30)")
+    send.add_argument("--count", type=int, default=0, help="stop after this many (0: until interrupted)")
+    listen = sub.add_parser("listen", help="print the estimates arriving at an address")
+    listen.add_argument("--at", required=True, help="host:port to listen on")
+    listen.add_argument("--size", type=int, required=True, help="values per estimate")
+    listen.add_argument("--count", type=int, default=10, help="stop after this many (default 10)")
+    args = p.parse_args(argv)
+
+    def address(text: str) -> tuple[str, int]:
+        host, sep, port = text.rpartition(":")
+        if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+            raise ValueError(f"not host:port: {text!r}")
+        return host, int(port)
+
+    try:
+        if args.command == "send":
+            to = address(args.to)
+            try:
+                values = [float(v) for v in args.values.split(",")]
+            except ValueError:
+                raise ValueError(f"--values must be comma-separated numbers, got {args.values!r}") from None
+            if not all(math.isfinite(v) for v in values):
+                raise ValueError("--values must be finite")
+            if not (math.isfinite(args.rate) and args.rate > 0):
+                raise ValueError(f"--rate must be positive, got {args.rate}")
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+                seq = 0
+                while args.count == 0 or seq < args.count:
+                    seq += 1
+                    send_estimate(tx, to, seq, values)
+                    time.sleep(1.0 / args.rate)
+            return 0
+        host, port = address(args.at)
+        with ObjectStateReceiver(host, port, args.size, max_age_s=1.0) as r:
+            seen = 0
+            while seen < args.count:
+                before = r.stats.received
+                time.sleep(0.01)
+                if r.stats.received > before:
+                    seen += 1
+                    got = r.latest()
+                    print(" ".join(f"{v:.4f}" for v in got) if got is not None else "-")  # noqa: T201
+        return 0
+    except (ValueError, OSError) as exc:
+        print(f"objects: {exc}", file=sys.stderr)  # noqa: T201
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

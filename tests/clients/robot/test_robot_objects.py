@@ -310,3 +310,41 @@ def test_an_environment_state_policy_runs_on_the_real_services(tmp_path, caplog)
     assert acts >= 10, summary  # a slow first decision may hold a tick or two, nothing else
     assert "decider_error" not in summary, summary
     assert "objects_lost" not in summary, summary
+
+
+def test_the_stand_in_tracker_sends_what_a_receiver_takes_and_refuses_bad_input(capsys):
+    from clients.robot.objects import main as objects_main
+
+    with ObjectStateReceiver("127.0.0.1", 0, 3, max_age_s=5.0) as r:
+        host, port = r.address
+        assert objects_main(["send", "--to", f"{host}:{port}", "--values", "0.25,-0.1,0.02", "--count", "3",
+                             "--rate", "200"]) == 0  # fmt: skip
+        _wait_for(r, 3)
+        np.testing.assert_array_equal(r.latest(), np.float32([0.25, -0.1, 0.02]))
+    for bad, message in (
+        (["send", "--to", "5600", "--values", "1"], "not host:port"),
+        (["send", "--to", "127.0.0.1:5600", "--values", "1,x"], "comma-separated numbers"),
+        (["send", "--to", "127.0.0.1:5600", "--values", "1,nan"], "finite"),
+        (["send", "--to", "127.0.0.1:5600", "--values", "1", "--rate", "0"], "--rate must be positive"),
+    ):
+        assert objects_main(bad) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1
+        assert message in err
+
+
+def test_listen_prints_the_estimates_it_receives(capsys):
+    from clients.robot.objects import main as objects_main
+
+    port = _free_udp_port()
+    stop = threading.Event()
+    tracker = threading.Thread(target=_track, args=(port, stop), daemon=True)
+    tracker.start()
+    try:
+        assert objects_main(["listen", "--at", f"127.0.0.1:{port}", "--size", "3", "--count", "2"]) == 0
+    finally:
+        stop.set()
+        tracker.join()
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 2
+    assert all(line.split()[0] == "0.2500" and line.split()[2] == "0.0200" for line in lines)
