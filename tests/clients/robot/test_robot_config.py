@@ -112,6 +112,8 @@ def test_the_example_in_docs_robot_md_is_a_valid_config():
     cfg = config_from_mapping(yaml.safe_load(block))
     assert [a.name for a in cfg.arms] == ["left", "right"]
     assert cfg.cameras[0].name == "cam_high"
+    assert cfg.objects is not None
+    assert (cfg.objects.address, cfg.objects.names) == (("127.0.0.1", 5600), ("cube_x", "cube_y", "cube_z"))
 
 
 def _settings(path, **fields):
