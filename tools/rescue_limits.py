@@ -46,6 +46,13 @@ policy on the same seeds undisturbed (``plain_unperturbed``): how often a fresh 
 policy resumes (``SafeguardConfig.respawn_settle_s`` 1/3 s): does the state the arm arrives in,
 still moving, cost the fresh attempt? Compare with ``oracle``'s as-evaluated column.
 
+``scene_jump`` -- would the objects' own positions show a disturbance at once? The plain policy on
+tuning seeds, undisturbed and under the paper protocol, with the scene the environment state
+gives (`rewind.scene.scene_points`, world frame): per successful undisturbed episode its largest
+one-step move of any object point (from step 5), and per disturbance the largest move within a
+step of its fire. The separation a scene-jump detector would have (the sim's disturbances move an
+object within one step; a hand on a real arm takes several).
+
 ``trace`` -- what did the detectors see when a perturbation fired? Per episode of one
 paper-protocol perturbation (``--perturbation``) under the product default: the change gate for
 15 steps from the fire, the change score for 8, and how many steps later which detector alarmed.
@@ -59,6 +66,7 @@ paper-protocol perturbation (``--perturbation``) under the product default: the 
     .venv/bin/python tools/rescue_limits.py oracle --model pick_place/act_fm --episodes 20
     .venv/bin/python tools/rescue_limits.py oracle_time --model pick_place/act --episodes 20
     .venv/bin/python tools/rescue_limits.py oracle_settle --model handover/act --episodes 20
+    .venv/bin/python tools/rescue_limits.py scene_jump --model pick_place/act --episodes 20
     .venv/bin/python tools/rescue_limits.py trace --model pick_place/act_fm --episodes 20 --perturbation nudge_cube
 """
 
@@ -475,6 +483,65 @@ def trace(args: argparse.Namespace) -> dict[str, object]:
     return {"perturbation": pert, "thresholds": thresholds, "episodes": episodes}
 
 
+def scene_jump(args: argparse.Namespace) -> dict[str, object]:
+    from rewind.ensembler import TemporalEnsembler
+    from rewind.eval.records import make_env_for
+    from rewind.scene import scene_points
+    from rewind.sim.perturbations import suite_perturbation
+
+    if args.first_seed < TUNE_SEEDS:
+        raise SystemExit(f"--first-seed must be a tuning seed (>= {TUNE_SEEDS})")
+    console, task, _pdir, policy = _shipped(args)
+    spec = policy.spec
+    seeds = list(range(args.first_seed, args.first_seed + args.episodes))
+
+    def episode(pert: str | None, seed: int) -> tuple[bool, npt.NDArray[np.float64], int | None]:
+        env = make_env_for(task, policy, pert)
+        try:
+            scene = scene_points(env.spec.env_state_names, "world")
+            agg = TemporalEnsembler(spec.chunk_size, spec.action_size)
+            policy.reset()
+            obs = env.reset(seed)
+            points, fired, success = [scene(obs)], None, False
+            for _ in range(env.spec.max_steps):
+                chunk, _ = policy.predict_chunk(obs)
+                obs, _, terminated, truncated, info = env.step(agg.update(chunk).astype(np.float32))
+                points.append(scene(obs))
+                success = bool(getattr(info, "success", False))
+                if fired is None:
+                    fired = getattr(info, "perturbed_at_step", None)
+                if terminated or truncated:
+                    break
+        finally:
+            env.close()
+        p = np.asarray(points, dtype=np.float64).reshape(len(points), -1, 3)
+        return success, np.linalg.norm(np.diff(p, axis=0), axis=2).max(axis=1), fired
+
+    quiet = []
+    for s in seeds:
+        ok, move, _ = episode(None, s)
+        if ok:
+            quiet.append(round(float(move[5:].max()), 5))
+    disturbed: list[dict[str, Any]] = []
+    for s in seeds:
+        pert = suite_perturbation(task, "paper", s)
+        _, move, fired = episode(pert, s)
+        if fired is not None:  # move[i]: from step i to i + 1; the fire lands between fired - 1 and fired
+            disturbed.append({"seed": s, "perturbation": pert,
+                              "move_m": round(float(move[max(0, fired - 1) : fired + 1].max()), 5)})  # fmt: skip
+    out: dict[str, object] = {
+        "seeds": [seeds[0], seeds[-1]],
+        "successes_largest_move_m": quiet,
+        "disturbances": disturbed,
+    }
+    if quiet and disturbed:
+        console.print(
+            f"{args.model}: successes' largest one-step move {min(quiet):.4f}-{max(quiet):.4f} m; "
+            f"disturbances {min(d['move_m'] for d in disturbed):.4f}-{max(d['move_m'] for d in disturbed):.4f} m"
+        )
+    return out
+
+
 SETTLE_S = 1 / 3  # oracle_settle's respawn_settle_s: 10 steps at 30 Hz
 
 
@@ -562,7 +629,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument(
         "part",
-        choices=("retry", "gate", "modes", "targets", "oracle", "oracle_time", "oracle_settle", "trace"),
+        choices=(
+            "retry",
+            "gate",
+            "modes",
+            "targets",
+            "oracle",
+            "oracle_time",
+            "oracle_settle",
+            "scene_jump",
+            "trace",
+        ),
     )
     p.add_argument("--model", default="pick_place/act", help="<task>/<name> under rewind/artifacts")
     p.add_argument("--episodes", type=int, default=20)
@@ -597,6 +674,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "oracle": targets,
         "oracle_time": oracle_time,
         "oracle_settle": oracle_settle,
+        "scene_jump": scene_jump,
         "trace": trace,
     }
     result = parts[args.part](args)

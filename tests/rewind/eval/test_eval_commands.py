@@ -255,6 +255,7 @@ def test_rescue_limits_tool_measures_retries_and_the_gate(dirs: tuple[Path, Path
         ["oracle", "--episodes", "2"],
         ["oracle_time", "--episodes", "2"],
         ["oracle_settle", "--episodes", "2"],
+        ["scene_jump", "--episodes", "2"],
         ["trace", "--episodes", "2", "--perturbation", "nudge_cube"],
     ):
         subprocess.run(
@@ -306,6 +307,13 @@ def test_rescue_limits_tool_measures_retries_and_the_gate(dirs: tuple[Path, Path
     assert {k: v["seeds"] for k, v in settled["perturbations"].items()} == {
         k: v["seeds"] for k, v in per.items()
     }
+    # the scene's one-step moves: the successes' largest, and each fired disturbance's
+    jump = doc["scene_jump"]
+    assert jump["seeds"] == [500000, 500001]
+    assert all(m >= 0 for m in jump["successes_largest_move_m"])
+    assert len(jump["successes_largest_move_m"]) <= 2
+    assert {d["perturbation"] for d in jump["disturbances"]} <= {"reset_cube", "nudge_cube"}
+    assert all(d["move_m"] > 0 for d in jump["disturbances"])  # a fired disturbance moved the cube
     # the trace: the one nudge_cube seed of the two, what the detectors saw from its fire on
     tr = doc["trace"]
     assert tr["perturbation"] == "nudge_cube"
