@@ -354,13 +354,41 @@ ORACLE_DELAY_STEPS = 5
 SCENE_TARGETS = {"scene": "fixture", "scene_world": "world", "scene_objects": "objects"}
 
 
+def _tuning_seeds(args: argparse.Namespace) -> list[int]:
+    """``--episodes`` seeds from ``--first-seed``, refused unless it is in the tuning range."""
+    if args.first_seed < TUNE_SEEDS:
+        raise SystemExit(f"--first-seed must be a tuning seed (>= {TUNE_SEEDS})")
+    return list(range(args.first_seed, args.first_seed + args.episodes))
+
+
+def _by_paper_perturbation(task: str, seeds: Sequence[int]) -> dict[str, list[int]]:
+    """The seeds per paper-protocol perturbation the suite gives them (they alternate by seed)."""
+    from rewind.sim.perturbations import suite_perturbation
+
+    by_pert: dict[str, list[int]] = {}
+    for s in seeds:
+        by_pert.setdefault(suite_perturbation(task, "paper", s), []).append(s)
+    return by_pert
+
+
+def _oracle_hits(env: Any, policy: Any, config: Any, seeds: Sequence[int]) -> list[bool]:
+    """Per seed, whether the oracle's episode (`run_oracle_respawn`) succeeds."""
+    from rewind.eval.success import run_oracle_respawn
+
+    return [
+        run_oracle_respawn(
+            env, policy, config, seed=s, max_steps=env.spec.max_steps, delay_steps=ORACLE_DELAY_STEPS
+        )[0]
+        for s in seeds
+    ]
+
+
 def _shipped_suite(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     """`_shipped` plus the model's detector suite and recovery DB, on tuning seeds only."""
     from rewind.conformal import Calibration
     from rewind.templates import CheckpointDB
 
-    if args.first_seed < TUNE_SEEDS:
-        raise SystemExit(f"--first-seed must be a tuning seed (>= {TUNE_SEEDS})")
+    _tuning_seeds(args)
     console, task, pdir, policy = _shipped(args)
     cal = Calibration.load(pdir / "calibration" / "detectors.json")
     return console, task, policy, cal, CheckpointDB.load(pdir / "recovery_db")
@@ -368,16 +396,13 @@ def _shipped_suite(args: argparse.Namespace):  # type: ignore[no-untyped-def]
 
 def targets(args: argparse.Namespace) -> dict[str, object]:
     from rewind.eval.records import RolloutSet, make_env_for, rollouts
-    from rewind.eval.success import run_oracle_respawn, run_safeguarded
+    from rewind.eval.success import run_safeguarded
     from rewind.safeguard import RespawnTarget, SafeguardConfig, SafeguardSession
     from rewind.scene import scene_points
-    from rewind.sim.perturbations import suite_perturbation
 
     console, task, policy, cal, db = _shipped_suite(args)
-    seeds = list(range(args.first_seed, args.first_seed + args.episodes))
-    by_pert: dict[str, list[int]] = {}
-    for s in seeds:
-        by_pert.setdefault(suite_perturbation(task, "paper", s), []).append(s)
+    seeds = _tuning_seeds(args)
+    by_pert = _by_paper_perturbation(task, seeds)
     out: dict[str, object] = {
         "seeds": [seeds[0], seeds[-1]],
         "detectors": list(cal.detectors.names) if cal.detectors is not None else ["tide"],
@@ -392,13 +417,7 @@ def targets(args: argparse.Namespace) -> dict[str, object]:
         try:
             for target in args.targets:
                 if target == "oracle":  # the recovery alone: a start-pose respawn 5 steps after the fire
-                    hits = [
-                        run_oracle_respawn(
-                            env, policy, SafeguardConfig(), seed=s, max_steps=env.spec.max_steps,
-                            delay_steps=ORACLE_DELAY_STEPS,
-                        )[0]
-                        for s in ss
-                    ]  # fmt: skip
+                    hits = _oracle_hits(env, policy, SafeguardConfig(), ss)
                     row[target] = {
                         "success": sum(hits),
                         "delay_steps": ORACLE_DELAY_STEPS,
@@ -489,11 +508,9 @@ def scene_jump(args: argparse.Namespace) -> dict[str, object]:
     from rewind.scene import scene_points
     from rewind.sim.perturbations import suite_perturbation
 
-    if args.first_seed < TUNE_SEEDS:
-        raise SystemExit(f"--first-seed must be a tuning seed (>= {TUNE_SEEDS})")
+    seeds = _tuning_seeds(args)
     console, task, _pdir, policy = _shipped(args)
     spec = policy.spec
-    seeds = list(range(args.first_seed, args.first_seed + args.episodes))
 
     def episode(pert: str | None, seed: int) -> tuple[bool, npt.NDArray[np.float64], int | None]:
         env = make_env_for(task, policy, pert)
@@ -547,17 +564,11 @@ SETTLE_S = 1 / 3  # oracle_settle's respawn_settle_s: 10 steps at 30 Hz
 
 def oracle_settle(args: argparse.Namespace) -> dict[str, object]:
     from rewind.eval.records import make_env_for
-    from rewind.eval.success import run_oracle_respawn
     from rewind.safeguard import SafeguardConfig
-    from rewind.sim.perturbations import suite_perturbation
 
-    if args.first_seed < TUNE_SEEDS:
-        raise SystemExit(f"--first-seed must be a tuning seed (>= {TUNE_SEEDS})")
+    seeds = _tuning_seeds(args)
     console, task, _pdir, policy = _shipped(args)
-    seeds = list(range(args.first_seed, args.first_seed + args.episodes))
-    by_pert: dict[str, list[int]] = {}
-    for s in seeds:
-        by_pert.setdefault(suite_perturbation(task, "paper", s), []).append(s)
+    by_pert = _by_paper_perturbation(task, seeds)
     config = SafeguardConfig(control_hz=policy.spec.control_hz, respawn_settle_s=SETTLE_S)
     out: dict[str, object] = {
         "seeds": [seeds[0], seeds[-1]], "delay_steps": ORACLE_DELAY_STEPS, "respawn_settle_s": SETTLE_S,
@@ -566,12 +577,7 @@ def oracle_settle(args: argparse.Namespace) -> dict[str, object]:
     for pert, ss in by_pert.items():
         env = make_env_for(task, policy, pert)
         try:
-            hits = [
-                run_oracle_respawn(
-                    env, policy, config, seed=s, max_steps=env.spec.max_steps, delay_steps=ORACLE_DELAY_STEPS
-                )[0]
-                for s in ss
-            ]
+            hits = _oracle_hits(env, policy, config, ss)
         finally:
             env.close()
         out["perturbations"][pert] = {  # type: ignore[index]
@@ -583,18 +589,12 @@ def oracle_settle(args: argparse.Namespace) -> dict[str, object]:
 
 def oracle_time(args: argparse.Namespace) -> dict[str, object]:
     from rewind.eval.records import RolloutSet, make_env_for, rollouts
-    from rewind.eval.success import run_oracle_respawn
     from rewind.safeguard import SafeguardConfig
-    from rewind.sim.perturbations import suite_perturbation
     from rewind.sim.tasks import TASK_TYPES
 
-    if args.first_seed < TUNE_SEEDS:
-        raise SystemExit(f"--first-seed must be a tuning seed (>= {TUNE_SEEDS})")
+    seeds = _tuning_seeds(args)
     console, task, _pdir, policy = _shipped(args)
-    seeds = list(range(args.first_seed, args.first_seed + args.episodes))
-    by_pert: dict[str, list[int]] = {}
-    for s in seeds:
-        by_pert.setdefault(suite_perturbation(task, "paper", s), []).append(s)
+    by_pert = _by_paper_perturbation(task, seeds)
     task_type = TASK_TYPES[task]
     base_limit = task_type.max_steps
     out: dict[str, object] = {"seeds": [seeds[0], seeds[-1]], "step_limit": base_limit, "delay_steps": ORACLE_DELAY_STEPS,
@@ -609,13 +609,7 @@ def oracle_time(args: argparse.Namespace) -> dict[str, object]:
             task_type.max_steps = base_limit * factor
             env = make_env_for(task, policy, pert)
             try:
-                hits = [
-                    run_oracle_respawn(
-                        env, policy, SafeguardConfig(), seed=s, max_steps=env.spec.max_steps,
-                        delay_steps=ORACLE_DELAY_STEPS,
-                    )[0]
-                    for s in ss
-                ]  # fmt: skip
+                hits = _oracle_hits(env, policy, SafeguardConfig(), ss)
             finally:
                 env.close()
                 task_type.max_steps = base_limit

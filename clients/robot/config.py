@@ -18,6 +18,7 @@ from typing import Any, TypeVar
 import numpy as np
 import numpy.typing as npt
 
+from clients.robot.objects import parse_address
 from rewind.model_settings import ModelSettings
 from rewind.observation import Observation
 from rewind.scene import scene_points as scene_of
@@ -211,9 +212,10 @@ class ObjectsConfig:
     max_age_ms: float = 100.0
 
     def __post_init__(self) -> None:
-        host, sep, port = self.listen.rpartition(":")
-        if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
-            raise ConfigError(f"objects.listen must be host:port, got {self.listen!r}")
+        try:
+            parse_address(self.listen)
+        except ValueError:
+            raise ConfigError(f"objects.listen must be host:port, got {self.listen!r}") from None
         names = self.names
         if (
             not isinstance(names, list | tuple)
@@ -233,8 +235,7 @@ class ObjectsConfig:
 
     @property
     def address(self) -> tuple[str, int]:
-        host, _, port = self.listen.rpartition(":")
-        return host, int(port)
+        return parse_address(self.listen)
 
     @property
     def max_age_s(self) -> float:

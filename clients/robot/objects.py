@@ -48,6 +48,14 @@ _HEADER = struct.Struct("<4sI")
 _WRAP = 1 << 32
 
 
+def parse_address(text: str) -> tuple[str, int]:
+    """``"host:port"`` -> (host, port); ValueError for anything else (port 0..65535)."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ValueError(f"not host:port: {text!r}")
+    return host, int(port)
+
+
 def encode_estimate(sequence: int, values: Sequence[float] | FloatArray) -> bytes:
     """One datagram: the header, then ``values`` as little-endian float32."""
     v = np.ascontiguousarray(values, dtype="<f4")
@@ -212,15 +220,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     listen.add_argument("--count", type=int, default=10, help="stop after this many (default 10)")
     args = p.parse_args(argv)
 
-    def address(text: str) -> tuple[str, int]:
-        host, sep, port = text.rpartition(":")
-        if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
-            raise ValueError(f"not host:port: {text!r}")
-        return host, int(port)
-
     try:
         if args.command == "send":
-            to = address(args.to)
+            to = parse_address(args.to)
             try:
                 values = [float(v) for v in args.values.split(",")]
             except ValueError:
@@ -236,7 +238,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     send_estimate(tx, to, seq, values)
                     time.sleep(1.0 / args.rate)
             return 0
-        host, port = address(args.at)
+        host, port = parse_address(args.at)
         with ObjectStateReceiver(host, port, args.size, max_age_s=1.0) as r:
             seen = 0
             while seen < args.count:

@@ -8,6 +8,7 @@ import socket
 import threading
 import time
 from concurrent import futures
+from contextlib import contextmanager
 
 import grpc
 import numpy as np
@@ -232,14 +233,10 @@ def test_step_requests_carry_the_environment_state_and_the_scene(tmp_path):
             "objects": {"listen": f"127.0.0.1:{tracker_port}", "names": list(CUBE), "max_age_ms": 500},
         }
     )  # fmt: skip
-    stop = threading.Event()
-    tracker = threading.Thread(target=_track, args=(tracker_port, stop), daemon=True)
-    tracker.start()
     try:
-        assert run(config, simulate=True, max_steps=40) == 0
+        with _tracking(tracker_port):
+            assert run(config, simulate=True, max_steps=40) == 0
     finally:
-        stop.set()
-        tracker.join()
         server.stop(grace=None)
     assert servicer.steps, "the tracker's estimates never arrived: every tick held"
     for step in servicer.steps:
@@ -259,14 +256,26 @@ def _free_udp_port():
         return s.getsockname()[1]
 
 
-def _track(port, stop):
-    """A tracker at 60 Hz: the cube at x 0.25, z 0.02, sliding along y."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
-        seq = 0
-        while not stop.is_set():
-            seq += 1
-            send_estimate(tx, ("127.0.0.1", port), seq, [0.25, 0.001 * seq, 0.02])
-            stop.wait(1 / 60)
+@contextmanager
+def _tracking(port):
+    """A tracker at 60 Hz on a thread while the block runs: the cube at x 0.25, z 0.02, sliding along y."""
+    stop = threading.Event()
+
+    def track():
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+            seq = 0
+            while not stop.is_set():
+                seq += 1
+                send_estimate(tx, ("127.0.0.1", port), seq, [0.25, 0.001 * seq, 0.02])
+                stop.wait(1 / 60)
+
+    thread = threading.Thread(target=track, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
 
 
 def test_an_environment_state_policy_runs_on_the_real_services(tmp_path, caplog):
@@ -295,15 +304,8 @@ def test_an_environment_state_policy_runs_on_the_real_services(tmp_path, caplog)
                 }
             )
         )  # fmt: skip
-        stop = threading.Event()
-        tracker = threading.Thread(target=_track, args=(tracker_port, stop), daemon=True)
-        tracker.start()
-        try:
-            with caplog.at_level(logging.INFO):
-                assert run(load_config(path), simulate=True, max_steps=12) == 0
-        finally:
-            stop.set()
-            tracker.join()
+        with _tracking(tracker_port), caplog.at_level(logging.INFO):
+            assert run(load_config(path), simulate=True, max_steps=12) == 0
     (summary,) = [r.getMessage() for r in caplog.records if r.getMessage().startswith("stopped after")]
     ticks, acts = (int(x) for x in re.match(r"stopped after (\d+) ticks: (\d+) act", summary).groups())
     assert ticks == 12
@@ -337,14 +339,8 @@ def test_listen_prints_the_estimates_it_receives(capsys):
     from clients.robot.objects import main as objects_main
 
     port = _free_udp_port()
-    stop = threading.Event()
-    tracker = threading.Thread(target=_track, args=(port, stop), daemon=True)
-    tracker.start()
-    try:
+    with _tracking(port):
         assert objects_main(["listen", "--at", f"127.0.0.1:{port}", "--size", "3", "--count", "2"]) == 0
-    finally:
-        stop.set()
-        tracker.join()
     lines = capsys.readouterr().out.splitlines()
     assert len(lines) == 2
     assert all(line.split()[0] == "0.2500" and line.split()[2] == "0.0200" for line in lines)
