@@ -45,6 +45,7 @@ def typical_decision(action_dim: int, slots: int) -> types_pb2.Decision:
         change_score=0.01,
         grip_score=0.001,
         hold_score=-0.02,
+        scene_score=0.004,
     )
 
 

@@ -15,6 +15,12 @@ flagged by any of them with probability <= alpha_total.
 - ``change``: the cosine distance between consecutive encoder features, 1 - cos(f_t, f_{t-1}).
   An object teleported, pushed or taken away moves the feature in one step by far more than the
   robot's own motion does, so a disturbance is caught within a step or two.
+- ``scene``: how far any tracked object point moved in one step (m, the largest over the
+  points), from the scene a step passes (object positions: the sim's environment state, or a
+  tracker's estimates on a robot, `rewind.scene.scene_points`). An object taken away, put back or
+  pushed jumps by centimetres in a step; carried by the gripper it moves at the arm's speed. It
+  needs no gate, so it also sees a disturbance right after a grasp, where ``change`` is blind.
+  Without a scene it scores nothing.
 - ``grip``: how far a gripper's measured position moved in one step (m, the largest over the
   grippers) while no gripper command has moved within its own, shorter gate window. A held object that is
   pulled out or slips lets the fingers close under a constant command; an object pushed into
@@ -48,12 +54,15 @@ class Detector(StrEnum):
     CHANGE = "change"
     GRIP = "grip"
     HOLD = "hold"
+    SCENE = "scene"
 
 
 # When several detectors fire on one step, the decision names them in this order.
-DETECTOR_ORDER = (Detector.CHANGE, Detector.GRIP, Detector.HOLD, Detector.PROGRESS, Detector.TIDE)
+DETECTOR_ORDER = (
+    Detector.CHANGE, Detector.SCENE, Detector.GRIP, Detector.HOLD, Detector.PROGRESS, Detector.TIDE
+)  # fmt: skip
 # Detectors watched from ``change_from`` on (a short startup transient) rather than the trim.
-EARLY_DETECTORS = frozenset({Detector.CHANGE, Detector.GRIP, Detector.HOLD})
+EARLY_DETECTORS = frozenset({Detector.CHANGE, Detector.SCENE, Detector.GRIP, Detector.HOLD})
 
 
 @dataclass(frozen=True, slots=True)
@@ -112,6 +121,9 @@ class DetectorSet:
         of an episode's first chunks (a flow-matching head's first samples disagree on the
         gripper command by a few mm, which would blind the change score through the approach,
         where a nudge comes). -1: every move counts (the calibrations made before it).
+    scene_frame: the frame of the scenes the ``scene`` detector was calibrated on
+        (`rewind.scene.scene_points`: ``world``, ``fixture`` or ``objects``); a caller passes its
+        scenes in the same frame. "" where the set has no scene detector.
     """
 
     entries: tuple[DetectorThreshold, ...]
@@ -126,6 +138,7 @@ class DetectorSet:
     change_scale: tuple[float, ...] = ()
     grip_gate_steps: int = 4
     gate_from: int = -1
+    scene_frame: str = ""
 
     def __post_init__(self) -> None:
         for name in ("progress_scale", "change_scale"):
@@ -150,6 +163,15 @@ class DetectorSet:
             raise ValueError("gate_eps, gate_steps and grip_gate_steps must be >= 0")
         if self.change_from < -1 or self.gate_from < -1:
             raise ValueError("change_from and gate_from must be >= -1")
+        if (Detector.SCENE in names) != bool(self.scene_frame):
+            raise ValueError(
+                "scene_frame names the scene detector's frame: set exactly when it is a detector"
+            )
+        if self.scene_frame:
+            from rewind.model_settings import SCENE_FRAMES
+
+            if self.scene_frame not in SCENE_FRAMES:
+                raise ValueError(f"unknown scene_frame {self.scene_frame!r}: {', '.join(SCENE_FRAMES)}")
 
     def threshold(self, detector: Detector) -> float:
         """The threshold of ``detector``, +inf when it does not alarm."""
@@ -175,6 +197,7 @@ class DetectorSet:
             "change_scale": list(self.change_scale),
             "grip_gate_steps": self.grip_gate_steps,
             **({"gate_from": self.gate_from} if self.gate_from >= 0 else {}),
+            **({"scene_frame": self.scene_frame} if self.scene_frame else {}),
             "entries": [
                 {
                     "detector": e.detector.value,
@@ -221,6 +244,7 @@ class DetectorSet:
                 change_scale=tuple(float(x) for x in doc.get("change_scale", ())),
                 grip_gate_steps=int(doc.get("grip_gate_steps", 4)),
                 gate_from=int(doc.get("gate_from", -1)),
+                scene_frame=str(doc.get("scene_frame", "")),
             )
         except (KeyError, TypeError) as exc:
             raise ValueError(f"malformed detectors: {exc!r}") from exc
@@ -407,6 +431,24 @@ def hold_series(positions: npt.ArrayLike, steady: npt.NDArray[np.bool_], gripper
     return out
 
 
+def scene_series(scenes: npt.ArrayLike) -> F64:
+    """(T,) the scene score: the largest one-step move of any point (m) of a (T, 3P) series of
+    scenes, NaN at step 0 and where either step's scene is missing (a NaN row); as
+    `SafeguardSession` scores it online (float32 points, differences in float64)."""
+    sc = np.asarray(scenes, dtype=np.float32)
+    if sc.ndim != 2 or sc.shape[1] == 0 or sc.shape[1] % 3:
+        raise ValueError(f"scenes must be (T, 3P) with P >= 1, got {sc.shape}")
+    out = np.full(sc.shape[0], np.nan)
+    if sc.shape[0] < 2:
+        return out
+    p = sc.astype(np.float64).reshape(sc.shape[0], -1, 3)
+    d = p[1:] - p[:-1]
+    dist = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2])
+    with np.errstate(invalid="ignore"):
+        out[1:] = dist.max(axis=1)
+    return out
+
+
 def score_series(
     features: npt.ArrayLike, templates: F32, *, control_hz: float, margin: float = 1e-3
 ) -> ScoreSeries:
@@ -441,13 +483,15 @@ class SuiteRecord:
     """What calibrating the suite needs of one successful rollout (every step queried).
 
     tide: (T,) the TIDE series with the statistic's settings; features (T, d); positions and
-    actions (T, D) in the action layout.
+    actions (T, D) in the action layout; scenes (T, 3P) the scene each step passed, in the
+    frame the scene detector is calibrated in (None: no scene, so no scene score).
     """
 
     tide: F64
     features: F32
     positions: F32
     actions: F32
+    scenes: F32 | None = None
 
 
 def suite_scores(
@@ -467,7 +511,8 @@ def suite_scores(
 ) -> dict[Detector, F64]:
     """Per-step score of every detector on one plain rollout, as the online session alarms on
     them: progress and change divided by their stage's scale (when scales are given), the change
-    and grip scores NaN where the gripper gate blinds them."""
+    and grip scores NaN where the gripper gate blinds them; the scene score only where the record
+    has scenes."""
     s = score_series(record.features, templates, control_hz=control_hz, margin=margin)
     # One pass over the gripper motion serves both gates (the change score's and the grip score's).
     since = steps_since_gripper_motion(
@@ -482,8 +527,11 @@ def suite_scores(
         prog = prog / np.asarray(progress_scale)[s.stage]
     if change_scale:
         change = change / np.asarray(change_scale)[s.stage]
-    return {Detector.TIDE: np.asarray(record.tide, dtype=np.float64), Detector.PROGRESS: prog,
-            Detector.CHANGE: change, Detector.GRIP: grip, Detector.HOLD: hold}  # fmt: skip
+    out = {Detector.TIDE: np.asarray(record.tide, dtype=np.float64), Detector.PROGRESS: prog,
+           Detector.CHANGE: change, Detector.GRIP: grip, Detector.HOLD: hold}  # fmt: skip
+    if record.scenes is not None:
+        out[Detector.SCENE] = scene_series(record.scenes)
+    return out
 
 
 def stage_scales(
@@ -523,10 +571,14 @@ def calibrate_suite(
     fit_fraction: float = 0.5,
     progress_floor_s: float = 0.5,
     change_floor: float = 0.005,
+    scene_frame: str = "",
 ) -> tuple[DetectorSet, DetectorThreshold]:
     """Thresholds for ``detectors`` from successful rollouts: alpha_total split evenly, one
     per-episode maximum per detector (from step ``trim`` on). Also returns TIDE's episode-level
     threshold (its share when it alarms, alpha_total otherwise) for the calibration's TIDE field.
+
+    scene_frame: the frame of the records' scenes, recorded in the set when ``scene`` is one of
+    the detectors (every record must then have scenes).
 
     per_stage: the leading ``fit_fraction`` of the episodes fix each stage's scale (its largest
     score there, at least the floor); the thresholds are then conformal bounds on the remaining
@@ -579,6 +631,7 @@ def calibrate_suite(
         scores, names, alpha_total=alpha_total, trim=trim, control_hz=control_hz, margin=margin,
         gate_eps=gate_eps, gate_steps=gate_steps, gate_position=gate_position, change_from=change_from,
         progress_scale=p_scale, change_scale=c_scale, grip_gate_steps=grip_gate_steps, gate_from=gate_from,
+        scene_frame=scene_frame,
     )  # fmt: skip
 
 
@@ -598,6 +651,7 @@ def suite_thresholds(
     change_scale: Sequence[float] = (),
     grip_gate_steps: int = 4,
     gate_from: int = -1,
+    scene_frame: str = "",
 ) -> tuple[DetectorSet, DetectorThreshold]:
     """The thresholds step of `calibrate_suite`, from per-step scores already computed: one
     mapping per successful episode, each detector's (T,) series as the session alarms on it
@@ -614,6 +668,11 @@ def suite_thresholds(
     if not scores:
         raise ValueError("no successful rollouts to calibrate on")
     alpha = alpha_total / len(names)
+    if Detector.SCENE in names:
+        if not scene_frame:
+            raise ValueError("scene: name the frame of the calibration scenes (scene_frame)")
+        if any(Detector.SCENE not in s for s in scores):
+            raise ValueError("scene: every calibration episode needs its scenes (object positions per step)")
     entries = []
     for det in names:
         start = change_from if det in EARLY_DETECTORS else trim
@@ -633,6 +692,7 @@ def suite_thresholds(
     dset = DetectorSet(
         tuple(entries), alpha_total, margin, control_hz, gate_eps, gate_steps, gate_position, change_from,
         tuple(progress_scale), tuple(change_scale), grip_gate_steps, gate_from,
+        scene_frame if Detector.SCENE in names else "",
     )  # fmt: skip
     return dset, tide
 

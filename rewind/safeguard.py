@@ -103,8 +103,8 @@ class Decision:
     step_index: 0-based control step within the episode.
     respawn: the plan, only on the step a respawn starts.
     reason: human-readable explanation ("" when nothing to say).
-    detector: which detectors fired this step, "+"-joined in the order change, grip, hold,
-        progress, tide ("" when none did).
+    detector: which detectors fired this step, "+"-joined in the order change, scene, grip,
+        hold, progress, tide ("" when none did).
     progress_s: seconds since the last slot progress (NaN without a DB or during a trajectory).
     change: the sudden-change score 1 - cos(f_t, f_{t-1}) (NaN when undefined).
     steady: the change score's gripper gate was open this step (no gripper moved within the
@@ -115,6 +115,9 @@ class Decision:
         previous position).
     hold: the hold score this step, minus the smallest gripper opening (m) while the grip gate is
         open (NaN otherwise, or without a gripper).
+    scene: the scene score this step, the largest one-step move of any object point (m) of the
+        scene the caller passed (NaN without this step's or the previous step's scene, or when
+        the calibration has no scene detector).
     """
 
     kind: DecisionKind
@@ -132,6 +135,7 @@ class Decision:
     steady: bool = False
     grip: float = math.nan
     hold: float = math.nan
+    scene: float = math.nan
 
     def __post_init__(self) -> None:
         if self.kind is DecisionKind.UNSPECIFIED:
@@ -459,9 +463,13 @@ _MAGIC = b"RWSS"
 # runs, the chunk being executed. v3 states still load (no retry running).
 # v5: v4 followed by the scenes recorded at the slot maxima (scene_match_m): E, then (S, E) float32.
 # Written only while scenes are recorded; otherwise the state is v4, byte for byte as before.
-_VERSION = 5
+# v6: v4 followed by the scene detector's previous scene as well: E (the slots' scenes, 0 when
+# not recorded), E' (the previous scene's size), its step, then (S, E) and (E',) float32. Written
+# only while a scene detector holds a previous scene; otherwise v5 or v4 as before.
+_VERSION = 6
+_VERSION_SLOT_SCENES = 5
 _VERSION_WITHOUT_SCENES = 4
-_READS = (3, 4, 5)
+_READS = (3, 4, 5, 6)
 # magic, version, K, D, S, d, aggregation, n_execute, step_index, agg_steps, queue_has_chunk,
 # phase, has_start, hold_code, traj_len, traj_pos, cooldown_left, pending_verify, hold_slot,
 # respawn_count, smoothed, hold_similarity, hold_gate,
@@ -470,6 +478,7 @@ _READS = (3, 4, 5)
 _HEADER = struct.Struct("<4sHIIIIBIqqBBBBIIiiiidddqqBiqqBi")
 _RETRY = struct.Struct("<Bi")  # (v4) replaying, plan position
 _SCENE = struct.Struct("<I")  # (v5) E, the scene dimension
+_SCENES = struct.Struct("<IIq")  # (v6) E, E', the previous scene's step
 _CRC = struct.Struct("<I")
 
 
@@ -515,6 +524,9 @@ class SafeguardSession:
         # The grip score needs no checkpoint DB: only the gripper's position and command.
         self._grip_limit = math.inf if dets is None else dets.threshold(Detector.GRIP)
         self._hold_limit = math.inf if dets is None else dets.threshold(Detector.HOLD)
+        # The scene score needs the caller's scene each step (and no checkpoint DB either).
+        self._scene_watch = dets is not None and Detector.SCENE.value in dets.names
+        self._scene_limit = math.inf if dets is None else dets.threshold(Detector.SCENE)
         p_scale = (
             np.ones(s_count) if dets is None or not dets.progress_scale else np.asarray(dets.progress_scale)
         )
@@ -543,6 +555,8 @@ class SafeguardSession:
         self._prev_grip_act: F32 = np.zeros(len(self._grip), dtype=np.float32)
         self._grip_score = math.nan  # this step's, set by _note_motion
         self._hold_score = math.nan  # this step's: minus the smallest gripper opening (gate open)
+        self._scene_score = math.nan  # this step's: the largest one-step move of a scene point
+        self._prev_scene: F32 = np.zeros(0, dtype=np.float32)  # sized by the first scene
         self._max_step: F64 = max_step
         self._nan_sims: F32 = np.full(self.n_slots, np.nan, dtype=np.float32)
         self._nan_sims.setflags(write=False)
@@ -588,6 +602,9 @@ class SafeguardSession:
         self._hold_pos.fill(0.0)
         self._prev_grip_pos.fill(0.0)
         self._prev_grip_act.fill(0.0)
+        self._scene_dim = 0  # the size every scene of the session has, fixed by the first one read
+        self._prev_scene = np.zeros(0, dtype=np.float32)
+        self._prev_scene_step = -2  # the step of the scene in _prev_scene (-2: none)
 
     def reset_episode(self) -> None:
         """Start a new episode: everything, slot data included, is forgotten."""
@@ -627,19 +644,19 @@ class SafeguardSession:
         chunk: (K, D) float32 the policy's fresh chunk (None allowed when ``needs_chunk`` is False).
         feature: (d,) float32 encoder feature (eq. 6), or None (no slot update this step).
         position: (D,) float32 current joint state in the action layout.
-        scene: optional (3P,) float32/64, P points in metres (object positions); read only with
-            ``config.scene_match_m`` set and a checkpoint DB (ignored otherwise). Its size is
-            fixed by the first scene of the session.
+        scene: optional (3P,) float32/64, P points in metres (object positions); read with
+            ``config.scene_match_m`` set and a checkpoint DB, and by the calibration's scene
+            detector (ignored otherwise). Its size is fixed by the first scene of the session.
         Raises ValueError/TypeError on bad input, leaving the session unchanged.
         """
         t = self.step_index
         # Validate everything before touching state.
         _check_vector(position, self.action_dim, "position")
-        if scene is not None and (self.config.scene_match_m is None or self._tracker is None):
-            scene = None  # the option is off: the scene is not read at all
+        matches = self.config.scene_match_m is not None and self._tracker is not None
+        if scene is not None and not (matches or self._scene_watch):
+            scene = None  # neither the ladder's match nor a detector reads it: not read at all
         if scene is not None:
-            assert self._tracker is not None
-            e = self._tracker.scene_dim
+            e = self._scene_dim
             if not isinstance(scene, np.ndarray):
                 raise TypeError(f"scene must be a numpy array, got {type(scene).__name__}")
             if e == 0 and (scene.ndim != 1 or scene.size == 0 or scene.size % 3):
@@ -659,10 +676,19 @@ class SafeguardSession:
         if not self._has_start:
             self._start[...] = position
             self._has_start = True
+        self._scene_score = math.nan
         if scene is not None:
+            if self._scene_dim == 0:
+                self._scene_dim = scene.size
+                self._prev_scene = np.zeros(scene.size, dtype=np.float32)
+            if self._scene_watch:
+                self._score_scene(t, scene)
+        if matches and scene is not None:
             assert self._tracker is not None
             if self._tracker.scene_dim == 0:
                 self._tracker.set_scene_dim(scene.size)
+        else:
+            scene = None  # the slots and the ladder see no scene
         self._grip_score = math.nan  # scored by _note_motion, on the steps that call it
         self._hold_score = math.nan
 
@@ -729,6 +755,8 @@ class SafeguardSession:
         stage = self._det.stage
         if t >= self._change_from and change > self._change_limit[stage] and steady:
             fired = Detector.CHANGE.value
+        if t >= self._change_from and self._scene_score > self._scene_limit:  # NaN without scenes
+            fired = f"{fired}+{Detector.SCENE.value}" if fired else Detector.SCENE.value
         if t >= self._change_from and self._grip_score > self._grip_limit:  # NaN unless steady
             fired = f"{fired}+{Detector.GRIP.value}" if fired else Detector.GRIP.value
         if t >= self._change_from and self._hold_score > self._hold_limit:  # NaN unless steady
@@ -804,6 +832,10 @@ class SafeguardSession:
         for name in fired.split("+"):
             if name == Detector.CHANGE.value:
                 parts.append(f"change {change:.4g} > {self._change_limit[stage]:.4g}{where}")
+            elif name == Detector.SCENE.value:
+                parts.append(
+                    f"an object moved {self._scene_score * 100:.3g} cm in a step > {self._scene_limit * 100:.3g} cm"
+                )
             elif name == Detector.GRIP.value:
                 parts.append(
                     f"gripper moved {self._grip_score * 1000:.3g} mm in a step > {self._grip_limit * 1000:.3g} mm"
@@ -819,6 +851,24 @@ class SafeguardSession:
             else:
                 parts.append(f"TIDE {tide:.6g} > threshold {threshold:.6g}")
         return "; ".join(parts)
+
+    def _score_scene(self, t: int, scene: npt.NDArray[np.floating]) -> None:
+        """The scene score of step t (the largest one-step move of a point, m; NaN unless the
+        previous step passed a scene), then keep this step's scene. Scalar Python over the few
+        points of a scene: no array temporaries on the hot path."""
+        prev = self._prev_scene
+        if self._prev_scene_step == t - 1:
+            best = 0.0
+            for i in range(0, scene.size, 3):
+                dx = float(scene[i]) - float(prev[i])
+                dy = float(scene[i + 1]) - float(prev[i + 1])
+                dz = float(scene[i + 2]) - float(prev[i + 2])
+                d = math.sqrt(dx * dx + dy * dy + dz * dz)
+                if d > best:
+                    best = d
+            self._scene_score = best
+        prev[...] = scene
+        self._prev_scene_step = t
 
     def _note_motion(self, t: int, position: F32, action: F32) -> bool:
         """Record gripper motion at step t; whether no gripper moved within the gate window. Sets
@@ -950,6 +1000,7 @@ class SafeguardSession:
             steady=steady,
             grip=self._grip_score,
             hold=self._hold_score,
+            scene=self._scene_score,
         )
 
     def _respawn(
@@ -1054,8 +1105,10 @@ class SafeguardSession:
         last_progress, prev_step, has_prev, stage = self._det.state()
         tr = self._tracker
         scene_dim = 0 if tr is None else tr.scene_dim
+        prev_dim = self._scene_dim if self._scene_watch and self._prev_scene_step >= 0 else 0
+        version = _VERSION if prev_dim else _VERSION_SLOT_SCENES if scene_dim else _VERSION_WITHOUT_SCENES
         header = _HEADER.pack(
-            _MAGIC, _VERSION if scene_dim else _VERSION_WITHOUT_SCENES, self.chunk_size, self.action_dim,
+            _MAGIC, version, self.chunk_size, self.action_dim,
             self.n_slots, self.feature_dim, int(is_queue), self.calibration.tide.n_execute, self.step_index,
             agg.position if isinstance(agg, ActionQueue) else agg.steps,
             int(agg.has_chunk) if isinstance(agg, ActionQueue) else 0,
@@ -1079,7 +1132,13 @@ class SafeguardSession:
         ]
         if self._replay:
             parts.append(_le(self._plan, "<f4"))
-        if scene_dim:  # (v5) the scenes at the slot maxima
+        if prev_dim:  # (v6) the scenes at the slot maxima, if recorded, and the previous scene
+            parts.append(_SCENES.pack(scene_dim, prev_dim, self._prev_scene_step))
+            if scene_dim:
+                assert tr is not None
+                parts.append(_le(tr.scenes, "<f4"))
+            parts.append(_le(self._prev_scene, "<f4"))
+        elif scene_dim:  # (v5) the scenes at the slot maxima
             assert tr is not None
             parts += [_SCENE.pack(scene_dim), _le(tr.scenes, "<f4")]
         body = b"".join(parts)
@@ -1123,15 +1182,25 @@ class SafeguardSession:
             off + 8 * k * d + (4 * s + 8 * s + 4 * s * d) + 16 * d
             + 4 * fd + 8 * g + (4 * k * d if replay else 0) + _CRC.size
         )  # fmt: skip
-        scene_dim = 0
+        scene_dim = prev_dim = 0
+        prev_scene_step = -2
+        section = _SCENES if version >= 6 else _SCENE
         if version >= 5:
             at = expected - _CRC.size
-            if len(view) < at + _SCENE.size + _CRC.size:
+            if len(view) < at + section.size + _CRC.size:
                 raise ValueError(f"session state too short ({len(view)} bytes)")
-            (scene_dim,) = _SCENE.unpack_from(view, at)
-            if s == 0 or scene_dim == 0 or scene_dim % 3:
-                raise ValueError("session state scene section out of range")
-            expected += _SCENE.size + 4 * s * scene_dim
+            if version >= 6:
+                scene_dim, prev_dim, prev_scene_step = _SCENES.unpack_from(view, at)
+                if (
+                    (scene_dim and (s == 0 or scene_dim != prev_dim)) or prev_dim == 0 or prev_dim % 3
+                    or not 0 <= prev_scene_step < step_index or not self._scene_watch
+                ):  # fmt: skip
+                    raise ValueError("session state scene section out of range")
+            else:
+                (scene_dim,) = _SCENE.unpack_from(view, at)
+                if s == 0 or scene_dim == 0 or scene_dim % 3:
+                    raise ValueError("session state scene section out of range")
+            expected += section.size + 4 * s * scene_dim + 4 * prev_dim
         if len(view) != expected:
             raise ValueError(f"session state is {len(view)} bytes, expected {expected}")
         if not (
@@ -1154,8 +1223,12 @@ class SafeguardSession:
         grip_act, off = _take(view, off, "<f4", (g,))
         if replay:
             plan_rows, off = _take(view, off, "<f4", (k, d))
+        if version >= 5:
+            off += section.size
         if scene_dim:
-            scenes, off = _take(view, off + _SCENE.size, "<f4", (s, scene_dim))
+            scenes, off = _take(view, off, "<f4", (s, scene_dim))
+        if prev_dim:
+            prev_scene, off = _take(view, off, "<f4", (prev_dim,))
         # All parsed: now mutate.
         if isinstance(self._agg, ActionQueue):
             self._agg.load_state(plan.astype(np.float64), agg_steps, bool(has_chunk))
@@ -1199,6 +1272,13 @@ class SafeguardSession:
         self._plan_pos = plan_pos
         if replay:
             self._plan[...] = plan_rows
+        self._scene_dim = prev_dim or scene_dim
+        self._prev_scene = (
+            np.array(prev_scene, dtype=np.float32)
+            if prev_dim
+            else np.zeros(self._scene_dim, dtype=np.float32)
+        )
+        self._prev_scene_step = prev_scene_step
 
     @classmethod
     def from_bytes(

@@ -1,4 +1,5 @@
-"""The scene a step passes for ``SafeguardConfig.scene_match_m``: object points from object state.
+"""The scene a step passes (``SafeguardConfig.scene_match_m``, the scene detector): object points
+from object state.
 
 Used alike by the evaluation and the sim client (the sim's privileged environment state) and by
 the robot client (a tracker's estimates, `clients.robot.objects`), so every one of them makes the
@@ -21,7 +22,34 @@ _QUAT = ("_qw", "_qx", "_qy", "_qz")
 
 
 def scene_points(names: Sequence[str], frame: str = "world") -> Callable[[Observation], F32]:
-    """A function from an observation to its scene, for ``SafeguardConfig.scene_match_m``: the
+    """``environment_scene`` applied to an observation's ``environment_state``."""
+    of_state = environment_scene(names, frame)
+
+    def scene(obs: Observation) -> F32:
+        e = obs.environment_state
+        if e is None:
+            raise ValueError("the observation has no environment state")
+        return of_state(e)
+
+    return scene
+
+
+def scenes_of_states(environment_states: npt.ArrayLike, names: Sequence[str], frame: str = "world") -> F32:
+    """(T, 3P) the scene of every row of a (T, E) series of environment states (a rollout
+    record's), as a step passes it (`environment_scene`)."""
+    e = np.asarray(environment_states, dtype=np.float32)
+    if e.ndim != 2 or e.shape[1] != len(names):
+        raise ValueError(f"environment states must be (T, {len(names)}), got {e.shape}")
+    of_state = environment_scene(names, frame)
+    rows = [of_state(row) for row in e]
+    return (
+        np.stack(rows) if rows else np.zeros((0, of_state(np.zeros(len(names), np.float32)).size), np.float32)
+    )
+
+
+def environment_scene(names: Sequence[str], frame: str = "world") -> Callable[[F32], F32]:
+    """A function from an environment-state vector to its scene (``SafeguardConfig.scene_match_m``,
+    the scene detector): the
     points (in metres) of the task's privileged environment state (``environment_state``, named
     by ``names``, the sim's ``env_state_names``), as a (3P,) float32 vector.
 
@@ -61,10 +89,7 @@ def scene_points(names: Sequence[str], frame: str = "world") -> Callable[[Observ
     if n_points == 0:
         raise ValueError(f"no positions among the environment state names {tuple(names)}")
 
-    def scene(obs: Observation) -> F32:
-        e = obs.environment_state
-        if e is None:
-            raise ValueError("the observation has no environment state")
+    def scene(e: F32) -> F32:
         out = np.zeros((n_points, 3), np.float32)
         for j, (x, y, z) in enumerate(points):
             out[j, 0], out[j, 1] = e[x], e[y]

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from collections.abc import Callable
 from pathlib import Path
 
@@ -71,10 +72,28 @@ def main() -> int:
     from rewind.tide import tide_series
 
     dseeds = list(range(TUNE_SEEDS, TUNE_SEEDS + args.detection_episodes))
-    test = rollouts(policy, task, RolloutSet(args.work, spec.digest, None, "tune"), dseeds)
+    from rewind.model_settings import ModelSettings
+    from rewind.scene import scenes_of_states
+    from rewind.sim.tasks import TASK_TYPES
+
+    # The scene detector's scenes: in the frame the model's clients send them in (its settings'
+    # frame, else world), from the records' environment states.
+    model_settings = ModelSettings.of_model(pdir)
+    scene_frame = cal.detectors.scene_frame or (
+        (model_settings.scene_frame if model_settings is not None else None) or "world"
+    )
+    env_names = TASK_TYPES[task].env_state_names
+    wants_scene = "scene" in args.variants.split(",") or Detector.SCENE.value in cal.detectors.names
+    test = rollouts(
+        policy, task, RolloutSet(args.work, spec.digest, None, "tune"), dseeds, environment=wants_scene
+    )
     scores = [
         suite_scores(
-            SuiteRecord(tide_series(r.chunks, cal.tide), r.features, r.positions, r.actions), db.templates,
+            SuiteRecord(
+                tide_series(r.chunks, cal.tide), r.features, r.positions, r.actions,
+                None if r.environment_states is None else scenes_of_states(r.environment_states, env_names, scene_frame),
+            ),
+            db.templates,
             control_hz=spec.control_hz, gripper_dims=piper_gripper_dims(spec.action_size),
             gate_eps=cal.detectors.gate_eps, gate_steps=cal.detectors.gate_steps, gate_position=cal.detectors.gate_position,
             grip_gate_steps=cal.detectors.grip_gate_steps, gate_from=cal.detectors.gate_from,
@@ -145,6 +164,22 @@ def main() -> int:
             **kw,  # type: ignore[arg-type]
         )
 
+    # The scene detector added to the shipped suite (`scene_frame`), on as many calibration
+    # successes as its share of the budget needs for the largest score to bound it (and at least
+    # the shipped suite's; --calibration-episodes sets it), every other setting kept.
+    def with_scene() -> Calibration:
+        dets = names if "scene" in names else [*names, "scene"]
+        n = args.calibration_episodes or max(n_cal, math.ceil(len(dets) / shipped.alpha_total))
+        records = successful_rollouts(
+            policy, task, RolloutSet(args.work, spec.digest, None, "calibration"), seed_start=CALIBRATION_SEEDS,
+            n_success=n, max_tries=20 * n, environment=True,
+        )  # fmt: skip
+        return suite_calibration(
+            records, db, spec, dets, alpha_total=shipped.alpha_total, trim=cal.trim, tide=cal.tide,
+            per_stage=bool(shipped.progress_scale), gate_position=shipped.gate_position,
+            grip_gate_steps=shipped.grip_gate_steps, gate_from=shipped.gate_from, scene=(env_names, scene_frame),
+        )  # fmt: skip
+
     # The variants that recalibrate on more successes start from the shipped suite less the hold
     # score (which some shipped suites hold), so that each names what it changes.
     base = [n for n in names if n != "hold"]
@@ -183,8 +218,10 @@ def main() -> int:
         # After the respawn trajectory, its target held 10 steps (1/3 s at 30 Hz) before the policy
         # resumes: the speed-limited line ends with the arm still moving, far from a start's state.
         "settle": (lambda: cal, {"respawn_settle_s": SETTLE_S}),
+        # The scene detector beside the shipped ones (`with_scene`): every step passes its scene.
+        "scene": (with_scene, {}),
     }
-    scene_frames = {"scene_objects": "objects"}
+    scene_frames = {"scene_objects": "objects", "scene": scene_frame}
     if "grip" in names:  # the grip detector left out, or with the change score's longer gate window
         variants["no_grip"] = (lambda: recalibrated([n for n in names if n != "grip"]), {})
         variants["grip_gate_15"] = (lambda: recalibrated(grip_gate_steps=shipped.gate_steps), {})
@@ -214,7 +251,10 @@ def main() -> int:
             eps = {}
             for pert in dict.fromkeys(perts):
                 env = make_env_for(task, policy, pert)
-                frame = scene_frames.get(name)
+                # the variant's own scene frame, else its scene detector's (every step then passes one)
+                frame = (
+                    scene_frames.get(name) or (vcal.detectors.scene_frame if vcal.detectors else "") or None
+                )
                 scene = None if frame is None else scene_points(env.spec.env_state_names, frame)
                 try:
                     for s in [s for s, q in zip(seeds, perts, strict=True) if q == pert]:
@@ -248,7 +288,7 @@ def main() -> int:
         vd = vcal.detectors
         res = evaluate_suite(
             test, vd, db.templates, tide=vcal.tide, gripper_dims=piper_gripper_dims(spec.action_size),
-            trim=vcal.trim,
+            trim=vcal.trim, scene=(env_names, vd.scene_frame) if vd.scene_frame else None,
         ).result  # fmt: skip
         vdet[name] = {
             "tpr": res.tpr, "tnr": res.tnr, "balanced_accuracy": res.balanced_accuracy,
@@ -258,20 +298,30 @@ def main() -> int:
             f"{name:24s} suite BA {res.balanced_accuracy:.3f} (TPR {res.tpr:.3f}, TNR {res.tnr:.3f})"
         )
     out["variant_detection"] = vdet
-    doc = json.loads(args.out.read_text()) if args.out.exists() else {}
-    # Variants not re-run this time keep their earlier results (same seeds, same plain outcomes).
-    prior = doc.get(args.model, {})
-    if prior.get("seeds") == out["seeds"]:
-        for cond, row in succ.items():
-            old = prior.get("variants", {}).get(cond, {})
-            if old.get("plain") == row["plain"]:
-                succ[cond] = {**old, **row}
-        for cond, old in prior.get("variants", {}).items():
-            succ.setdefault(cond, old)
-    doc[args.model] = json.loads(
-        json.dumps(out, default=lambda x: float(x) if isinstance(x, np.floating) else x)
-    )
-    args.out.write_text(json.dumps(dict(sorted(doc.items())), indent=2) + "\n")
+    # Several models may run at once into one file: the read-merge-write holds a lock on it.
+    import fcntl
+
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    with args.out.open("a+") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        fh.seek(0)
+        text = fh.read()
+        doc = json.loads(text) if text.strip() else {}
+        # Variants not re-run this time keep their earlier results (same seeds, same plain outcomes).
+        prior = doc.get(args.model, {})
+        if prior.get("seeds") == out["seeds"]:
+            for cond, row in succ.items():
+                old = prior.get("variants", {}).get(cond, {})
+                if old.get("plain") == row["plain"]:
+                    succ[cond] = {**old, **row}
+            for cond, old in prior.get("variants", {}).items():
+                succ.setdefault(cond, old)
+        doc[args.model] = json.loads(
+            json.dumps(out, default=lambda x: float(x) if isinstance(x, np.floating) else x)
+        )
+        fh.seek(0)
+        fh.truncate()
+        fh.write(json.dumps(dict(sorted(doc.items())), indent=2) + "\n")
     return 0
 
 

@@ -175,7 +175,6 @@ def run(
                 ObjectStateReceiver(host, port, len(config.objects.names), max_age_s=config.objects.max_age_s)
             )
             log.info("object state: listening on %s:%d for %d values", *receiver.address, receiver.size)
-        scene = config.scene()
 
         sg = config.safeguard
         channel = stack.enter_context(sync_channel(sg.target, max_message_bytes=sg.max_message_bytes))
@@ -204,6 +203,13 @@ def run(
                 except ValueError as exc:  # before the arms are enabled, as the layout check
                     raise ConfigError(f"safeguard.settings {sg.settings}: {exc}") from None
             layout = _layout(config, session)  # before the arms are enabled: a mismatch never moves them
+            scene = config.scene(session.scene_frame)  # as the layout: before the arms move
+            if session.scene_frame and config.objects is None and episode == 0:
+                log.warning(
+                    "the session's calibration has a scene detector (frame %r) but robot.yaml has no objects "
+                    "section: it gets no scene and scores nothing (docs/robot.md)",
+                    session.scene_frame,
+                )
             client.set_step_inputs(environment_state=layout.environment_state, scene=scene)
             objects = receiver if layout.environment_state or scene is not None else None
             if receiver is not None and objects is None and episode == 0:

@@ -441,13 +441,29 @@ class RobotConfig:
             except ValueError as exc:
                 raise ConfigError(f"objects.names cannot make the scene settings need: {exc}") from None
 
-    def scene(self) -> Callable[[Observation], FloatArray] | None:
-        """The scene each step sends (from the tracker's values), None when the settings need none."""
+    def scene(self, detector_frame: str = "") -> Callable[[Observation], FloatArray] | None:
+        """The scene each step sends (from the tracker's values), None when nothing reads one.
+
+        detector_frame: the frame the session's scene detector reads (OpenSessionResponse.
+        scene_frame; "" when it reads none). The settings' frame (the ladder's scene match) and it
+        must agree: a session has one scene. Without an ``objects`` section the detector gets no
+        scene (None; the caller warns); names that make no scene are a ConfigError."""
         settings = self.safeguard.model_settings
-        if settings is None or settings.scene_frame is None:
+        frame = settings.scene_frame if settings is not None else None
+        if detector_frame and frame is not None and frame != detector_frame:
+            raise ConfigError(
+                f"safeguard.settings {self.safeguard.settings}: scene frame {frame!r}, but the session's "
+                f"calibration scores scenes in {detector_frame!r}"
+            )
+        frame = frame or detector_frame or None
+        if frame is None or self.objects is None:
             return None
-        assert self.objects is not None
-        return scene_of(self.objects.names, settings.scene_frame)
+        try:
+            return scene_of(self.objects.names, frame)
+        except ValueError as exc:
+            raise ConfigError(
+                f"objects.names cannot make the {frame!r} scene the session reads: {exc}"
+            ) from None
 
     @property
     def arm_names(self) -> tuple[str, ...]:

@@ -59,6 +59,7 @@ class Session:
     checkpoint_db: str
     calibration: str
     policy: PolicyInputs | None = None
+    scene_frame: str = ""  # the calibration's scene detector's frame ("" when it reads no scene)
 
 
 def policy_inputs_from_proto(msg: inf_pb2.PolicyInfo) -> PolicyInputs:
@@ -211,6 +212,7 @@ class SafeguardClient:
             checkpoint_db=f"{resp.checkpoint_db.name}@{resp.checkpoint_db.version}",
             calibration=f"{resp.calibration.name}@{resp.calibration.version}",
             policy=policy_inputs_from_proto(resp.policy) if resp.HasField("policy") else None,
+            scene_frame=resp.scene_frame,
         )
         log.info(
             "session %s (epoch %d): policy %s, checkpoint db %s, calibration %s",

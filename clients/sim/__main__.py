@@ -218,12 +218,22 @@ def _run(args: argparse.Namespace) -> int:
             except ValueError as exc:
                 link.close()
                 return _fail(f"--settings: {exc}")
-        if settings is not None and settings.scene_frame is not None:
+        # The scene each step passes: in the settings' frame (the ladder's scene match) and in
+        # the frame the session's scene detector reads (the safeguard says which); one frame.
+        frame = settings.scene_frame if settings is not None else None
+        if opened.scene_frame and frame is not None and frame != opened.scene_frame:
+            link.close()
+            return _fail(
+                f"--settings: scene frame {frame!r}, but the session's calibration scores scenes in "
+                f"{opened.scene_frame!r}"
+            )
+        frame = frame or opened.scene_frame or None
+        if frame is not None:
             try:
-                scene = scene_points(env.spec.env_state_names, settings.scene_frame)
+                scene = scene_points(env.spec.env_state_names, frame)
             except ValueError as exc:
                 link.close()
-                return _fail(f"--settings: {exc}")
+                return _fail(f"scene frame {frame!r}: {exc}")
             options = dataclasses.replace(options, scene=scene)
         recorded = RecordedPolicy(
             policy_id=policy.policy_id, digest=policy.digest, chunk_size=policy.chunk_size,

@@ -55,6 +55,7 @@ class OpenedSession:
     checkpoint_db_version: str
     calibration_version: str
     policy: inf_pb2.PolicyInfo | None = None
+    scene_frame: str = ""  # the calibration's scene detector's frame ("" when it reads no scene)
 
 
 class SafeguardLink:
@@ -105,6 +106,7 @@ class SafeguardLink:
             checkpoint_db_version=resp.checkpoint_db.version,
             calibration_version=resp.calibration.version,
             policy=resp.policy if resp.HasField("policy") else None,
+            scene_frame=resp.scene_frame,
         )
         return self._session
 

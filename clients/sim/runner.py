@@ -97,7 +97,7 @@ class EpisodeRecord:
             "phases": np.asarray(self.phases, dtype=np.int64),
             "progress_s": np.asarray(self.progress_s, dtype=np.float64),
             "change": np.asarray(self.change, dtype=np.float64),
-            # which detector fired, per step: 0 none, bit 1 change, bit 2 progress, bit 4 tide, bit 8 grip
+            # which detector fired, per step: 0 none, bit 1 change, 2 progress, 4 tide, 8 grip, 16 hold, 32 scene
             "detector_bits": np.asarray([_detector_bits(d) for d in self.detectors], dtype=np.int8),
         }
 
@@ -107,7 +107,7 @@ class EpisodeRecord:
         (directory / f"{name}.json").write_text(json.dumps(self.summary(), indent=2))
 
 
-_DETECTOR_BITS = {"change": 1, "progress": 2, "tide": 4, "grip": 8, "hold": 16}
+_DETECTOR_BITS = {"change": 1, "progress": 2, "tide": 4, "grip": 8, "hold": 16, "scene": 32}
 
 
 def _detector_bits(names: str) -> int:
@@ -118,7 +118,7 @@ def _detector_bits(names: str) -> int:
 class RunOptions:
     """cameras: the camera images to send (the policy's; the sim may render more), None: all.
     scene: the scene each step passes (StepRequest.scene) from the observation, for a session
-    with scene_match_m (`rewind.scene.scene_points`); None passes none."""
+    with scene_match_m or a scene detector (`rewind.scene.scene_points`); None passes none."""
 
     realtime: bool = True
     deadline_ms: int = 30

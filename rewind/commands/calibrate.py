@@ -237,21 +237,40 @@ def suite_calibration(
     gate_position: bool = False,
     grip_gate_steps: int = 4,
     gate_from: int = -1,
+    scene: tuple[Sequence[str], str] | None = None,
 ) -> Calibration:
     """A `Calibration` holding the detector suite, from successful rollout records (every step
-    queried) and the checkpoint DB the session will track."""
+    queried) and the checkpoint DB the session will track.
+
+    scene: (the environment state's names, the scene frame) when ``scene`` is a detector: the
+    records' environment states become the scenes it calibrates on (`rewind.scene`)."""
     from rewind.conformal import suite_calibration as holding
     from rewind.detectors import SuiteRecord, calibrate_suite
     from rewind.safeguard import piper_gripper_dims
+    from rewind.scene import scenes_of_states
     from rewind.tide import tide_series
 
     if any(not bool(r.queried.all()) for r in records):
         raise ValueError("the detector suite calibrates on rollouts that queried the policy every step")
-    recs = [SuiteRecord(tide_series(r.chunks, tide), r.features, r.positions, r.actions) for r in records]
+    frame = ""
+    if "scene" in detectors:
+        if scene is None:
+            raise ValueError("the scene detector needs the environment state's names and a scene frame")
+        names, frame = scene
+        if any(r.environment_states is None for r in records):
+            raise ValueError("the scene detector calibrates on records that kept the environment state")
+    recs = [
+        SuiteRecord(
+            tide_series(r.chunks, tide), r.features, r.positions, r.actions,
+            None if not frame or r.environment_states is None
+            else scenes_of_states(r.environment_states, names, frame),
+        )
+        for r in records
+    ]  # fmt: skip
     dset, tide_thr = calibrate_suite(
         recs, db.templates, detectors, alpha_total=alpha_total, trim=trim, control_hz=spec.control_hz,
         gripper_dims=piper_gripper_dims(spec.action_size), per_stage=per_stage, gate_position=gate_position,
-        grip_gate_steps=grip_gate_steps, gate_from=gate_from,
+        grip_gate_steps=grip_gate_steps, gate_from=gate_from, scene_frame=frame,
     )  # fmt: skip
     return holding(
         dset,

@@ -65,7 +65,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     q = sub.add_parser("suite", parents=[common, pol], help="calibrate the product default's detector suite")
     q.add_argument("--calibration-episodes", type=int, default=60, help="successes from CALIBRATION_SEEDS")
-    q.add_argument("--detectors", default="progress,change,grip")
+    q.add_argument(
+        "--detectors", default="progress,change,grip",
+        help="of tide, progress, change, grip, hold, scene (scene: the objects' one-step moves)",
+    )  # fmt: skip
+    q.add_argument(
+        "--scene-frame", choices=("world", "fixture", "objects"), default=None,
+        help="the scene detector's frame (default: the model's settings' scene_frame, else world)",
+    )  # fmt: skip
     q.add_argument("--alpha-total", type=float, default=0.05)
     q.add_argument("--trim", type=int, default=30)
     q.add_argument("--db", type=Path, default=None, help="default: <policy>/recovery_db")
@@ -238,6 +245,8 @@ def _detection(args: argparse.Namespace) -> int:
         args.task,
         RolloutSet(args.work, dig, None, "test"),
         range(TEST_SEEDS, TEST_SEEDS + args.episodes),
+        environment=_suite_scene(args.policy, args.task)
+        is not None,  # the scene detector scores the objects' moves
     )
     fit_note: str
     needs_fit = any(m not in ("tide", "tide_smoothed", "tide_episode") for m in methods)
@@ -332,6 +341,22 @@ def _detection(args: argparse.Namespace) -> int:
     return 0
 
 
+def _suite_scene(policy_dir: Path, task: str) -> tuple[tuple[str, ...], str] | None:
+    """(the environment state's names, the frame) when the shipped suite holds the scene detector."""
+    from rewind.conformal import Calibration
+    from rewind.detectors import Detector
+
+    path = policy_dir / "calibration" / "detectors.json"
+    if not path.exists():
+        return None
+    dets = Calibration.load(path).detectors
+    if dets is None or Detector.SCENE.value not in dets.names:
+        return None
+    from rewind.sim.tasks import TASK_TYPES
+
+    return TASK_TYPES[task].env_state_names, dets.scene_frame
+
+
 def _product_detection(args, policy, cal, test, tide, settings, outcomes):  # type: ignore[no-untyped-def]
     """`rewind` (the shipped detector suite), `paper` (raw TIDE, pooled, at the paper's alpha:
     the `tide` row itself when that ran at 0.001) and the `timeout` baseline (a conformal bound on
@@ -368,7 +393,7 @@ def _product_detection(args, policy, cal, test, tide, settings, outcomes):  # ty
     )  # fmt: skip
     out["rewind"] = evaluate_suite(
         test, suite.detectors, db.templates, tide=suite.tide, gripper_dims=piper_gripper_dims(spec.action_size),
-        trim=suite.trim,
+        trim=suite.trim, scene=_suite_scene(args.policy, args.task),
     )  # fmt: skip
     out["timeout"] = evaluate_timeout(
         [r.meta.steps for r in cal_set], test, alpha=suite.detectors.alpha_total
@@ -488,15 +513,27 @@ def _suite(args: argparse.Namespace) -> int:
     db = CheckpointDB.load(db_path)
     if db.policy_digest != spec.digest:
         raise SystemExit(f"{db_path} was built for another policy")
+    names = [d.strip() for d in args.detectors.split(",") if d.strip()]
+    scene = None
+    if "scene" in names:  # in the frame the model's clients send scenes in (its settings' frame)
+        from rewind.model_settings import ModelSettings
+        from rewind.sim.tasks import TASK_TYPES
+
+        settings = ModelSettings.of_model(args.policy)
+        frame = args.scene_frame or (settings.scene_frame if settings is not None else None) or "world"
+        if settings is not None and settings.scene_frame and frame != settings.scene_frame:
+            raise SystemExit(
+                f"--scene-frame {frame}: the model's settings send scenes in the {settings.scene_frame!r} frame"
+            )
+        scene = (TASK_TYPES[args.task].env_state_names, frame)
     console.print(
         f"{spec.policy_id}: {args.calibration_episodes} calibration successes from seed {CALIBRATION_SEEDS}"
     )
     cal_set = successful_rollouts(
         policy, args.task, RolloutSet(args.work, spec.digest, None, "calibration"), seed_start=CALIBRATION_SEEDS,
-        n_success=args.calibration_episodes, max_tries=20 * args.calibration_episodes,
+        n_success=args.calibration_episodes, max_tries=20 * args.calibration_episodes, environment=scene is not None,
     )  # fmt: skip
     tide = TideSettings(action_scale=spec.action_scale, aggregation=Aggregation.ENSEMBLE, ema=0.98)
-    names = [d.strip() for d in args.detectors.split(",") if d.strip()]
     cal = suite_calibration(
         cal_set,
         db,
@@ -508,6 +545,7 @@ def _suite(args: argparse.Namespace) -> int:
         per_stage=args.per_stage,
         gate_position=args.gate_position,
         gate_from=args.gate_from,
+        scene=scene,
     )
     out = args.save or args.policy / "calibration" / "detectors.json"
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -566,6 +604,14 @@ def _arm_safeguard(args: argparse.Namespace, policy, arm: str):  # type: ignore[
             f"budget {config.max_respawns} respawns{extra}"
         )
     cal = Calibration.load(cal_path)
+    dets = cal.detectors
+    if dets is not None and dets.scene_frame:  # the scene detector: every step passes its scene
+        if frame is not None and frame != dets.scene_frame:
+            raise SystemExit(
+                f"{cal_path}: the scene detector was calibrated in the {dets.scene_frame!r} frame, "
+                f"the model's settings send scenes in {frame!r}"
+            )
+        frame = dets.scene_frame
     db = CheckpointDB.load(db_path) if db_path.exists() else None
     return make_session(policy, cal, db, config), f"{what} (`{cal_path}`, DB `{db_path}`)", frame, overrides
 

@@ -248,16 +248,28 @@ def evaluate_suite(
     gripper_dims: Sequence[int],
     trim: int,
     method: str = "rewind",
+    scene: tuple[Sequence[str], str] | None = None,
 ) -> MethodOutcome:
     """The product default's detector suite (thresholds as shipped) on labelled test rollouts:
-    the same scores and gate `SafeguardSession` alarms on (`rewind.detectors.suite_scores`)."""
+    the same scores and gate `SafeguardSession` alarms on (`rewind.detectors.suite_scores`).
+    scene: (the environment state's names, the frame) for a suite with the scene detector; the
+    records must then hold their environment states."""
+    from rewind.scene import scenes_of_states
+
     if not test:
         raise ValueError("empty test set")
+    if Detector.SCENE.value in detectors.names and (
+        scene is None or any(r.environment_states is None for r in test)
+    ):
+        raise ValueError("the scene detector needs the environment state's names and records that kept it")
     fps = test[0].meta.control_hz
     alarms: list[int | None] = []
     shown: list[F64] = []
     for r in test:
-        rec = SuiteRecord(tide_series(r.chunks, tide), r.features, r.positions, r.actions)
+        scenes = None
+        if scene is not None and r.environment_states is not None:
+            scenes = scenes_of_states(r.environment_states, scene[0], scene[1])
+        rec = SuiteRecord(tide_series(r.chunks, tide), r.features, r.positions, r.actions, scenes)
         sc = suite_scores(
             rec, templates, control_hz=fps, gripper_dims=gripper_dims, margin=detectors.progress_margin,
             gate_eps=detectors.gate_eps, gate_steps=detectors.gate_steps, gate_position=detectors.gate_position,

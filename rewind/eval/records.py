@@ -64,7 +64,11 @@ def make_env_for(task: str, policy: ChunkPolicy, perturbation: str | None):  # t
     return env
 
 
-def _cached(directory: Path, index: int, seed: int, digest: str) -> RolloutRecord | None:
+def _cached(
+    directory: Path, index: int, seed: int, digest: str, environment: bool = False
+) -> RolloutRecord | None:
+    """The cached record of this seed and policy; None where there is none (or, with
+    ``environment``, one written before records kept the environment state: simulated again)."""
     npz = directory / f"episode_{index:06d}.npz"
     meta = npz.with_suffix(".json")
     if not (npz.exists() and meta.exists()):
@@ -72,7 +76,10 @@ def _cached(directory: Path, index: int, seed: int, digest: str) -> RolloutRecor
     doc = json.loads(meta.read_text())
     if doc.get("seed") != seed or doc.get("policy_digest") != digest or doc.get("mode") != "ensemble":
         return None
-    return read_rollout(npz)
+    rec = read_rollout(npz)
+    if environment and rec.environment_states is None:
+        return None
+    return rec
 
 
 def rollouts(
@@ -82,13 +89,15 @@ def rollouts(
     seeds: Sequence[int],
     *,
     progress: Callable[[RolloutRecord], None] | None = None,
+    environment: bool = False,
 ) -> list[RolloutRecord]:
-    """Plain-policy rollouts (temporal ensembling) for ``seeds``, from the cache or simulated."""
+    """Plain-policy rollouts (temporal ensembling) for ``seeds``, from the cache or simulated.
+    environment: the records must hold the environment state (the scene detector's input)."""
     out: list[RolloutRecord] = []
     env = None
     try:
         for i, seed in enumerate(seeds):
-            rec = _cached(where.directory, i, seed, policy.spec.digest)
+            rec = _cached(where.directory, i, seed, policy.spec.digest, environment)
             if rec is None:
                 if env is None:
                     env = make_env_for(task, policy, where.perturbation)
@@ -119,11 +128,13 @@ def successful_rollouts(
     seed_start: int,
     n_success: int,
     max_tries: int,
+    environment: bool = False,
 ) -> list[RolloutRecord]:
     """Roll out seeds seed_start, seed_start + 1, ... until ``n_success`` succeed (or max_tries).
 
     The calibration set must hold successes only (the paper: no failure data); failures met on
     the way are simply skipped, so the set is the first n successes in seed order.
+    environment: as for `rollouts`.
     """
     ok: list[RolloutRecord] = []
     env = None
@@ -132,7 +143,7 @@ def successful_rollouts(
             if len(ok) >= n_success:
                 break
             seed = seed_start + i
-            rec = _cached(where.directory, i, seed, policy.spec.digest)
+            rec = _cached(where.directory, i, seed, policy.spec.digest, environment)
             if rec is None:
                 if env is None:
                     env = make_env_for(task, policy, where.perturbation)

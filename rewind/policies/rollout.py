@@ -13,6 +13,9 @@ Record format, one pair of files per episode in a rollout directory:
         positions  (T, D)    float32  observation.state[position_indices] at step t
         phases     (T,)      int64    task phase label at step t (info.phase; -1 unknown)
         queried    (T,)      bool     the policy was queried at t (always True with ensembling)
+        environment_states (T, E) float32, optional: observation.environment_state at step t
+                                      (the sim's object state), where the observation had one;
+                                      records written before it was kept have none
     episode_000007.json  {"format": "rewind-rollout", "format_version": 1, "episode_index",
         "task", "seed", "success", "policy_id", "policy_digest", "mode" ("ensemble" | "chunked"),
         "n_execute", "control_hz", "perturbation_step" (int or null), "steps"}
@@ -124,6 +127,7 @@ class RolloutRecord:
     positions: F32
     phases: npt.NDArray[np.int64]
     queried: npt.NDArray[np.bool_]
+    environment_states: F32 | None = None
 
     def __post_init__(self) -> None:
         t = self.meta.steps
@@ -136,6 +140,9 @@ class RolloutRecord:
             raise ValueError("features must be (T, d)")
         if self.phases.shape != (t,) or self.queried.shape != (t,):
             raise ValueError("phases and queried must be (T,)")
+        e = self.environment_states
+        if e is not None and (e.ndim != 2 or e.shape[0] != t):
+            raise ValueError(f"environment_states must be (T={t}, E), got {e.shape}")
 
 
 def record_paths(directory: Path, index: int) -> tuple[Path, Path]:
@@ -146,16 +153,18 @@ def write_rollout(directory: str | Path, record: RolloutRecord) -> None:
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     npz, meta = record_paths(directory, record.meta.episode_index)
+    arrays: dict[str, npt.NDArray[np.generic]] = {
+        "chunks": record.chunks.astype(np.float32, copy=False),
+        "features": record.features.astype(np.float32, copy=False),
+        "actions": record.actions.astype(np.float32, copy=False),
+        "positions": record.positions.astype(np.float32, copy=False),
+        "phases": record.phases.astype(np.int64, copy=False),
+        "queried": record.queried.astype(np.bool_, copy=False),
+    }
+    if record.environment_states is not None:
+        arrays["environment_states"] = record.environment_states.astype(np.float32, copy=False)
     with npz.open("wb") as f:
-        np.savez(
-            f,
-            chunks=record.chunks.astype(np.float32, copy=False),
-            features=record.features.astype(np.float32, copy=False),
-            actions=record.actions.astype(np.float32, copy=False),
-            positions=record.positions.astype(np.float32, copy=False),
-            phases=record.phases.astype(np.int64, copy=False),
-            queried=record.queried.astype(np.bool_, copy=False),
-        )
+        np.savez(f, allow_pickle=False, **arrays)
     meta.write_text(json.dumps(record.meta.to_json(), indent=2) + "\n")
 
 
@@ -182,7 +191,8 @@ def read_rollout(npz_path: str | Path) -> RolloutRecord:
     meta = RolloutMeta.from_json(json.loads(npz_path.with_suffix(".json").read_text()))
     with np.load(npz_path, allow_pickle=False) as z:
         arrays = {k: z[k] for k in ("chunks", "features", "actions", "positions", "phases", "queried")}
-    return RolloutRecord(meta=meta, **arrays)
+        env = z["environment_states"] if "environment_states" in z.files else None
+    return RolloutRecord(meta=meta, **arrays, environment_states=env)
 
 
 def read_rollouts(directory: str | Path) -> Iterator[RolloutRecord]:
@@ -240,6 +250,11 @@ def run_episode(
     queried = np.zeros(max_steps, np.bool_)
     policy.reset()
     obs = env.reset(seed)
+    env_states = (
+        None
+        if obs.environment_state is None
+        else np.zeros((max_steps, obs.environment_state.size), np.float32)
+    )
     success = False
     perturbation_step: int | None = None
     t = 0
@@ -247,6 +262,8 @@ def run_episode(
         if on_step is not None:
             obs = on_step(t, obs)
         positions[t] = obs.state[pos_idx]
+        if env_states is not None and obs.environment_state is not None:
+            env_states[t] = obs.environment_state
         if isinstance(agg, TemporalEnsembler) or agg.needs_chunk:
             chunk, feature = policy.predict_chunk(obs)
             chunks[t], feats[t], queried[t] = chunk, feature, True
@@ -277,4 +294,7 @@ def run_episode(
         steps=t,
         perturbation_step=perturbation_step,
     )
-    return RolloutRecord(meta, chunks[:t], feats[:t], actions[:t], positions[:t], phases[:t], queried[:t])
+    return RolloutRecord(
+        meta, chunks[:t], feats[:t], actions[:t], positions[:t], phases[:t], queried[:t],
+        None if env_states is None else env_states[:t],
+    )  # fmt: skip

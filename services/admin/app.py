@@ -130,13 +130,17 @@ class CalibrationBuildBody(BaseModel):
     filter: HistoryFilter | None = Field(default=None, description="instead of sessions")
     mode: Literal["pooled", "episode_max", "time_varying"] | None = None
     alpha: float | None = Field(default=None, gt=0, lt=1)
-    detectors: list[Literal["tide", "progress", "change", "grip", "hold"]] | None = Field(
+    detectors: list[Literal["tide", "progress", "change", "scene", "grip", "hold"]] | None = Field(
         default=None, min_length=1
     )
     alpha_total: float | None = Field(default=None, gt=0, lt=1)
     trim: int = Field(default=30, ge=0, description="steps dropped at both ends of each episode")
     change_from: int = Field(
-        default=5, ge=0, description="detectors: the change, grip and hold scores' first step"
+        default=5, ge=0, description="detectors: the change, scene, grip and hold scores' first step"
+    )
+    scene_frame: Literal["world", "fixture", "objects"] | None = Field(
+        default=None,
+        description="with the scene detector (and only then): the frame the sessions' clients sent scenes in",
     )
     alias: str | None = Field(default=None, description="move this alias to the new version")
 
@@ -160,6 +164,14 @@ class CalibrationBuildBody(BaseModel):
                 )
         elif self.alpha_total is not None:
             raise ValueError("alpha_total goes with detectors (a TIDE mode takes alpha)")
+        scene = self.detectors is not None and "scene" in self.detectors
+        if scene and self.scene_frame is None:
+            raise ValueError(
+                "the scene detector needs scene_frame: the frame the sessions' clients sent scenes in "
+                "(world, fixture or objects)"
+            )
+        if not scene and self.scene_frame is not None:
+            raise ValueError("scene_frame goes with the scene detector")
         return self
 
     def calibration_request(self) -> CalibrationRequest:
@@ -167,6 +179,7 @@ class CalibrationBuildBody(BaseModel):
             return CalibrationRequest(
                 trim=self.trim, detectors=tuple(Detector(d) for d in self.detectors),
                 alpha_total=0.05 if self.alpha_total is None else self.alpha_total, change_from=self.change_from,
+                scene_frame=self.scene_frame or "",
             )  # fmt: skip
         return CalibrationRequest(
             trim=self.trim,

@@ -35,6 +35,7 @@ import numpy as np
 
 from rewind.conformal import Calibration, CalibrationMode, calibrate, conformal_rank, suite_calibration
 from rewind.detectors import EARLY_DETECTORS, Detector, suite_thresholds
+from rewind.model_settings import SCENE_FRAMES
 from services.admin.builds import BuildFailed, BuildRejected
 from services.safeguard.model import HistoryRecord, Label, TraceEntry, TraceKind
 
@@ -110,7 +111,9 @@ def scoring_of(rec: HistoryRecord, pinned: Calibration) -> Scoring:
 class CalibrationRequest:
     """How to calibrate. Exactly one of ``mode`` (TIDE alone at ``alpha``, as `rewind calibrate
     --modes`) and ``detectors`` (the detector suite under ``alpha_total``, as `rewind calibrate
-    --detectors`) is set; change_from: the suite's first step of the change score."""
+    --detectors`) is set; change_from: the suite's first step of the change score; scene_frame:
+    with the scene detector (and only then), the frame the sessions' clients sent their scenes in
+    (`rewind.scene.scene_points`), which the new calibration records."""
 
     trim: int
     mode: CalibrationMode | None = None
@@ -118,6 +121,7 @@ class CalibrationRequest:
     detectors: tuple[Detector, ...] = ()
     alpha_total: float | None = None
     change_from: int = 5
+    scene_frame: str = ""
 
     def __post_init__(self) -> None:
         if (self.mode is None) == (not self.detectors):
@@ -128,6 +132,10 @@ class CalibrationRequest:
             raise ValueError("alpha_total must be in (0, 1)")
         if self.trim < 0 or self.change_from < 0:
             raise ValueError("trim and change_from must be >= 0")
+        if Detector.SCENE in self.detectors and self.scene_frame not in SCENE_FRAMES:
+            raise ValueError(f"the scene detector needs scene_frame, one of {', '.join(SCENE_FRAMES)}")
+        if Detector.SCENE not in self.detectors and self.scene_frame:
+            raise ValueError("scene_frame goes with the scene detector")
 
     @property
     def per_score_alpha(self) -> float:
@@ -146,6 +154,7 @@ class CalibrationRequest:
             "detectors": [d.value for d in self.detectors] or None,
             "alpha_total": self.alpha_total,
             "change_from": self.change_from if self.detectors else None,
+            "scene_frame": self.scene_frame or None,
         }
 
 
@@ -237,6 +246,8 @@ def plan_calibration(
             f"(different policies or calibration settings): {groups}",
         )
     scoring = next(iter(scorings.values()))[0]
+    if Detector.SCENE in request.detectors:
+        _check_scene_frame(request.scene_frame, used, pinned)
     _check_enough(request, [r.summary.steps for r in used], counted)
     return CalibrationPlan(
         request=request,
@@ -246,6 +257,23 @@ def plan_calibration(
         failures=failures,
         left_out=tuple(left_out),
     )
+
+
+def _check_scene_frame(frame: str, used: Sequence[HistoryRecord], pinned: Mapping[str, Calibration]) -> None:
+    """Refuse a scene calibration in a frame other than the one a session's pinned suite scored
+    its scenes in (its clients were told to send that frame): one bound cannot cover both."""
+    other: dict[str, list[str]] = {}
+    for r in used:
+        dets = pinned[r.meta.calibration.version].detectors
+        if dets is not None and dets.scene_frame and dets.scene_frame != frame:
+            other.setdefault(dets.scene_frame, []).append(r.meta.session_id)
+    if other:
+        groups = "; ".join(f"{f}: {ids[:3]}" for f, ids in other.items())
+        raise CalibrationRejected(
+            422,
+            f"scene_frame {frame!r}, but some sessions pinned a scene detector calibrated in another frame, "
+            f"so their clients sent scenes in that one: {groups}",
+        )
 
 
 def _check_enough(request: CalibrationRequest, steps: Sequence[int], counted: str) -> None:
@@ -338,6 +366,8 @@ def calibrate_from_traces(
             # NaN wherever the gate was closed already (and in traces from before they were kept).
             s[Detector.GRIP] = np.array([e.grip for e in trace], dtype=np.float64)
             s[Detector.HOLD] = np.array([e.hold for e in trace], dtype=np.float64)
+            # NaN wherever a step or the one before it came without a scene (and before it was kept).
+            s[Detector.SCENE] = np.array([e.scene for e in trace], dtype=np.float64)
         series.append(s)
         used.append(sid)
         source.append(i)
@@ -377,7 +407,7 @@ def calibrate_from_traces(
                 series, req.detectors, alpha_total=req.alpha_total, trim=req.trim,
                 control_hz=sc.control_hz, margin=sc.margin, gate_eps=sc.gate_eps,
                 gate_steps=sc.gate_steps, gate_position=sc.gate_position, change_from=req.change_from,
-                grip_gate_steps=sc.grip_gate_steps,
+                grip_gate_steps=sc.grip_gate_steps, scene_frame=req.scene_frame,
             )  # fmt: skip
             cal = suite_calibration(
                 dset,

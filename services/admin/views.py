@@ -71,6 +71,7 @@ def trace_columns(trace: list[TraceEntry], control_hz: float) -> dict[str, list[
         "change_score": [json_number(e.change) for e in trace],
         "grip_score": [json_number(e.grip) for e in trace],
         "hold_score": [json_number(e.hold) for e in trace],
+        "scene_score": [json_number(e.scene) for e in trace],
         "similarities": [[json_number(v) for v in e.similarities] for e in trace],
         "respawn_slot": [e.respawn_slot for e in trace],
         "respawn_slot_name": [e.respawn_slot_name for e in trace],
@@ -126,8 +127,8 @@ def history_json(rec: HistoryRecord) -> dict[str, object]:
 # Flat CSV/Parquet columns: one row per step, slot similarities as sim_<slot name>.
 _FLAT = (
     "step_index", "t_s", "unix_ms", "kind", "tide", "threshold", "failing", "detector", "progress_s",
-    "change_score", "grip_score", "hold_score", "respawn_slot", "respawn_slot_name", "respawn_steps", "rung",
-    "event", "reason",
+    "change_score", "grip_score", "hold_score", "scene_score", "respawn_slot", "respawn_slot_name",
+    "respawn_steps", "rung", "event", "reason",
 )  # fmt: skip
 
 
@@ -145,6 +146,7 @@ def _flat_rows(trace: list[TraceEntry], slot_names: list[str], control_hz: float
         ("change_score", "change"),
         ("grip_score", "grip"),
         ("hold_score", "hold"),
+        ("scene_score", "scene"),
     ):
         out[col] = [getattr(e, attr) for e in trace]  # numbers, not their JSON spelling
     return out

@@ -87,6 +87,7 @@ def encode_decision(result: StepResult, out: types_pb2.Decision, step_index: int
     out.change_score = d.change
     out.grip_score = d.grip
     out.hold_score = d.hold
+    out.scene_score = d.scene
     if d.respawn is not None:
         r = out.respawn
         r.slot_index = d.respawn.slot_index

@@ -167,6 +167,8 @@ class TraceEntry:
         kept).
     hold: the hold score this step (NaN where undefined, and in entries written before it was
         kept).
+    scene: the scene score this step (NaN where undefined, and in entries written before it was
+        kept).
     """
 
     step_index: int
@@ -188,6 +190,7 @@ class TraceEntry:
     steady: bool | None = None
     grip: float = math.nan
     hold: float = math.nan
+    scene: float = math.nan
 
     def to_json(self) -> str:
         return json.dumps(
@@ -211,6 +214,7 @@ class TraceEntry:
                 self.steady,
                 json_number(self.grip),
                 json_number(self.hold),
+                json_number(self.scene),
             ],
             separators=(",", ":"),
             allow_nan=False,
@@ -237,6 +241,7 @@ class TraceEntry:
                     self.change,
                     self.grip,
                     self.hold,
+                    self.scene,
                     self.respawn_slot,
                     self.respawn_steps,
                     self.rung,
@@ -258,16 +263,20 @@ class TraceEntry:
         if len(data) < head.size:
             raise ValueError(f"trace entry too short ({len(data)} bytes)")
         if data[0] == _TRACE_MAGIC:
+            (_, step, kind, tide, threshold, failing, unix_ms, progress_s, change, grip, hold, scene,
+             slot, steps, rung, steady, n, *lengths) = head.unpack_from(data)  # fmt: skip
+        elif data[0] == _TRACE_MAGIC_V3:  # written before the scene score was kept
             (_, step, kind, tide, threshold, failing, unix_ms, progress_s, change, grip, hold, slot,
              steps, rung, steady, n, *lengths) = head.unpack_from(data)  # fmt: skip
-        elif data[0] == _TRACE_MAGIC_V2:  # written before the hold score was kept
+            scene = math.nan
+        elif data[0] == _TRACE_MAGIC_V2:  # ... and before the hold score was
             (_, step, kind, tide, threshold, failing, unix_ms, progress_s, change, grip, slot, steps,
              rung, steady, n, *lengths) = head.unpack_from(data)  # fmt: skip
-            hold = math.nan
+            hold = scene = math.nan
         else:  # ... and before the grip score was
             (_, step, kind, tide, threshold, failing, unix_ms, progress_s, change, slot, steps, rung,
              steady, n, *lengths) = head.unpack_from(data)  # fmt: skip
-            grip = hold = math.nan
+            grip = hold = scene = math.nan
         if steady not in _STEADY_VALUE:
             raise ValueError(f"trace entry has a bad gate code {steady}")
         off = head.size
@@ -283,6 +292,7 @@ class TraceEntry:
         return cls(
             step, TraceKind(kind), tide, threshold, bool(failing), sims, unix_ms, reason, detector,
             progress_s, change, slot, slot_name, steps, rung, event, _STEADY_VALUE[steady], grip, hold,
+            scene,
         )  # fmt: skip
 
     @classmethod
@@ -297,6 +307,7 @@ class TraceEntry:
         steady = fields[16] if len(fields) > 16 else None  # entries written before the gate was kept
         grip = fields[17] if len(fields) > 17 else None  # ... and before the grip score was
         hold = fields[18] if len(fields) > 18 else None  # ... and before the hold score was
+        scene = fields[19] if len(fields) > 19 else None  # ... and before the scene score was
         return cls(
             int(step),
             TraceKind(int(kind)),
@@ -317,21 +328,24 @@ class TraceEntry:
             None if steady is None else bool(steady),
             _unnum(grip),
             _unnum(hold),
+            _unnum(scene),
         )
 
 
 # The first byte of a binary trace entry: JSON entries (older records) start with "[".
-_TRACE_MAGIC = 0xB3
+_TRACE_MAGIC = 0xB4
 # magic, step_index, kind, tide, threshold, failing, unix_ms, progress_s, change, grip, hold,
-# respawn_slot, respawn_steps, rung, the gate (0 closed, 1 open, 2 unknown), number of
+# scene, respawn_slot, respawn_steps, rung, the gate (0 closed, 1 open, 2 unknown), number of
 # similarities, then the byte lengths of the four strings.
-_TRACE_HEAD = struct.Struct("<BqBdd?qddddiiiBHHHHH")
-# Entries written before the hold score was kept: the same without it; before the grip score,
-# without either (read, never written).
+_TRACE_HEAD = struct.Struct("<BqBdd?qdddddiiiBHHHHH")
+# Entries written before the scene score was kept: the same without it; before the hold score,
+# without hold and scene; before the grip score, without any of the three (read, never written).
+_TRACE_MAGIC_V3 = 0xB3
 _TRACE_MAGIC_V2 = 0xB2
 _TRACE_MAGIC_V1 = 0xB1
 _TRACE_HEADS = {
     _TRACE_MAGIC: _TRACE_HEAD,
+    _TRACE_MAGIC_V3: struct.Struct("<BqBdd?qddddiiiBHHHHH"),
     _TRACE_MAGIC_V2: struct.Struct("<BqBdd?qdddiiiBHHHHH"),
     _TRACE_MAGIC_V1: struct.Struct("<BqBdd?qddiiiBHHHHH"),
 }
@@ -413,6 +427,7 @@ def event_fields(entry: TraceEntry, session_id: str) -> dict[str, object]:
         "change_score": json_number(entry.change),
         "grip_score": json_number(entry.grip),
         "hold_score": json_number(entry.hold),
+        "scene_score": json_number(entry.scene),
         "target_slot": entry.respawn_slot if entry.respawn_slot > -2 else None,
         "target_slot_name": entry.respawn_slot_name or None,
         "trajectory_steps": entry.respawn_steps or None,

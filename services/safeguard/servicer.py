@@ -112,6 +112,7 @@ class SafeguardServicer(sg_grpc.SafeguardServiceServicer):
         convert.encode_pin(meta.checkpoint_db, resp.checkpoint_db)
         convert.encode_pin(meta.calibration, resp.calibration)
         resp.session_epoch = epoch
+        resp.scene_frame = self._m.scene_frame(meta.session_id)
         spec = await self._m.policy_spec(meta)
         if spec is not None:
             policy_info_to_proto(spec, resp.policy)

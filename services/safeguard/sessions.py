@@ -363,6 +363,13 @@ class SessionManager:
         except ValueError as exc:
             raise SessionError(ErrorKind.INVALID_ARGUMENT, f"session configuration: {exc}") from None
 
+    def scene_frame(self, session_id: str) -> str:
+        """The frame the session's calibration scores scenes in ("" when it reads none, or when
+        the session is not live here)."""
+        live = self._live.get(session_id)
+        dets = None if live is None else live.artifacts.calibration.detectors
+        return "" if dets is None else dets.scene_frame
+
     async def policy_spec(self, meta: SessionMeta) -> PolicySpec | None:
         """The spec of the policy ``meta`` steps (cached), None without an inference service."""
         return await self._spec(meta.policy_id) if self.inference is not None else None
@@ -481,7 +488,8 @@ class SessionManager:
         self, session_id: str, observation: types_pb2.Observation, deadline_ms: int, scene: F32 | None = None
     ) -> StepResult:
         """Step with inference: observation in, decision out (HOLD past the deadline). scene:
-        the step's optional (3P,) scene (`SafeguardSession.step`; read with scene_match_m)."""
+        the step's optional (3P,) scene (`SafeguardSession.step`; read with scene_match_m and by a
+        scene detector)."""
         t0 = time.perf_counter()
         if self.inference is None:
             raise SessionError(
@@ -589,7 +597,8 @@ class SessionManager:
         scene: F32 | None = None,
     ) -> StepResult:
         """Bring-your-own-policy step: chunk (K, D), feature (d,), proprio (D,) float32, validated
-        here; scene: the optional (3P,) scene (`SafeguardSession.step`; read with scene_match_m)."""
+        here; scene: the optional (3P,) scene (`SafeguardSession.step`; read with scene_match_m and by
+        a scene detector)."""
         t0 = time.perf_counter()
         if step_index < 0:
             raise SessionError(ErrorKind.INVALID_ARGUMENT, f"step_index must be >= 0, got {step_index}")
@@ -837,6 +846,7 @@ class SessionManager:
             steady=decision.steady,
             grip=decision.grip,
             hold=decision.hold,
+            scene=decision.scene,
         )
         commit = Commit(live.version, live.epoch, state, summary, step_index, trace)
         try:

@@ -26,15 +26,15 @@ from rewind.api.v1 import inference_service_pb2 as rewind_dot_api_dot_v1_dot_inf
 from rewind.api.v1 import types_pb2 as rewind_dot_api_dot_v1_dot_types__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n%rewind/api/v1/safeguard_service.proto\x12\rrewind.api.v1\x1a%rewind/api/v1/inference_service.proto\x1a\x19rewind/api/v1/types.proto\"\x81\x01\n\x0e\x43onfigOverride\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\x16\n\x0cnumber_value\x18\x02 \x01(\x01H\x00\x12\x13\n\tint_value\x18\x03 \x01(\x03H\x00\x12\x14\n\nbool_value\x18\x04 \x01(\x08H\x00\x12\x16\n\x0cstring_value\x18\x05 \x01(\tH\x00\x42\x07\n\x05value\"?\n\x0b\x41rtifactRef\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12\x11\n\trequested\x18\x03 \x01(\t\"\xc8\x01\n\x12OpenSessionRequest\x12\x10\n\x08robot_id\x18\x01 \x01(\t\x12\x11\n\tpolicy_id\x18\x02 \x01(\t\x12\x15\n\rcheckpoint_db\x18\x03 \x01(\t\x12\x13\n\x0b\x63\x61libration\x18\x04 \x01(\t\x12\x37\n\x10\x63onfig_overrides\x18\x05 \x03(\x0b\x32\x1d.rewind.api.v1.ConfigOverride\x12(\n\x04mode\x18\x06 \x01(\x0e\x32\x1a.rewind.api.v1.SessionMode\"\xe6\x01\n\x13OpenSessionResponse\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x15\n\rpolicy_digest\x18\x02 \x01(\t\x12\x31\n\rcheckpoint_db\x18\x03 \x01(\x0b\x32\x1a.rewind.api.v1.ArtifactRef\x12/\n\x0b\x63\x61libration\x18\x04 \x01(\x0b\x32\x1a.rewind.api.v1.ArtifactRef\x12\x15\n\rsession_epoch\x18\x05 \x01(\x03\x12)\n\x06policy\x18\x06 \x01(\x0b\x32\x19.rewind.api.v1.PolicyInfo\"\xa9\x01\n\x0bStepRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12/\n\x0bobservation\x18\x02 \x01(\x0b\x32\x1a.rewind.api.v1.Observation\x12\x13\n\x0b\x64\x65\x61\x64line_ms\x18\x03 \x01(\r\x12\x1a\n\x12include_prediction\x18\x04 \x01(\x08\x12$\n\x05scene\x18\x05 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\"\x87\x01\n\x0cStepResponse\x12)\n\x08\x64\x65\x63ision\x18\x01 \x01(\x0b\x32\x17.rewind.api.v1.Decision\x12$\n\x05\x63hunk\x18\x02 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12&\n\x07\x66\x65\x61ture\x18\x03 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\"\x94\x01\n\x12StreamStepsRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12/\n\x0bobservation\x18\x02 \x01(\x0b\x32\x1a.rewind.api.v1.Observation\x12\x13\n\x0b\x64\x65\x61\x64line_ms\x18\x03 \x01(\r\x12$\n\x05scene\x18\x04 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\"@\n\x13StreamStepsResponse\x12)\n\x08\x64\x65\x63ision\x18\x01 \x01(\x0b\x32\x17.rewind.api.v1.Decision\"\xd5\x01\n\x0f\x45valuateRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x12\n\nstep_index\x18\x02 \x01(\x03\x12$\n\x05\x63hunk\x18\x03 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12&\n\x07\x66\x65\x61ture\x18\x04 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12&\n\x07proprio\x18\x05 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12$\n\x05scene\x18\x06 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\"=\n\x10\x45valuateResponse\x12)\n\x08\x64\x65\x63ision\x18\x01 \x01(\x0b\x32\x17.rewind.api.v1.Decision\"\xdb\x01\n\x15StreamEvaluateRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x12\n\nstep_index\x18\x02 \x01(\x03\x12$\n\x05\x63hunk\x18\x03 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12&\n\x07\x66\x65\x61ture\x18\x04 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12&\n\x07proprio\x18\x05 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12$\n\x05scene\x18\x06 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\"C\n\x16StreamEvaluateResponse\x12)\n\x08\x64\x65\x63ision\x18\x01 \x01(\x0b\x32\x17.rewind.api.v1.Decision\"\xe1\x01\n\x14\x45valuateBatchRequest\x12\x13\n\x0bsession_ids\x18\x01 \x03(\t\x12\x14\n\x0cstep_indices\x18\x02 \x03(\x03\x12%\n\x06\x63hunks\x18\x03 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12\'\n\x08\x66\x65\x61tures\x18\x04 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12\'\n\x08proprios\x18\x05 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12%\n\x06scenes\x18\x06 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\">\n\x0e\x42\x61tchItemError\x12\r\n\x05index\x18\x01 \x01(\r\x12\x0c\n\x04\x63ode\x18\x02 \x01(\x05\x12\x0f\n\x07message\x18\x03 \x01(\t\"r\n\x15\x45valuateBatchResponse\x12*\n\tdecisions\x18\x01 \x03(\x0b\x32\x17.rewind.api.v1.Decision\x12-\n\x06\x65rrors\x18\x02 \x03(\x0b\x32\x1d.rewind.api.v1.BatchItemError\"\xe7\x01\n\x1aStreamEvaluateBatchRequest\x12\x13\n\x0bsession_ids\x18\x01 \x03(\t\x12\x14\n\x0cstep_indices\x18\x02 \x03(\x03\x12%\n\x06\x63hunks\x18\x03 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12\'\n\x08\x66\x65\x61tures\x18\x04 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12\'\n\x08proprios\x18\x05 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12%\n\x06scenes\x18\x06 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\"x\n\x1bStreamEvaluateBatchResponse\x12*\n\tdecisions\x18\x01 \x03(\x0b\x32\x17.rewind.api.v1.Decision\x12-\n\x06\x65rrors\x18\x02 \x03(\x0b\x32\x1d.rewind.api.v1.BatchItemError\"\'\n\x11GetSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\"b\n\x0eSessionSummary\x12\r\n\x05steps\x18\x01 \x01(\x03\x12\x0e\n\x06\x61larms\x18\x02 \x01(\x03\x12\x10\n\x08respawns\x18\x03 \x01(\x03\x12\r\n\x05holds\x18\x04 \x01(\x03\x12\x10\n\x08max_tide\x18\x05 \x01(\x01\"\xe4\x02\n\x0bSessionInfo\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x10\n\x08robot_id\x18\x02 \x01(\t\x12\x11\n\tpolicy_id\x18\x03 \x01(\t\x12\x15\n\rpolicy_digest\x18\x04 \x01(\t\x12\x31\n\rcheckpoint_db\x18\x05 \x01(\x0b\x32\x1a.rewind.api.v1.ArtifactRef\x12/\n\x0b\x63\x61libration\x18\x06 \x01(\x0b\x32\x1a.rewind.api.v1.ArtifactRef\x12(\n\x04mode\x18\x07 \x01(\x0e\x32\x1a.rewind.api.v1.SessionMode\x12\x15\n\rsession_epoch\x18\x08 \x01(\x03\x12.\n\x07summary\x18\t \x01(\x0b\x32\x1d.rewind.api.v1.SessionSummary\x12\x17\n\x0f\x63reated_unix_ms\x18\n \x01(\x03\x12\x17\n\x0fupdated_unix_ms\x18\x0b \x01(\x03\"A\n\x12GetSessionResponse\x12+\n\x07session\x18\x01 \x01(\x0b\x32\x1a.rewind.api.v1.SessionInfo\")\n\x13\x43loseSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\"F\n\x14\x43loseSessionResponse\x12.\n\x07summary\x18\x01 \x01(\x0b\x32\x1d.rewind.api.v1.SessionSummary*]\n\x0bSessionMode\x12\x1c\n\x18SESSION_MODE_UNSPECIFIED\x10\x00\x12\x16\n\x12SESSION_MODE_GUARD\x10\x01\x12\x18\n\x14SESSION_MODE_MONITOR\x10\x02\x32\xad\x06\n\x10SafeguardService\x12T\n\x0bOpenSession\x12!.rewind.api.v1.OpenSessionRequest\x1a\".rewind.api.v1.OpenSessionResponse\x12?\n\x04Step\x12\x1a.rewind.api.v1.StepRequest\x1a\x1b.rewind.api.v1.StepResponse\x12X\n\x0bStreamSteps\x12!.rewind.api.v1.StreamStepsRequest\x1a\".rewind.api.v1.StreamStepsResponse(\x01\x30\x01\x12K\n\x08\x45valuate\x12\x1e.rewind.api.v1.EvaluateRequest\x1a\x1f.rewind.api.v1.EvaluateResponse\x12\x61\n\x0eStreamEvaluate\x12$.rewind.api.v1.StreamEvaluateRequest\x1a%.rewind.api.v1.StreamEvaluateResponse(\x01\x30\x01\x12Z\n\rEvaluateBatch\x12#.rewind.api.v1.EvaluateBatchRequest\x1a$.rewind.api.v1.EvaluateBatchResponse\x12p\n\x13StreamEvaluateBatch\x12).rewind.api.v1.StreamEvaluateBatchRequest\x1a*.rewind.api.v1.StreamEvaluateBatchResponse(\x01\x30\x01\x12Q\n\nGetSession\x12 .rewind.api.v1.GetSessionRequest\x1a!.rewind.api.v1.GetSessionResponse\x12W\n\x0c\x43loseSession\x12\".rewind.api.v1.CloseSessionRequest\x1a#.rewind.api.v1.CloseSessionResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n%rewind/api/v1/safeguard_service.proto\x12\rrewind.api.v1\x1a%rewind/api/v1/inference_service.proto\x1a\x19rewind/api/v1/types.proto\"\x81\x01\n\x0e\x43onfigOverride\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\x16\n\x0cnumber_value\x18\x02 \x01(\x01H\x00\x12\x13\n\tint_value\x18\x03 \x01(\x03H\x00\x12\x14\n\nbool_value\x18\x04 \x01(\x08H\x00\x12\x16\n\x0cstring_value\x18\x05 \x01(\tH\x00\x42\x07\n\x05value\"?\n\x0b\x41rtifactRef\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12\x11\n\trequested\x18\x03 \x01(\t\"\xc8\x01\n\x12OpenSessionRequest\x12\x10\n\x08robot_id\x18\x01 \x01(\t\x12\x11\n\tpolicy_id\x18\x02 \x01(\t\x12\x15\n\rcheckpoint_db\x18\x03 \x01(\t\x12\x13\n\x0b\x63\x61libration\x18\x04 \x01(\t\x12\x37\n\x10\x63onfig_overrides\x18\x05 \x03(\x0b\x32\x1d.rewind.api.v1.ConfigOverride\x12(\n\x04mode\x18\x06 \x01(\x0e\x32\x1a.rewind.api.v1.SessionMode\"\xfb\x01\n\x13OpenSessionResponse\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x15\n\rpolicy_digest\x18\x02 \x01(\t\x12\x31\n\rcheckpoint_db\x18\x03 \x01(\x0b\x32\x1a.rewind.api.v1.ArtifactRef\x12/\n\x0b\x63\x61libration\x18\x04 \x01(\x0b\x32\x1a.rewind.api.v1.ArtifactRef\x12\x15\n\rsession_epoch\x18\x05 \x01(\x03\x12)\n\x06policy\x18\x06 \x01(\x0b\x32\x19.rewind.api.v1.PolicyInfo\x12\x13\n\x0bscene_frame\x18\x07 \x01(\t\"\xa9\x01\n\x0bStepRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12/\n\x0bobservation\x18\x02 \x01(\x0b\x32\x1a.rewind.api.v1.Observation\x12\x13\n\x0b\x64\x65\x61\x64line_ms\x18\x03 \x01(\r\x12\x1a\n\x12include_prediction\x18\x04 \x01(\x08\x12$\n\x05scene\x18\x05 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\"\x87\x01\n\x0cStepResponse\x12)\n\x08\x64\x65\x63ision\x18\x01 \x01(\x0b\x32\x17.rewind.api.v1.Decision\x12$\n\x05\x63hunk\x18\x02 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12&\n\x07\x66\x65\x61ture\x18\x03 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\"\x94\x01\n\x12StreamStepsRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12/\n\x0bobservation\x18\x02 \x01(\x0b\x32\x1a.rewind.api.v1.Observation\x12\x13\n\x0b\x64\x65\x61\x64line_ms\x18\x03 \x01(\r\x12$\n\x05scene\x18\x04 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\"@\n\x13StreamStepsResponse\x12)\n\x08\x64\x65\x63ision\x18\x01 \x01(\x0b\x32\x17.rewind.api.v1.Decision\"\xd5\x01\n\x0f\x45valuateRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x12\n\nstep_index\x18\x02 \x01(\x03\x12$\n\x05\x63hunk\x18\x03 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12&\n\x07\x66\x65\x61ture\x18\x04 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12&\n\x07proprio\x18\x05 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12$\n\x05scene\x18\x06 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\"=\n\x10\x45valuateResponse\x12)\n\x08\x64\x65\x63ision\x18\x01 \x01(\x0b\x32\x17.rewind.api.v1.Decision\"\xdb\x01\n\x15StreamEvaluateRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x12\n\nstep_index\x18\x02 \x01(\x03\x12$\n\x05\x63hunk\x18\x03 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12&\n\x07\x66\x65\x61ture\x18\x04 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12&\n\x07proprio\x18\x05 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12$\n\x05scene\x18\x06 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\"C\n\x16StreamEvaluateResponse\x12)\n\x08\x64\x65\x63ision\x18\x01 \x01(\x0b\x32\x17.rewind.api.v1.Decision\"\xe1\x01\n\x14\x45valuateBatchRequest\x12\x13\n\x0bsession_ids\x18\x01 \x03(\t\x12\x14\n\x0cstep_indices\x18\x02 \x03(\x03\x12%\n\x06\x63hunks\x18\x03 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12\'\n\x08\x66\x65\x61tures\x18\x04 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12\'\n\x08proprios\x18\x05 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12%\n\x06scenes\x18\x06 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\">\n\x0e\x42\x61tchItemError\x12\r\n\x05index\x18\x01 \x01(\r\x12\x0c\n\x04\x63ode\x18\x02 \x01(\x05\x12\x0f\n\x07message\x18\x03 \x01(\t\"r\n\x15\x45valuateBatchResponse\x12*\n\tdecisions\x18\x01 \x03(\x0b\x32\x17.rewind.api.v1.Decision\x12-\n\x06\x65rrors\x18\x02 \x03(\x0b\x32\x1d.rewind.api.v1.BatchItemError\"\xe7\x01\n\x1aStreamEvaluateBatchRequest\x12\x13\n\x0bsession_ids\x18\x01 \x03(\t\x12\x14\n\x0cstep_indices\x18\x02 \x03(\x03\x12%\n\x06\x63hunks\x18\x03 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12\'\n\x08\x66\x65\x61tures\x18\x04 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12\'\n\x08proprios\x18\x05 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\x12%\n\x06scenes\x18\x06 \x01(\x0b\x32\x15.rewind.api.v1.Tensor\"x\n\x1bStreamEvaluateBatchResponse\x12*\n\tdecisions\x18\x01 \x03(\x0b\x32\x17.rewind.api.v1.Decision\x12-\n\x06\x65rrors\x18\x02 \x03(\x0b\x32\x1d.rewind.api.v1.BatchItemError\"\'\n\x11GetSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\"b\n\x0eSessionSummary\x12\r\n\x05steps\x18\x01 \x01(\x03\x12\x0e\n\x06\x61larms\x18\x02 \x01(\x03\x12\x10\n\x08respawns\x18\x03 \x01(\x03\x12\r\n\x05holds\x18\x04 \x01(\x03\x12\x10\n\x08max_tide\x18\x05 \x01(\x01\"\xe4\x02\n\x0bSessionInfo\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x10\n\x08robot_id\x18\x02 \x01(\t\x12\x11\n\tpolicy_id\x18\x03 \x01(\t\x12\x15\n\rpolicy_digest\x18\x04 \x01(\t\x12\x31\n\rcheckpoint_db\x18\x05 \x01(\x0b\x32\x1a.rewind.api.v1.ArtifactRef\x12/\n\x0b\x63\x61libration\x18\x06 \x01(\x0b\x32\x1a.rewind.api.v1.ArtifactRef\x12(\n\x04mode\x18\x07 \x01(\x0e\x32\x1a.rewind.api.v1.SessionMode\x12\x15\n\rsession_epoch\x18\x08 \x01(\x03\x12.\n\x07summary\x18\t \x01(\x0b\x32\x1d.rewind.api.v1.SessionSummary\x12\x17\n\x0f\x63reated_unix_ms\x18\n \x01(\x03\x12\x17\n\x0fupdated_unix_ms\x18\x0b \x01(\x03\"A\n\x12GetSessionResponse\x12+\n\x07session\x18\x01 \x01(\x0b\x32\x1a.rewind.api.v1.SessionInfo\")\n\x13\x43loseSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\"F\n\x14\x43loseSessionResponse\x12.\n\x07summary\x18\x01 \x01(\x0b\x32\x1d.rewind.api.v1.SessionSummary*]\n\x0bSessionMode\x12\x1c\n\x18SESSION_MODE_UNSPECIFIED\x10\x00\x12\x16\n\x12SESSION_MODE_GUARD\x10\x01\x12\x18\n\x14SESSION_MODE_MONITOR\x10\x02\x32\xad\x06\n\x10SafeguardService\x12T\n\x0bOpenSession\x12!.rewind.api.v1.OpenSessionRequest\x1a\".rewind.api.v1.OpenSessionResponse\x12?\n\x04Step\x12\x1a.rewind.api.v1.StepRequest\x1a\x1b.rewind.api.v1.StepResponse\x12X\n\x0bStreamSteps\x12!.rewind.api.v1.StreamStepsRequest\x1a\".rewind.api.v1.StreamStepsResponse(\x01\x30\x01\x12K\n\x08\x45valuate\x12\x1e.rewind.api.v1.EvaluateRequest\x1a\x1f.rewind.api.v1.EvaluateResponse\x12\x61\n\x0eStreamEvaluate\x12$.rewind.api.v1.StreamEvaluateRequest\x1a%.rewind.api.v1.StreamEvaluateResponse(\x01\x30\x01\x12Z\n\rEvaluateBatch\x12#.rewind.api.v1.EvaluateBatchRequest\x1a$.rewind.api.v1.EvaluateBatchResponse\x12p\n\x13StreamEvaluateBatch\x12).rewind.api.v1.StreamEvaluateBatchRequest\x1a*.rewind.api.v1.StreamEvaluateBatchResponse(\x01\x30\x01\x12Q\n\nGetSession\x12 .rewind.api.v1.GetSessionRequest\x1a!.rewind.api.v1.GetSessionResponse\x12W\n\x0c\x43loseSession\x12\".rewind.api.v1.CloseSessionRequest\x1a#.rewind.api.v1.CloseSessionResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'rewind.api.v1.safeguard_service_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_SESSIONMODE']._serialized_start=3298
-  _globals['_SESSIONMODE']._serialized_end=3391
+  _globals['_SESSIONMODE']._serialized_start=3319
+  _globals['_SESSIONMODE']._serialized_end=3412
   _globals['_CONFIGOVERRIDE']._serialized_start=123
   _globals['_CONFIGOVERRIDE']._serialized_end=252
   _globals['_ARTIFACTREF']._serialized_start=254
@@ -42,45 +42,45 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_OPENSESSIONREQUEST']._serialized_start=320
   _globals['_OPENSESSIONREQUEST']._serialized_end=520
   _globals['_OPENSESSIONRESPONSE']._serialized_start=523
-  _globals['_OPENSESSIONRESPONSE']._serialized_end=753
-  _globals['_STEPREQUEST']._serialized_start=756
-  _globals['_STEPREQUEST']._serialized_end=925
-  _globals['_STEPRESPONSE']._serialized_start=928
-  _globals['_STEPRESPONSE']._serialized_end=1063
-  _globals['_STREAMSTEPSREQUEST']._serialized_start=1066
-  _globals['_STREAMSTEPSREQUEST']._serialized_end=1214
-  _globals['_STREAMSTEPSRESPONSE']._serialized_start=1216
-  _globals['_STREAMSTEPSRESPONSE']._serialized_end=1280
-  _globals['_EVALUATEREQUEST']._serialized_start=1283
-  _globals['_EVALUATEREQUEST']._serialized_end=1496
-  _globals['_EVALUATERESPONSE']._serialized_start=1498
-  _globals['_EVALUATERESPONSE']._serialized_end=1559
-  _globals['_STREAMEVALUATEREQUEST']._serialized_start=1562
-  _globals['_STREAMEVALUATEREQUEST']._serialized_end=1781
-  _globals['_STREAMEVALUATERESPONSE']._serialized_start=1783
-  _globals['_STREAMEVALUATERESPONSE']._serialized_end=1850
-  _globals['_EVALUATEBATCHREQUEST']._serialized_start=1853
-  _globals['_EVALUATEBATCHREQUEST']._serialized_end=2078
-  _globals['_BATCHITEMERROR']._serialized_start=2080
-  _globals['_BATCHITEMERROR']._serialized_end=2142
-  _globals['_EVALUATEBATCHRESPONSE']._serialized_start=2144
-  _globals['_EVALUATEBATCHRESPONSE']._serialized_end=2258
-  _globals['_STREAMEVALUATEBATCHREQUEST']._serialized_start=2261
-  _globals['_STREAMEVALUATEBATCHREQUEST']._serialized_end=2492
-  _globals['_STREAMEVALUATEBATCHRESPONSE']._serialized_start=2494
-  _globals['_STREAMEVALUATEBATCHRESPONSE']._serialized_end=2614
-  _globals['_GETSESSIONREQUEST']._serialized_start=2616
-  _globals['_GETSESSIONREQUEST']._serialized_end=2655
-  _globals['_SESSIONSUMMARY']._serialized_start=2657
-  _globals['_SESSIONSUMMARY']._serialized_end=2755
-  _globals['_SESSIONINFO']._serialized_start=2758
-  _globals['_SESSIONINFO']._serialized_end=3114
-  _globals['_GETSESSIONRESPONSE']._serialized_start=3116
-  _globals['_GETSESSIONRESPONSE']._serialized_end=3181
-  _globals['_CLOSESESSIONREQUEST']._serialized_start=3183
-  _globals['_CLOSESESSIONREQUEST']._serialized_end=3224
-  _globals['_CLOSESESSIONRESPONSE']._serialized_start=3226
-  _globals['_CLOSESESSIONRESPONSE']._serialized_end=3296
-  _globals['_SAFEGUARDSERVICE']._serialized_start=3394
-  _globals['_SAFEGUARDSERVICE']._serialized_end=4207
+  _globals['_OPENSESSIONRESPONSE']._serialized_end=774
+  _globals['_STEPREQUEST']._serialized_start=777
+  _globals['_STEPREQUEST']._serialized_end=946
+  _globals['_STEPRESPONSE']._serialized_start=949
+  _globals['_STEPRESPONSE']._serialized_end=1084
+  _globals['_STREAMSTEPSREQUEST']._serialized_start=1087
+  _globals['_STREAMSTEPSREQUEST']._serialized_end=1235
+  _globals['_STREAMSTEPSRESPONSE']._serialized_start=1237
+  _globals['_STREAMSTEPSRESPONSE']._serialized_end=1301
+  _globals['_EVALUATEREQUEST']._serialized_start=1304
+  _globals['_EVALUATEREQUEST']._serialized_end=1517
+  _globals['_EVALUATERESPONSE']._serialized_start=1519
+  _globals['_EVALUATERESPONSE']._serialized_end=1580
+  _globals['_STREAMEVALUATEREQUEST']._serialized_start=1583
+  _globals['_STREAMEVALUATEREQUEST']._serialized_end=1802
+  _globals['_STREAMEVALUATERESPONSE']._serialized_start=1804
+  _globals['_STREAMEVALUATERESPONSE']._serialized_end=1871
+  _globals['_EVALUATEBATCHREQUEST']._serialized_start=1874
+  _globals['_EVALUATEBATCHREQUEST']._serialized_end=2099
+  _globals['_BATCHITEMERROR']._serialized_start=2101
+  _globals['_BATCHITEMERROR']._serialized_end=2163
+  _globals['_EVALUATEBATCHRESPONSE']._serialized_start=2165
+  _globals['_EVALUATEBATCHRESPONSE']._serialized_end=2279
+  _globals['_STREAMEVALUATEBATCHREQUEST']._serialized_start=2282
+  _globals['_STREAMEVALUATEBATCHREQUEST']._serialized_end=2513
+  _globals['_STREAMEVALUATEBATCHRESPONSE']._serialized_start=2515
+  _globals['_STREAMEVALUATEBATCHRESPONSE']._serialized_end=2635
+  _globals['_GETSESSIONREQUEST']._serialized_start=2637
+  _globals['_GETSESSIONREQUEST']._serialized_end=2676
+  _globals['_SESSIONSUMMARY']._serialized_start=2678
+  _globals['_SESSIONSUMMARY']._serialized_end=2776
+  _globals['_SESSIONINFO']._serialized_start=2779
+  _globals['_SESSIONINFO']._serialized_end=3135
+  _globals['_GETSESSIONRESPONSE']._serialized_start=3137
+  _globals['_GETSESSIONRESPONSE']._serialized_end=3202
+  _globals['_CLOSESESSIONREQUEST']._serialized_start=3204
+  _globals['_CLOSESESSIONREQUEST']._serialized_end=3245
+  _globals['_CLOSESESSIONRESPONSE']._serialized_start=3247
+  _globals['_CLOSESESSIONRESPONSE']._serialized_end=3317
+  _globals['_SAFEGUARDSERVICE']._serialized_start=3415
+  _globals['_SAFEGUARDSERVICE']._serialized_end=4228
 # @@protoc_insertion_point(module_scope)

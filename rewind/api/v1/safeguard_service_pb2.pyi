@@ -154,9 +154,16 @@ class OpenSessionResponse(_message.Message):
     CALIBRATION_FIELD_NUMBER: _builtins.int
     SESSION_EPOCH_FIELD_NUMBER: _builtins.int
     POLICY_FIELD_NUMBER: _builtins.int
+    SCENE_FRAME_FIELD_NUMBER: _builtins.int
     session_id: _builtins.str
     policy_digest: _builtins.str
     session_epoch: _builtins.int
+    scene_frame: _builtins.str
+    """The frame the session's calibration scores scenes in when it holds the scene detector
+    ("world", "fixture" or "objects", as rewind.scene names them); empty when it reads none. A
+    client that has object state (a tracker, a simulator) sends StepRequest.scene every step in
+    this frame; without scenes that detector scores nothing.
+    """
     @_builtins.property
     def checkpoint_db(self) -> Global___ArtifactRef: ...
     @_builtins.property
@@ -177,10 +184,11 @@ class OpenSessionResponse(_message.Message):
         calibration: Global___ArtifactRef | None = ...,
         session_epoch: _builtins.int = ...,
         policy: _inference_service_pb2.PolicyInfo | None = ...,
+        scene_frame: _builtins.str = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["calibration", b"calibration", "checkpoint_db", b"checkpoint_db", "policy", b"policy"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["calibration", b"calibration", "checkpoint_db", b"checkpoint_db", "policy", b"policy", "policy_digest", b"policy_digest", "session_epoch", b"session_epoch", "session_id", b"session_id"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["calibration", b"calibration", "checkpoint_db", b"checkpoint_db", "policy", b"policy", "policy_digest", b"policy_digest", "scene_frame", b"scene_frame", "session_epoch", b"session_epoch", "session_id", b"session_id"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -211,10 +219,12 @@ class StepRequest(_message.Message):
     def scene(self) -> _types_pb2.Tensor:
         """Optional (3P,) float32: P points in metres, the scene this step sees (for example the
         positions of the task's objects from an object tracker or a simulator's environment state,
-        in a frame fixed for the session). Read only when the session's config sets scene_match_m
-        (OpenSessionRequest.config_overrides), ignored otherwise: each slot keeps the scene seen at
-        its maximum, and the recovery ladder skips a checkpoint whose scene has a point further
-        than scene_match_m from where it is now. The first scene fixes P for the session; a scene
+        in a frame fixed for the session). Read when the session's config sets scene_match_m
+        (OpenSessionRequest.config_overrides): each slot keeps the scene seen at its maximum, and
+        the recovery ladder skips a checkpoint whose scene has a point further than scene_match_m
+        from where it is now; and when the session's calibration holds the scene detector, which
+        scores each step's scene against the previous one (Decision.scene_score, in the frame the
+        calibration names). Ignored otherwise. The first scene fixes P for the session; a scene
         of another size, a non-finite value or P = 0 is INVALID_ARGUMENT and changes nothing. A
         step without a scene records none (a checkpoint recorded without one counts as matching).
         """
@@ -354,10 +364,12 @@ class EvaluateRequest(_message.Message):
     def scene(self) -> _types_pb2.Tensor:
         """Optional (3P,) float32: P points in metres, the scene this step sees (for example the
         positions of the task's objects from an object tracker or a simulator's environment state,
-        in a frame fixed for the session). Read only when the session's config sets scene_match_m
-        (OpenSessionRequest.config_overrides), ignored otherwise: each slot keeps the scene seen at
-        its maximum, and the recovery ladder skips a checkpoint whose scene has a point further
-        than scene_match_m from where it is now. The first scene fixes P for the session; a scene
+        in a frame fixed for the session). Read when the session's config sets scene_match_m
+        (OpenSessionRequest.config_overrides): each slot keeps the scene seen at its maximum, and
+        the recovery ladder skips a checkpoint whose scene has a point further than scene_match_m
+        from where it is now; and when the session's calibration holds the scene detector, which
+        scores each step's scene against the previous one (Decision.scene_score, in the frame the
+        calibration names). Ignored otherwise. The first scene fixes P for the session; a scene
         of another size, a non-finite value or P = 0 is INVALID_ARGUMENT and changes nothing. A
         step without a scene records none (a checkpoint recorded without one counts as matching).
         """

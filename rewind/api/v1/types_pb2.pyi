@@ -283,6 +283,7 @@ class Decision(_message.Message):
     CHANGE_SCORE_FIELD_NUMBER: _builtins.int
     GRIP_SCORE_FIELD_NUMBER: _builtins.int
     HOLD_SCORE_FIELD_NUMBER: _builtins.int
+    SCENE_SCORE_FIELD_NUMBER: _builtins.int
     kind: Global___DecisionKind.ValueType
     tide: _builtins.float
     """TIDE of this step in the policy's normalized action space. NaN where it is undefined: at
@@ -303,14 +304,16 @@ class Decision(_message.Message):
     reason: _builtins.str
     """Why a HOLD or RESPAWN happened; empty for a plain ACT."""
     detector: _builtins.str
-    """Which detectors fired this step, "+"-joined in the order "change", "grip", "hold",
+    """Which detectors fired this step, "+"-joined in the order "change", "scene", "grip", "hold",
     "progress", "tide" (e.g. "change+progress"); empty when none did. "change": the step-to-step
-    jump of the encoder feature beyond its calibrated bound (a disturbance); "grip": a gripper's
-    measured position moved in one step beyond its calibrated bound while no gripper command
-    moved (a held object pulled out or slipping); "hold": a gripper, its command still, closed
-    further than in any calibration success (a grasp on nothing, or an object that left the
-    hand; the opening is in the reason); "progress": too long since any checkpoint slot's
-    similarity last reached a new high (a stall); "tide": the paper's chunk disagreement.
+    jump of the encoder feature beyond its calibrated bound (a disturbance); "scene": a point of
+    the scene the client sends moved in one step beyond its calibrated bound (an object taken
+    away, put back or pushed; the move is in the reason); "grip": a gripper's measured position
+    moved in one step beyond its calibrated bound while no gripper command moved (a held object
+    pulled out or slipping); "hold": a gripper, its command still, closed further than in any
+    calibration success (a grasp on nothing, or an object that left the hand; the opening is in
+    the reason); "progress": too long since any checkpoint slot's similarity last reached a new
+    high (a stall); "tide": the paper's chunk disagreement.
     """
     progress_s: _builtins.float
     """Seconds since the last slot progress (NaN without a checkpoint DB or during a trajectory)."""
@@ -325,6 +328,13 @@ class Decision(_message.Message):
     """The hold score: minus the smallest measured gripper opening (m) while the grip score's gate
     is open (no gripper command moved within the calibration's window). NaN while the gate is
     closed, without a gripper, and on steps that score nothing (a HOLD).
+    """
+    scene_score: _builtins.float
+    """The scene score: the largest one-step move (m) of any point of the scene the client sends
+    (EvaluateRequest.scene: the tracked objects' positions), scored on every step, a respawn's
+    or a hold's too, while the calibration holds the scene detector. NaN on the first step,
+    when this step or the previous one came without a scene, when the calibration has no scene
+    detector, and on a HOLD the service decided (deadline, lost inference or store).
     """
     @_builtins.property
     def action(self) -> Global___Tensor:
@@ -363,10 +373,11 @@ class Decision(_message.Message):
         change_score: _builtins.float = ...,
         grip_score: _builtins.float = ...,
         hold_score: _builtins.float = ...,
+        scene_score: _builtins.float = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["action", b"action", "respawn", b"respawn", "timings", b"timings"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["action", b"action", "change_score", b"change_score", "detector", b"detector", "failing", b"failing", "grip_score", b"grip_score", "hold_score", b"hold_score", "kind", b"kind", "progress_s", b"progress_s", "reason", b"reason", "respawn", b"respawn", "session_epoch", b"session_epoch", "slot_similarities", b"slot_similarities", "step_index", b"step_index", "threshold", b"threshold", "tide", b"tide", "timings", b"timings"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["action", b"action", "change_score", b"change_score", "detector", b"detector", "failing", b"failing", "grip_score", b"grip_score", "hold_score", b"hold_score", "kind", b"kind", "progress_s", b"progress_s", "reason", b"reason", "respawn", b"respawn", "scene_score", b"scene_score", "session_epoch", b"session_epoch", "slot_similarities", b"slot_similarities", "step_index", b"step_index", "threshold", b"threshold", "tide", b"tide", "timings", b"timings"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 

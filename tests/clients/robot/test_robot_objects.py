@@ -146,6 +146,26 @@ def test_settings_with_a_scene_frame_take_their_scene_from_the_tracker(tmp_path)
     obs = Observation(state=np.zeros(7, np.float32), environment_state=np.float32([0.1, -0.2, 0.03, 1.0]))
     np.testing.assert_allclose(scene(obs), [0.1, -0.2, 0.03])  # the cube's point, orientation left out
     assert _robot().scene() is None
+    # The session's scene detector reads one frame: the settings' must agree with it.
+    with pytest.raises(
+        ConfigError, match=r"scene frame 'objects', but the session's calibration scores scenes in 'world'"
+    ):
+        config.scene("world")
+    assert config.scene("objects") is not None
+
+
+def test_a_scene_detector_gets_its_scene_from_the_tracker_in_the_frame_the_session_names():
+    cube = {"listen": "127.0.0.1:5600", "names": ["cube_x", "cube_y", "cube_z"]}
+    tracked = _robot(objects=cube)
+    assert tracked.scene() is None  # nothing reads a scene
+    scene = tracked.scene("world")  # OpenSessionResponse.scene_frame
+    assert scene is not None
+    obs = Observation(state=np.zeros(7, np.float32), environment_state=np.float32([0.1, -0.2, 0.03]))
+    np.testing.assert_allclose(scene(obs), [0.1, -0.2, 0.03])
+    assert _robot().scene("world") is None  # no tracker: the detector gets no scene (the client warns)
+    flat = _robot(objects={"listen": "127.0.0.1:5600", "names": ["cube_qw"]})
+    with pytest.raises(ConfigError, match=r"objects\.names cannot make the 'world' scene the session reads"):
+        flat.scene("world")
 
 
 def _policy(env):
@@ -248,6 +268,46 @@ def test_step_requests_carry_the_environment_state_and_the_scene(tmp_path):
     assert len({float(decode_tensor(s.scene, dtype=np.float32)[1]) for s in servicer.steps}) > 1  # live
     opened = servicer.opened[0]
     assert {o.key for o in opened.config_overrides} == {"respawn_target", "scene_match_m"}
+
+
+def test_the_scene_goes_out_every_step_when_the_sessions_scene_detector_reads_it(tmp_path):
+    """No settings: the safeguard's OpenSessionResponse names the frame its scene detector reads,
+    and the client sends the tracker's points in it every step."""
+
+    class SceneDetector(ScriptedSafeguard):
+        def OpenSession(self, request, context):
+            resp = super().OpenSession(request, context)
+            resp.scene_frame = "world"
+            return resp
+
+    servicer = SceneDetector()
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
+    sg_grpc.add_SafeguardServiceServicer_to_server(servicer, server)
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    tracker_port = _free_udp_port()
+    config = config_from_mapping(
+        {
+            "robot_id": "bimanual-1",
+            "arms": [{"name": "left", "channel": "can_left"}, {"name": "right", "channel": "can_right"}],
+            "control": {"rate_hz": 30, "decision_deadline_ms": 25, "feedback_timeout_ms": 500},
+            "safeguard": {"target": f"127.0.0.1:{port}", "token_env": "", "checkpoint_db": "cube",
+                          "calibration": "cube"},
+            "objects": {"listen": f"127.0.0.1:{tracker_port}", "names": list(CUBE), "max_age_ms": 500},
+        }
+    )  # fmt: skip
+    try:
+        with _tracking(tracker_port):
+            assert run(config, simulate=True, max_steps=40) == 0
+    finally:
+        server.stop(grace=None)
+    assert servicer.steps, "the tracker's estimates never arrived: every tick held"
+    for step in servicer.steps:
+        scene = decode_tensor(step.scene, dtype=np.float32, shape=(3,))
+        assert scene[0] == np.float32(0.25)
+        assert not step.observation.HasField("environment_state")  # the policy reads none
+    assert len({float(decode_tensor(s.scene, dtype=np.float32)[1]) for s in servicer.steps}) > 1  # live
+    assert not servicer.opened[0].config_overrides
 
 
 def _free_udp_port():

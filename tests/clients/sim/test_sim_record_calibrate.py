@@ -256,3 +256,35 @@ def test_a_models_settings_open_the_session_and_every_step_passes_its_scene(
             == 2
         )
         assert "unknown safeguard setting" in capsys.readouterr().err
+
+
+def test_the_sessions_scene_detector_gets_the_scene_in_the_frame_it_names(tmp_path, sim_policy, capsys):
+    """No settings: OpenSession names the frame the calibration's scene detector reads, and the sim
+    client passes the environment state's points in it every step (a bound below any move: the
+    detector fires on its first scored step, and the record says it was the scene)."""
+    from stack_helpers import write_artifact
+
+    from rewind.detectors import Detector, DetectorSet, DetectorThreshold
+    from rewind.tide import TideSettings
+
+    spec = read_spec(sim_policy)
+    dets = DetectorSet(
+        (DetectorThreshold(Detector.PROGRESS, 1e6, 0.02, 40, 0.02), DetectorThreshold(Detector.SCENE, -1.0, 0.02, 40, 0.02)),
+        0.04, control_hz=float(spec.control_hz), scene_frame="world",
+    )  # fmt: skip
+    cal = Calibration(
+        "episode_max", 0.05, 40, 1e6, 0, TideSettings(action_scale=spec.action_scale), spec.chunk_size, spec.digest,
+        detectors=dets,
+    )  # fmt: skip
+    files = {"calibration.json": (cal.to_json() + "\n").encode()}
+    write_artifact(tmp_path / "artifacts", ArtifactKind.CALIBRATION, "scene_cal", files)
+    out = tmp_path / "out"
+    with running_services(sim_policy, tmp_path / "artifacts") as services:
+        rc = sim(services.safeguard, "--checkpoint-db", "db", "--calibration", "scene_cal", "--seed", "5004",
+                 "--out", str(out))  # fmt: skip
+        assert rc == 0, capsys.readouterr().err
+    (episode,) = json.loads((out / "summary.json").read_text())["episodes"]
+    assert episode["respawns"] >= 1
+    with np.load(next(out.glob("*.npz")), allow_pickle=False) as rec:
+        bits = rec["detector_bits"]
+    assert (bits & 32).any()  # the scene detector fired

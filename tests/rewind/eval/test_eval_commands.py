@@ -70,6 +70,7 @@ def test_suite_calibration_commands(dirs: tuple[Path, Path], tmp_path: Path) -> 
     """`rewind eval suite` and `rewind calibrate --detectors` write a detector-suite calibration
     that the session loads; the shipped file is left alone."""
     from rewind.conformal import Calibration
+    from rewind.detectors import Detector
     from rewind.eval.records import RolloutSet
     from rewind.policies.spec import read_spec
 
@@ -84,6 +85,31 @@ def test_suite_calibration_commands(dirs: tuple[Path, Path], tmp_path: Path) -> 
     assert cal.detectors.names == ("progress", "change", "grip")  # the default suite
     assert all(e.n_scores == 2 for e in cal.detectors.entries)
     assert (POLICY / "calibration" / "detectors.json").read_bytes() == shipped
+    # The scene detector, calibrated on the records' environment states in the world frame.
+    _run(
+        "suite", "--task", "pick_place", "--policy", str(POLICY), "--calibration-episodes", "2",
+        "--detectors", "progress,change,grip,scene", "--work", str(work), "--save", str(tmp_path / "scene.json"),
+    )  # fmt: skip
+    scene = Calibration.load(tmp_path / "scene.json").detectors
+    assert scene is not None
+    assert scene.names == ("progress", "change", "grip", "scene")
+    assert scene.scene_frame == "world"
+    assert 0 < scene.threshold(Detector.SCENE) < 0.1  # metres: the cube carried, never teleported
+    # A success run with it passes every step's scene: the cube put back near its start (the
+    # paper protocol's seed 100000) is caught on the step it happens.
+    _run(
+        "suite", "--task", "pick_place", "--policy", str(POLICY), "--calibration-episodes", "2",
+        "--detectors", "progress,scene", "--work", str(work), "--save", str(tmp_path / "scene2.json"),
+    )  # fmt: skip
+    _run(
+        "success", "--task", "pick_place", "--policy", str(POLICY), "--episodes", "1", "--conditions", "paper",
+        "--arms", "rewind", "--calibration", str(tmp_path / "scene2.json"), "--settings", "none",
+        "--work", str(work), "--out", str(tmp_path / "scene_results"),
+    )  # fmt: skip
+    cell = json.loads((tmp_path / "scene_results" / "success.json").read_text())["pick_place/act/paper"]
+    assert cell["rewind"]["detectors"] == "progress+scene"
+    assert cell["rewind"]["respawns_by_detector"].get("scene", 0) >= 1
+    assert cell["median_alarm_delay_s"] == 0.0
     records = RolloutSet(work, read_spec(POLICY).digest, None, "calibration").directory
     assert main([
         "calibrate", "--rollouts", str(records), "--policy", str(POLICY), "--db", str(POLICY / "recovery_db"),
@@ -219,6 +245,7 @@ def test_tune_recovery_tool_writes_its_comparisons(dirs: tuple[Path, Path], tmp_
         "per_stage",
         "retry_chunked",
         "scene_objects",
+        "scene",
         *(["no_grip"] if grip else []),
     ]
     subprocess.run(
@@ -237,10 +264,18 @@ def test_tune_recovery_tool_writes_its_comparisons(dirs: tuple[Path, Path], tmp_
         combos |= {"grip", "change+grip+progress"}
     if "hold" in shipped.names:
         combos |= {"hold", "change+grip+hold+progress"}
+    if "scene" in shipped.names:
+        combos |= {"scene"}
     assert combos == set(doc["detectors"])
     # each variant records the suite it ran with; per_stage's recalibration is scored on its own
     assert doc["variants"]["none"]["retry_chunked"]["detectors"] == list(shipped.names)
-    assert set(doc["variant_detection"]) == {"per_stage", *(["no_grip"] if grip else [])}
+    assert set(doc["variant_detection"]) == {"per_stage", "scene", *(["no_grip"] if grip else [])}
+    # the scene variant: the shipped suite with the scene detector, on the records' scenes
+    assert doc["variants"]["none"]["scene"]["detectors"] == [
+        *[n for n in shipped.names if n != "scene"],
+        "scene",
+    ]
+    assert doc["variant_detection"]["scene"]["thresholds"]["scene"] > 0
     assert set(doc["variants"]["none"]) == {"plain", *variants}
 
 

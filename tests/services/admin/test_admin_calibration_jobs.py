@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import csv
 import dataclasses
+import io
 import math
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
@@ -29,6 +31,7 @@ from rewind.conformal import Calibration, CalibrationMode, suite_calibration
 from rewind.detectors import Detector, DetectorSet, DetectorThreshold, SuiteRecord, calibrate_suite
 from rewind.policies.rollout import ExecutionMode, RolloutMeta, RolloutRecord, read_rollouts, write_rollout
 from rewind.policies.spec import read_spec
+from rewind.safeguard import piper_gripper_dims
 from rewind.templates import CheckpointDB, normalize_rows
 from rewind.tide import TideSettings, tide_series
 from services.admin.settings import AdminSettings
@@ -46,12 +49,13 @@ HZ = [sg_pb2.ConfigOverride(key="control_hz", number_value=SPEC.control_hz)]
 
 
 def placeholder(ema: float, *, suite: bool = False) -> Calibration:
-    """What monitor sessions (or never-alarming guard sessions) open with: thresholds +inf."""
+    """What monitor sessions (or never-alarming guard sessions) open with: thresholds +inf (a
+    suite: every detector, the scene's in the world frame)."""
     dets = None
     if suite:
         dets = DetectorSet(
             tuple(DetectorThreshold(d, math.inf, 0.01, 1, 0.01) for d in Detector), alpha_total=0.03,
-            control_hz=SPEC.control_hz,
+            control_hz=SPEC.control_hz, scene_frame="world",
         )  # fmt: skip
     return Calibration(
         mode=CalibrationMode.POOLED, alpha=0.01, n_scores=0, threshold=math.inf, trim=0,
@@ -102,6 +106,19 @@ def gripper_steps(db: CheckpointDB, seed: int, n: int, width: float) -> list[tup
     return out
 
 
+def scenes_of(seed: int, n: int, speed: float, *, missing: tuple[int, ...] = ()) -> list[np.ndarray | None]:
+    """(6,) float32 per step, two object points in the world frame (m): one still, with a
+    tracker's noise, the other carried at ``speed`` (m per step) over steps 12..21; None at the
+    steps in ``missing`` (the tracker lost the objects)."""
+    rng = np.random.default_rng(seed + 2)
+    out: list[np.ndarray | None] = []
+    for t in range(n):
+        still = np.array([0.4, 0.1, 0.02]) + rng.normal(0, 5e-4, 3)
+        carried = np.array([0.3 + speed * min(max(t - 11, 0), 10), -0.1, 0.02 + 0.5 * speed * (12 <= t < 22)])
+        out.append(None if t in missing else np.concatenate([still, carried]).astype(np.float32))
+    return out
+
+
 @dataclass
 class Fleet:
     admin: AdminServer
@@ -123,8 +140,10 @@ async def run_episode(
     calibration: str,
     mode: int,
     overrides: tuple[sg_pb2.ConfigOverride, ...] = (),
+    scenes: list[np.ndarray | None] | None = None,
 ) -> tuple[str, np.ndarray]:
-    """One closed session over ``steps`` (Evaluate); returns its id and the executed actions."""
+    """One closed session over ``steps`` (Evaluate; with ``scenes``, each step's scene where it is
+    not None); returns its id and the executed actions."""
     opened = await stub.OpenSession(
         sg_pb2.OpenSessionRequest(
             robot_id="arm-1", policy_id="tiny", checkpoint_db="db", calibration=calibration, mode=mode,
@@ -133,12 +152,14 @@ async def run_episode(
     )  # fmt: skip
     actions = []
     for t, (chunk, feature, proprio) in enumerate(steps):
-        r = await stub.Evaluate(
-            sg_pb2.EvaluateRequest(
-                session_id=opened.session_id, step_index=t, chunk=encode_tensor(chunk),
-                feature=encode_tensor(feature), proprio=encode_tensor(proprio),
-            )
+        req = sg_pb2.EvaluateRequest(
+            session_id=opened.session_id, step_index=t, chunk=encode_tensor(chunk),
+            feature=encode_tensor(feature), proprio=encode_tensor(proprio),
         )  # fmt: skip
+        scene = None if scenes is None else scenes[t]
+        if scene is not None:
+            req.scene.CopyFrom(encode_tensor(scene))
+        r = await stub.Evaluate(req)
         actions.append(decode_tensor(r.decision.action))
     await stub.CloseSession(sg_pb2.CloseSessionRequest(session_id=opened.session_id))
     return opened.session_id, np.stack(actions).astype(np.float32)
@@ -417,6 +438,91 @@ async def test_fleet_suite_calibration_with_the_hold_score_equals_the_offline_su
         assert words in r.text, r.text
 
 
+async def test_fleet_suite_calibration_with_the_scene_score_equals_the_offline_suite(
+    fleet: Fleet, tmp_path: Path
+) -> None:
+    """Monitor sessions pinned to a suite with the scene detector (frame world) send each step's
+    scene, two tracked objects, one carried at a speed that differs per episode, and keep the
+    scene score in their trace; a job with ``scene`` bounds it as the offline suite calibration
+    (`calibrate_suite`, what `rewind calibrate --detectors` runs) does from the same episodes'
+    scenes. Requests that give no frame, an unknown one, one other than the sessions' suite, or
+    a frame without the scene detector are refused (422, no job)."""
+    c, stub = fleet.http, fleet.stub
+    db = make_db()
+    pinned = placeholder(0.98, suite=True)
+    await upload(c, "calibrations", "fleet", cal_files(pinned), "watch")
+    rollouts = tmp_path / "rollouts"
+    ids, all_scenes = [], []
+    for i in range(10):
+        steps = steps_of(db, 900 + i, 40)
+        scenes = scenes_of(900 + i, 40, 0.005 + 0.001 * i, missing=(30,) if i == 0 else ())
+        sid, actions = await run_episode(stub, steps, calibration="fleet@watch", mode=2, scenes=scenes)
+        assert (
+            await c.put(f"/v1/sessions/history/{sid}/label", json={"label": "success"}, headers=AUTH)
+        ).status_code == 200
+        ids.append(sid)
+        all_scenes.append(np.stack([np.full(6, np.nan, np.float32) if x is None else x for x in scenes]))
+        write_rollout(rollouts, record(i, steps, actions, True))
+    # The history shows the scene score per step: NaN (null) without this and the previous scene.
+    trace = (await c.get(f"/v1/sessions/history/{ids[0]}")).json()["trace"]
+    assert [t for t, v in enumerate(trace["scene_score"]) if v is None] == [0, 30, 31]
+    assert trace["scene_score"][15] == pytest.approx(np.hypot(0.005, 0.0025), abs=2e-3)
+    assert max(v for v in trace["scene_score"][22:] if v is not None) < 0.003  # the still object
+    r = await c.get(f"/v1/sessions/history/{ids[0]}/trace", params={"format": "csv"})
+    rows = list(csv.DictReader(io.StringIO(r.text)))
+    flat = [float(row["scene_score"]) for row in rows[14:17]]
+    assert flat == pytest.approx(trace["scene_score"][14:17])
+
+    names = ["progress", "change", "scene"]
+    body = {"sessions": ids, "detectors": names, "alpha_total": 0.3, "trim": 5, "scene_frame": "world"}
+    jobs_before = (await c.get("/v1/jobs")).json()["jobs"]
+
+    async def refused(changes: dict, words: str) -> None:
+        r = await c.post("/v1/calibrations/fleet/builds", json={**body, **changes}, headers=AUTH)
+        assert r.status_code == 422, r.text
+        assert words in r.text, r.text
+
+    await refused({"scene_frame": None}, "the scene detector needs scene_frame")
+    await refused({"scene_frame": "camera"}, "scene_frame")
+    await refused({"scene_frame": ""}, "scene_frame")
+    await refused({"scene_frame": 3}, "scene_frame")
+    await refused({"scene_frame": "objects"}, "pinned a scene detector calibrated in another frame")
+    await refused({"detectors": ["progress", "change"]}, "scene_frame goes with the scene detector")
+    bare = {k: v for k, v in body.items() if k not in ("detectors", "alpha_total")}
+    r = await c.post("/v1/calibrations/fleet/builds", json={**bare, "alpha": 0.3}, headers=AUTH)
+    assert r.status_code == 422, r.text
+    assert "scene_frame goes with the scene detector" in r.text
+    assert (await c.get("/v1/jobs")).json()["jobs"] == jobs_before  # no job was created
+
+    accepted, job = await start_job(c, body)
+    assert accepted["request"]["scene_frame"] == "world"
+    assert job["status"] == "succeeded", job
+    fleet_cal = await calibration_file(c, job["version"])
+
+    records = sorted(read_rollouts(rollouts), key=lambda r: r.meta.episode_index)
+    recs = [
+        SuiteRecord(tide_series(r.chunks, pinned.tide), r.features, r.positions, r.actions, scenes=sc)
+        for r, sc in zip(records, all_scenes, strict=True)
+    ]
+    dset, tide_thr = calibrate_suite(
+        recs, db.templates, names, alpha_total=0.3, trim=5, control_hz=SPEC.control_hz,
+        gripper_dims=piper_gripper_dims(D), scene_frame="world",
+    )  # fmt: skip
+    offline = suite_calibration(
+        dset, tide_thr, trim=5, tide=pinned.tide, chunk_size=K, policy_digest=SPEC.digest,
+        source_episodes=[r.meta.episode_index for r in records],
+    )  # fmt: skip
+    assert fleet_cal.detectors is not None
+    assert offline.detectors is not None
+    assert fleet_cal.detectors.names == tuple(names)
+    assert fleet_cal.detectors.scene_frame == "world"
+    assert [e.n_scores for e in fleet_cal.detectors.entries] == [10, 10, 10]
+    scene = fleet_cal.detectors.threshold(Detector.SCENE)
+    assert scene == offline.detectors.threshold(Detector.SCENE)
+    assert 0.009 < scene < 0.02  # the fastest carry (1.4 cm a step, lifted as it goes) bounds it
+    assert fleet_cal == offline
+
+
 async def test_monitor_sessions_calibrate_the_detector_suite_as_rewind_calibrate_detectors(
     fleet: Fleet, tmp_path: Path
 ) -> None:
@@ -513,6 +619,11 @@ async def test_bad_calibration_requests_are_refused_and_change_nothing(fleet: Fl
     await refused({"sessions": good, "alpha_total": 0.1}, 422, "alpha_total goes with detectors")
     await refused({"sessions": good, "detectors": ["warp"]}, 422, "detectors")
     await refused({"sessions": good, "detectors": ["progress", "hold", "warp"]}, 422, "detectors")
+    await refused({"sessions": good, "detectors": ["progress", "scene"]}, 422, "needs scene_frame")
+    await refused(
+        {"sessions": good, "detectors": ["scene"], "scene_frame": "camera"}, 422, "scene_frame"
+    )  # fmt: skip
+    await refused({**ok, "scene_frame": "world"}, 422, "scene_frame goes with the scene detector")
     await refused({**ok, "alpha": 1.5}, 422, "alpha")
     await refused({**ok, "alias": "a" * 64}, 422, "alias")
     await refused({**ok, "extra": 1}, 422, "extra")
@@ -534,6 +645,15 @@ async def test_bad_calibration_requests_are_refused_and_change_nothing(fleet: Fl
     assert "not a plain rollout" in left["why"]
     assert job["status"] == "succeeded", job
     assert "from 3 successful session(s); 1 left out" in job["message"]
+    # These sessions pinned a calibration without the scene detector, so none scored a scene:
+    # a scene job is accepted (the frame is valid) and fails, storing nothing.
+    n_versions = len((await c.get("/v1/calibrations/fleet/versions")).json()["versions"])
+    _, job = await start_job(
+        c, {"sessions": good, "detectors": ["scene"], "alpha_total": 0.5, "trim": 5, "scene_frame": "world"}
+    )
+    assert job["status"] == "failed", job
+    assert "no scene score" in job["message"], job
+    assert len((await c.get("/v1/calibrations/fleet/versions")).json()["versions"]) == n_versions
 
 
 async def test_a_truncated_trace_is_left_out_and_the_job_fails_without_storing(tmp_path: Path) -> None:

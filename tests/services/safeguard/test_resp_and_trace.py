@@ -157,10 +157,9 @@ def test_the_hold_score_is_kept_and_entries_written_before_it_still_load() -> No
     entry = TraceEntry(
         step_index=7, kind=TraceKind.ACT, tide=0.1, threshold=0.5, failing=True, similarities=(0.5,),
         unix_ms=1_700_000_000_000, reason="gripper closed", detector="hold", progress_s=0.2, change=0.01,
-        steady=True, grip=0.018, hold=-0.004,
+        steady=True, grip=0.018, hold=-0.004, scene=0.003,  # every score finite: == compares them
     )  # fmt: skip
     data = entry.to_bytes()
-    assert data[0] == 0xB3
     back = TraceEntry.from_stored(data)
     assert (back.hold, back.grip) == (-0.004, 0.018)
     assert back == TraceEntry.from_stored(entry.to_json().encode()) == entry
@@ -189,8 +188,65 @@ def test_the_hold_score_is_kept_and_entries_written_before_it_still_load() -> No
     assert math.isnan(older.hold)
     # JSON entries from before the hold score (18 fields: grip last) and before the grip score.
     fields = json.loads(entry.to_json())
-    assert len(fields) == 19
     before = TraceEntry.from_stored(json.dumps(fields[:18]).encode())
     assert before.grip == 0.018
     assert math.isnan(before.hold)
     assert math.isnan(TraceEntry.from_stored(json.dumps(fields[:17]).encode()).hold)
+
+
+# An entry as the Redis store appended it before the scene score was kept (magic 0xB3: grip and
+# hold, no scene), written by that code: TraceEntry(step_index=9, kind=ACT, tide=0.1,
+# threshold=0.5, failing=False, similarities=(0.5, 0.25), unix_ms=1_700_000_000_000,
+# detector="scene", progress_s=0.2, change=0.01, steady=True, grip=0.002, hold=-0.02,
+# event="alarm").to_bytes().
+_BEFORE_SCENE = bytes.fromhex(
+    "b30900000000000000019a9999999999b93f000000000000e03f000068e5cf8b0100009a9999999999c93f7b14ae47"
+    "e17a843ffca9f1d24d62603f7b14ae47e17a94bffeffffff000000000000000001020000000500000005000000003f"
+    "0000803e7363656e65616c61726d"
+)
+
+
+def test_the_scene_score_is_kept_and_entries_written_before_it_still_load() -> None:
+    entry = TraceEntry(
+        step_index=7, kind=TraceKind.ACT, tide=0.1, threshold=0.5, failing=True, similarities=(0.5,),
+        unix_ms=1_700_000_000_000, reason="an object moved", detector="scene", progress_s=0.2, change=0.01,
+        steady=True, grip=0.018, hold=-0.004, scene=0.057,
+    )  # fmt: skip
+    data = entry.to_bytes()
+    assert data[0] == 0xB4
+    back = TraceEntry.from_stored(data)
+    assert (back.scene, back.hold, back.grip) == (0.057, -0.004, 0.018)
+    assert back == TraceEntry.from_stored(entry.to_json().encode()) == entry
+    for value in (math.nan, math.inf, 0.0):  # NaN: no scene this step or the one before
+        kept = dataclasses.replace(entry, scene=value)
+        for stored in (kept.to_bytes(), kept.to_json().encode()):
+            got = TraceEntry.from_stored(stored).scene
+            assert (math.isnan(got) and math.isnan(value)) or got == value
+    # A binary entry of the layout before the scene score (0xB3): everything else reads back,
+    # the scene score is unknown (NaN).
+    old = TraceEntry.from_stored(_BEFORE_SCENE)
+    assert (old.step_index, old.kind, old.detector, old.event, old.steady, old.similarities) == (
+        9, TraceKind.ACT, "scene", "alarm", True, (0.5, 0.25),
+    )  # fmt: skip
+    assert (old.tide, old.progress_s, old.change, old.grip, old.hold) == (0.1, 0.2, 0.01, 0.002, -0.02)
+    assert math.isnan(old.scene)
+    with pytest.raises(ValueError, match="length"):
+        TraceEntry.from_stored(_BEFORE_SCENE[:-1])
+    with pytest.raises(ValueError, match="too short"):
+        TraceEntry.from_stored(data[:20])
+    # The older binary layouts read on, without the scene score as without the hold score.
+    assert math.isnan(TraceEntry.from_stored(_BEFORE_HOLD).scene)
+    texts = [t.encode() for t in (entry.reason, entry.detector, "", "")]
+    head = struct.pack(
+        "<BqBdd?qddiiiBHHHHH", 0xB1, 7, 1, 0.1, 0.5, True, 1_700_000_000_000, 0.2, 0.01, -2, 0, 0, 1, 1,
+        *(len(t) for t in texts),
+    )  # fmt: skip
+    assert math.isnan(TraceEntry.from_stored(head + struct.pack("<f", 0.5) + b"".join(texts)).scene)
+    # JSON entries from before the scene score (19 fields: hold last), and before the hold score.
+    fields = json.loads(entry.to_json())
+    assert len(fields) == 20
+    before = TraceEntry.from_stored(json.dumps(fields[:19]).encode())
+    assert (before.grip, before.hold) == (0.018, -0.004)
+    assert math.isnan(before.scene)
+    assert dataclasses.replace(before, scene=entry.scene) == entry  # (NaN never equals NaN)
+    assert math.isnan(TraceEntry.from_stored(json.dumps(fields[:18]).encode()).scene)

@@ -11,14 +11,16 @@ import grpc
 import grpc.aio
 import numpy as np
 import pytest
-from svc_helpers import TINY_POLICY, episode, local_setup
+from svc_helpers import TINY_POLICY, cal_files, episode, local_setup, write_local
 
 from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
 from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
 from rewind.api.v1 import types_pb2
+from rewind.detectors import Detector, DetectorSet, DetectorThreshold
 from rewind.observation import Observation
 from rewind.policies import read_spec
 from rewind.safeguard import DecisionKind, SafeguardConfig, SafeguardSession
+from services.common.artifacts import ArtifactKind
 from services.common.auth import auth_metadata
 from services.common.channel import aio_channel
 from services.common.convert import encode_observation
@@ -92,6 +94,7 @@ def same(decision: types_pb2.Decision, ref) -> None:
         (decision.change_score, ref.change),
         (decision.grip_score, ref.grip),
         (decision.hold_score, ref.hold),
+        (decision.scene_score, ref.scene),
     )
     for wire, core in scores:
         assert (math.isnan(wire) and math.isnan(core)) or wire == pytest.approx(core)
@@ -189,6 +192,57 @@ async def test_the_hold_score_travels_on_the_wire(tmp_path):
     assert holds[0] == pytest.approx(-0.04)  # the gate is open from the first step
     assert holds[13] == pytest.approx(-0.03)
     assert holds[30] == pytest.approx(-0.005)
+
+
+async def test_the_scene_score_travels_on_the_wire(tmp_path, setup):
+    """A calibration with the scene detector (bound 3 cm): the scene score the core computes from
+    the scene each EvaluateRequest carries reaches the client, NaN on the first step and where
+    this step or the previous one came without a scene; an object taken away fires ``scene``."""
+    cal = dataclasses.replace(
+        setup.calibration,
+        detectors=DetectorSet(
+            (DetectorThreshold(Detector.SCENE, 0.03, 0.01, 100, 0.01),), alpha_total=0.01, change_from=5,
+            scene_frame="world",
+        ),
+    )  # fmt: skip
+    write_local(setup.root, ArtifactKind.CALIBRATION, "scene", cal_files(cal))
+    rng = np.random.default_rng(3)
+    scenes: list[np.ndarray | None] = []
+    for t in range(40):
+        still = np.array([0.4, 0.1, 0.02]) + rng.normal(0, 5e-4, 3)  # tracker noise on a still object
+        carried = np.array([0.3 + 0.01 * min(max(t - 10, 0), 10), -0.1, 0.02])  # 1 cm a step, 10..20
+        if t >= 25:
+            still[1] += 0.06  # taken away 6 cm at step 25
+        scenes.append(None if t == 30 else np.concatenate([still, carried]).astype(np.float32))
+    steps = episode(setup, 40)
+    core = SafeguardSession(SafeguardConfig(), cal, setup.db)
+    ref = [core.step(c, f, p, sc) for (c, f, p), sc in zip(steps, scenes, strict=True)]
+    server = create_server(SafeguardSettings(port=0, artifacts_dir=setup.root, auth_token=TOKEN))
+    await server.start()
+    try:
+        async with aio_channel(server.address) as ch:
+            stub = sg_grpc.SafeguardServiceStub(ch)
+            sid = (await stub.OpenSession(open_req(calibration="scene"), metadata=MD)).session_id
+            wire = []
+            for t, ((c, f, p), sc) in enumerate(zip(steps, scenes, strict=True)):
+                req = eval_req(sid, t, c, f, p)
+                if sc is not None:
+                    req.scene.CopyFrom(encode_tensor(sc))
+                d = (await stub.Evaluate(req, metadata=MD)).decision
+                same(d, ref[t])
+                wire.append(d)
+    finally:
+        await server.stop(0)
+    scores = [d.scene_score for d in wire]
+    assert [t for t, v in enumerate(scores) if math.isnan(v)] == [0, 30, 31]
+    assert all(v == r.scene for v, r in zip(scores, ref, strict=True) if not math.isnan(v))
+    assert all(v < 0.012 for t, v in enumerate(scores) if t not in (0, 25, 30, 31))
+    assert scores[15] == pytest.approx(0.01, abs=2e-3)  # the carried object, at the arm's speed
+    assert scores[25] == pytest.approx(0.06, abs=3e-3)
+    assert [t for t, d in enumerate(wire) if d.detector] == [25]
+    assert wire[25].detector == "scene"
+    assert "an object moved" in wire[25].reason
+    assert wire[25].kind != types_pb2.DECISION_KIND_ACT  # a guarded session intervenes
 
 
 def stream_req(sid: str, t: int, chunk, feature, proprio) -> sg_pb2.StreamEvaluateRequest:

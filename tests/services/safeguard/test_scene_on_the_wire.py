@@ -220,3 +220,39 @@ async def test_a_batch_carries_each_items_scene(tmp_path):
         for r, steps in enumerate((moved, still)):
             ref = _reference(cal, db, steps, scene=True)
             assert [a[r].kind for a in answers] == [int(d.kind) for d in ref]
+
+
+async def test_open_session_says_which_frame_the_scene_detector_reads(tmp_path):  # type: ignore[no-untyped-def]
+    """A calibration with the scene detector tells the client its frame at OpenSession (so a client
+    with object state sends scenes); the scene then moves the session's scene score and alarms."""
+    cal, _ = _artifacts(tmp_path)
+    dets = DetectorSet(
+        (*cal.detectors.entries, DetectorThreshold(Detector.SCENE, 0.03, 0.02, 40, 0.02)),  # type: ignore[union-attr]
+        0.06, control_hz=HZ, gate_steps=3, scene_frame="objects",
+    )  # fmt: skip
+    scene_cal = Calibration(
+        "episode_max", 0.05, 40, 0.5, 0, TideSettings(np.ones(3, np.float32)), 4, DIGEST, detectors=dets
+    )
+    write_local(tmp_path, ArtifactKind.CALIBRATION, "scene_cal", cal_files(scene_cal))
+    async with _serving(tmp_path) as stub:
+        plain = await stub.OpenSession(
+            sg_pb2.OpenSessionRequest(robot_id="arm", checkpoint_db="db", calibration="cal",
+                                      mode=sg_pb2.SESSION_MODE_MONITOR, config_overrides=_overrides(scene_match_m="none"))
+        )  # fmt: skip
+        assert plain.scene_frame == ""
+        opened = await stub.OpenSession(
+            sg_pb2.OpenSessionRequest(robot_id="arm", checkpoint_db="db", calibration="scene_cal",
+                                      mode=sg_pb2.SESSION_MODE_GUARD, config_overrides=_overrides(scene_match_m="none"))
+        )  # fmt: skip
+        assert opened.scene_frame == "objects"
+        steps = _steps(NUDGED)
+        first = (await stub.Evaluate(_request(opened.session_id, 0, steps[0]))).decision
+        second = (await stub.Evaluate(_request(opened.session_id, 1, steps[1]))).decision
+        assert np.isnan(first.scene_score)
+        assert second.scene_score == 0.0  # the same scene: nothing moved
+        req = _request(opened.session_id, 2, steps[2])  # the cube slid 5 cm, the fixture moved 10 cm
+        req.scene.CopyFrom(encode_tensor(NUDGED + np.array([0, 0, 0, 0.10, 0, 0], np.float32)))
+        d = (await stub.Evaluate(req)).decision
+        assert d.scene_score == pytest.approx(0.10, rel=1e-5)  # the largest move of a point
+        assert d.detector == "scene"
+        assert d.kind == types_pb2.DECISION_KIND_RESPAWN
