@@ -115,7 +115,10 @@ def main() -> int:
         combos.append((Detector.CHANGE, Detector.GRIP, Detector.HOLD, Detector.PROGRESS))
     det_rows = {}
     for combo in combos:
-        dset = DetectorSet(tuple(entries[d] for d in combo), 0.05, control_hz=spec.control_hz)
+        frame = cal.detectors.scene_frame if Detector.SCENE in combo else ""
+        dset = DetectorSet(
+            tuple(entries[d] for d in combo), 0.05, control_hz=spec.control_hz, scene_frame=frame
+        )
         alarms = [first_alarm_step(s, dset, cal.trim)[0] for s in scores]
         res = detection_metrics(
             alarms, [r.meta.success for r in test], [onset_of(r) for r in test], fps=spec.control_hz
@@ -220,6 +223,8 @@ def main() -> int:
         "settle": (lambda: cal, {"respawn_settle_s": SETTLE_S}),
         # The scene detector beside the shipped ones (`with_scene`): every step passes its scene.
         "scene": (with_scene, {}),
+        # A shipped suite that holds the scene detector, without it, on the same calibration successes.
+        "no_scene": (lambda: recalibrated([n for n in names if n != "scene"]), {}),
     }
     scene_frames = {"scene_objects": "objects", "scene": scene_frame}
     if "grip" in names:  # the grip detector left out, or with the change score's longer gate window

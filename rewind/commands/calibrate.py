@@ -142,6 +142,12 @@ def run(args: argparse.Namespace) -> int:
         if db.policy_digest != spec.digest:
             raise SystemExit(f"--db {args.db} was built for another policy")
         names = [d.strip() for d in args.detectors.split(",") if d.strip()]
+        if "scene" in names:
+            raise SystemExit(
+                "--detectors scene: the scene detector calibrates on each step's object positions, which "
+                "these records do not hold; use `rewind eval suite --detectors ...,scene` (sim) or a fleet "
+                "calibration job over sessions that sent scenes (docs/recovery.md)"
+            )
         ema = args.ema if args.ema > 0 else 0.98
         tide_sm = TideSettings(
             action_scale=tide.action_scale, step_decay=tide.step_decay, ema=ema,

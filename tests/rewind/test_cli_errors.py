@@ -255,3 +255,9 @@ def test_calibrate_refuses_a_detector_without_any_score(tmp_path, capsys):
     assert line.startswith("rewind calibrate: error: change: no successful episode has a change score")
     assert "leave change out of the detectors" in line
     assert not out.exists()
+    # The scene detector needs each step's object state, which recorded episodes do not carry:
+    # one line, nothing written.
+    argv[argv.index("change")] = "progress,scene"
+    line = error_line(capsys, argv)
+    assert line.startswith("rewind calibrate: error: --detectors scene: the scene detector calibrates on each")
+    assert not out.exists()
