@@ -259,5 +259,7 @@ def test_calibrate_refuses_a_detector_without_any_score(tmp_path, capsys):
     # one line, nothing written.
     argv[argv.index("change")] = "progress,scene"
     line = error_line(capsys, argv)
-    assert line.startswith("rewind calibrate: error: --detectors scene: the scene detector calibrates on each")
+    assert line.startswith(
+        "rewind calibrate: error: --detectors scene: the scene detector calibrates on each"
+    )
     assert not out.exists()
