@@ -164,6 +164,10 @@ def _keep_other_arms(path: Path, key: str, entry: dict[str, object], arms: Seque
     kept = [a for a in ARMS if a not in arms and a in prev]
     for a in kept:
         entry[a] = prev[a]
+    if "rewind" in kept:  # the row's own counts are the product default's
+        for k in ("rescued", "lost", "median_alarm_delay_s"):
+            if k in prev:
+                entry[k] = prev[k]
     if kept:
         entry["kept_from_earlier_run"] = kept
 

@@ -153,6 +153,16 @@ def test_success_and_ablations(dirs: tuple[Path, Path]) -> None:
     assert again["paper_mode"] == doc["pick_place/act/none"]["paper_mode"]
     assert again["kept_from_earlier_run"] == ["paper_mode"]
     assert again["rewind"] == doc["pick_place/act/none"]["rewind"]  # deterministic: the same outcome
+    # And the other way round: the product default kept, with the row's own counts, which are its.
+    _run(
+        "success", "--task", "pick_place", "--policy", str(POLICY), "--episodes", "2",
+        "--conditions", "perturb", "--arms", "paper_mode", "--work", str(work), "--out", str(out),
+    )  # fmt: skip
+    kept = json.loads((out / "success.json").read_text())["pick_place/act/perturb"]
+    assert kept["kept_from_earlier_run"] == ["rewind"]
+    before = doc["pick_place/act/perturb"]
+    assert (kept["rescued"], kept["lost"]) == (before["rescued"], before["lost"])
+    assert kept["median_alarm_delay_s"] == before["median_alarm_delay_s"]
     # On other seeds nothing is kept: the arms would not compare on the same episodes.
     _run(
         "success", "--task", "pick_place", "--policy", str(POLICY), "--episodes", "1",
