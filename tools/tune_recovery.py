@@ -32,7 +32,7 @@ def main() -> int:
 
     from rewind.conformal import Calibration
     from rewind.detectors import DETECTOR_ORDER, Detector, DetectorSet, first_alarm_step
-    from rewind.eval.records import RolloutSet, make_env_for, rollouts
+    from rewind.eval.records import RolloutSet, make_env_for, rollouts, suite_record
     from rewind.eval.success import median_alarm_delay_s, run_safeguarded
     from rewind.policies import load_policy
     from rewind.safeguard import SafeguardConfig, SafeguardSession, piper_gripper_dims
@@ -66,14 +66,12 @@ def main() -> int:
     out: dict[str, object] = {"model": args.model, "seeds": [seeds[0], seeds[-1]]}
 
     # Which detectors: every subset of the shipped suite (+ TIDE at its episode-level threshold).
-    from rewind.detectors import DetectorThreshold, SuiteRecord, suite_scores
+    from rewind.detectors import DetectorThreshold, suite_scores
     from rewind.eval.detection import onset_of
     from rewind.eval.metrics import detection_metrics
-    from rewind.tide import tide_series
 
     dseeds = list(range(TUNE_SEEDS, TUNE_SEEDS + args.detection_episodes))
     from rewind.model_settings import ModelSettings
-    from rewind.scene import scenes_of_states
     from rewind.sim.tasks import TASK_TYPES
 
     # The scene detector's scenes: in the frame the model's clients send them in (its settings'
@@ -89,10 +87,7 @@ def main() -> int:
     )
     scores = [
         suite_scores(
-            SuiteRecord(
-                tide_series(r.chunks, cal.tide), r.features, r.positions, r.actions,
-                None if r.environment_states is None else scenes_of_states(r.environment_states, env_names, scene_frame),
-            ),
+            suite_record(r, cal.tide, (env_names, scene_frame)),
             db.templates,
             control_hz=spec.control_hz, gripper_dims=piper_gripper_dims(spec.action_size),
             gate_eps=cal.detectors.gate_eps, gate_steps=cal.detectors.gate_steps, gate_position=cal.detectors.gate_position,

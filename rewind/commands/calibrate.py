@@ -251,10 +251,9 @@ def suite_calibration(
     scene: (the environment state's names, the scene frame) when ``scene`` is a detector: the
     records' environment states become the scenes it calibrates on (`rewind.scene`)."""
     from rewind.conformal import suite_calibration as holding
-    from rewind.detectors import SuiteRecord, calibrate_suite
+    from rewind.detectors import calibrate_suite
+    from rewind.eval.records import suite_record
     from rewind.safeguard import piper_gripper_dims
-    from rewind.scene import scenes_of_states
-    from rewind.tide import tide_series
 
     if any(not bool(r.queried.all()) for r in records):
         raise ValueError("the detector suite calibrates on rollouts that queried the policy every step")
@@ -265,14 +264,7 @@ def suite_calibration(
         names, frame = scene
         if any(r.environment_states is None for r in records):
             raise ValueError("the scene detector calibrates on records that kept the environment state")
-    recs = [
-        SuiteRecord(
-            tide_series(r.chunks, tide), r.features, r.positions, r.actions,
-            None if not frame or r.environment_states is None
-            else scenes_of_states(r.environment_states, names, frame),
-        )
-        for r in records
-    ]  # fmt: skip
+    recs = [suite_record(r, tide, (names, frame) if frame else None) for r in records]
     dset, tide_thr = calibrate_suite(
         recs, db.templates, detectors, alpha_total=alpha_total, trim=trim, control_hz=spec.control_hz,
         gripper_dims=piper_gripper_dims(spec.action_size), per_stage=per_stage, gate_position=gate_position,

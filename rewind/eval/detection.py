@@ -40,7 +40,7 @@ from rewind.conformal import (
     episode_max_scores,
     pooled_scores,
 )
-from rewind.detectors import Detector, DetectorSet, SuiteRecord, first_alarm_step, suite_scores
+from rewind.detectors import Detector, DetectorSet, first_alarm_step, suite_scores
 from rewind.eval.baselines import DETECTORS, TrainSettings
 from rewind.eval.metrics import DetectionResult, detection_metrics, failure_onset, first_alarm
 from rewind.policies.rollout import RolloutRecord
@@ -254,7 +254,7 @@ def evaluate_suite(
     the same scores and gate `SafeguardSession` alarms on (`rewind.detectors.suite_scores`).
     scene: (the environment state's names, the frame) for a suite with the scene detector; the
     records must then hold their environment states."""
-    from rewind.scene import scenes_of_states
+    from rewind.eval.records import suite_record
 
     if not test:
         raise ValueError("empty test set")
@@ -266,10 +266,7 @@ def evaluate_suite(
     alarms: list[int | None] = []
     shown: list[F64] = []
     for r in test:
-        scenes = None
-        if scene is not None and r.environment_states is not None:
-            scenes = scenes_of_states(r.environment_states, scene[0], scene[1])
-        rec = SuiteRecord(tide_series(r.chunks, tide), r.features, r.positions, r.actions, scenes)
+        rec = suite_record(r, tide, scene)
         sc = suite_scores(
             rec, templates, control_hz=fps, gripper_dims=gripper_dims, margin=detectors.progress_margin,
             gate_eps=detectors.gate_eps, gate_steps=detectors.gate_steps, gate_position=detectors.gate_position,

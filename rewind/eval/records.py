@@ -22,8 +22,10 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from rewind.detectors import SuiteRecord
 from rewind.policies.base import ChunkPolicy
 from rewind.policies.rollout import ExecutionMode, RolloutRecord, read_rollout, run_episode, write_rollout
+from rewind.tide import TideSettings, tide_series
 
 F32 = npt.NDArray[np.float32]
 
@@ -62,6 +64,22 @@ def make_env_for(task: str, policy: ChunkPolicy, perturbation: str | None):  # t
         env.close()
         raise ValueError(f"policy {spec.policy_id} was not trained on task {task!r}")
     return env
+
+
+def suite_record(
+    record: RolloutRecord, tide: TideSettings, scene: tuple[Sequence[str], str] | None = None
+) -> SuiteRecord:
+    """What the detector suite scores of one plain rollout (`rewind.detectors.SuiteRecord`): its
+    TIDE series under ``tide`` (`rewind.tide.TideSettings`), features, positions and actions,
+    and, with ``scene`` (the environment state's names, the frame) and a record that kept its
+    environment states, the scenes a step would have passed (`rewind.scene.scenes_of_states`)."""
+    from rewind.scene import scenes_of_states
+
+    env = record.environment_states
+    scenes = None if scene is None or env is None else scenes_of_states(env, scene[0], scene[1])
+    return SuiteRecord(
+        tide_series(record.chunks, tide), record.features, record.positions, record.actions, scenes
+    )
 
 
 def _cached(
