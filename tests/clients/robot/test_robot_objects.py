@@ -238,26 +238,7 @@ def test_step_requests_carry_the_environment_state_and_the_scene(tmp_path):
             return resp
 
     servicer = EnvStatePolicy()
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
-    sg_grpc.add_SafeguardServiceServicer_to_server(servicer, server)
-    port = server.add_insecure_port("127.0.0.1:0")
-    server.start()
-    tracker_port = _free_udp_port()
-    config = config_from_mapping(
-        {
-            "robot_id": "bimanual-1",
-            "arms": [{"name": "left", "channel": "can_left"}, {"name": "right", "channel": "can_right"}],
-            "control": {"rate_hz": 30, "decision_deadline_ms": 25, "feedback_timeout_ms": 500},
-            "safeguard": {"target": f"127.0.0.1:{port}", "token_env": "", "checkpoint_db": "cube",
-                          "calibration": "cube", "settings": str(_scene_settings(tmp_path / "s.json", "abc"))},
-            "objects": {"listen": f"127.0.0.1:{tracker_port}", "names": list(CUBE), "max_age_ms": 500},
-        }
-    )  # fmt: skip
-    try:
-        with _tracking(tracker_port):
-            assert run(config, simulate=True, max_steps=40) == 0
-    finally:
-        server.stop(grace=None)
+    _run_on_scripted_safeguard(servicer, settings=str(_scene_settings(tmp_path / "s.json", "abc")))
     assert servicer.steps, "the tracker's estimates never arrived: every tick held"
     for step in servicer.steps:
         env = decode_tensor(step.observation.environment_state, dtype=np.float32, shape=(3,))
@@ -281,6 +262,19 @@ def test_the_scene_goes_out_every_step_when_the_sessions_scene_detector_reads_it
             return resp
 
     servicer = SceneDetector()
+    _run_on_scripted_safeguard(servicer)
+    assert servicer.steps, "the tracker's estimates never arrived: every tick held"
+    for step in servicer.steps:
+        scene = decode_tensor(step.scene, dtype=np.float32, shape=(3,))
+        assert scene[0] == np.float32(0.25)
+        assert not step.observation.HasField("environment_state")  # the policy reads none
+    assert len({float(decode_tensor(s.scene, dtype=np.float32)[1]) for s in servicer.steps}) > 1  # live
+    assert not servicer.opened[0].config_overrides
+
+
+def _run_on_scripted_safeguard(servicer, **safeguard):
+    """40 simulated ticks of a bimanual robot client on ``servicer`` (port 0), with a tracker
+    sending the cube; ``safeguard``: extra keys of the config's safeguard section."""
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
     sg_grpc.add_SafeguardServiceServicer_to_server(servicer, server)
     port = server.add_insecure_port("127.0.0.1:0")
@@ -292,7 +286,7 @@ def test_the_scene_goes_out_every_step_when_the_sessions_scene_detector_reads_it
             "arms": [{"name": "left", "channel": "can_left"}, {"name": "right", "channel": "can_right"}],
             "control": {"rate_hz": 30, "decision_deadline_ms": 25, "feedback_timeout_ms": 500},
             "safeguard": {"target": f"127.0.0.1:{port}", "token_env": "", "checkpoint_db": "cube",
-                          "calibration": "cube"},
+                          "calibration": "cube", **safeguard},
             "objects": {"listen": f"127.0.0.1:{tracker_port}", "names": list(CUBE), "max_age_ms": 500},
         }
     )  # fmt: skip
@@ -301,13 +295,6 @@ def test_the_scene_goes_out_every_step_when_the_sessions_scene_detector_reads_it
             assert run(config, simulate=True, max_steps=40) == 0
     finally:
         server.stop(grace=None)
-    assert servicer.steps, "the tracker's estimates never arrived: every tick held"
-    for step in servicer.steps:
-        scene = decode_tensor(step.scene, dtype=np.float32, shape=(3,))
-        assert scene[0] == np.float32(0.25)
-        assert not step.observation.HasField("environment_state")  # the policy reads none
-    assert len({float(decode_tensor(s.scene, dtype=np.float32)[1]) for s in servicer.steps}) > 1  # live
-    assert not servicer.opened[0].config_overrides
 
 
 def _free_udp_port():
