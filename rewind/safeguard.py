@@ -214,6 +214,12 @@ class SafeguardConfig:
         this far from where it is now (the scene no longer matches the checkpoint), falling
         through to the next rung and finally the start pose. A checkpoint recorded without a
         scene counts as matching. Ladder only; other targets are unaffected.
+    stay_when_open: on the ladder, an alarm of the instant detectors alone (change, scene,
+        grip: something moved) that finds every gripper open by ``gripper_open_min_m`` (its
+        measured position: holding nothing) first lets the policy go on from where the arm is:
+        the disturbance left the arm in a state that fits any scene, as a checkpoint's would,
+        and a policy that reads the scene may simply carry on (off, the default: every alarm
+        respawns). A second alarm within ``ladder_window_s`` goes to the ladder's first rung.
 
     Every duration times ``control_hz`` must stay below 2**31 steps (the state's step counters).
     """
@@ -245,6 +251,7 @@ class SafeguardConfig:
     max_respawn_s: float = 15.0
     intervene: bool = True
     scene_match_m: float | None = None
+    stay_when_open: bool = False
 
     @classmethod
     def paper(cls, control_hz: float = 30.0, **kw: object) -> SafeguardConfig:
@@ -480,6 +487,8 @@ _RETRY = struct.Struct("<Bi")  # (v4) replaying, plan position
 _SCENE = struct.Struct("<I")  # (v5) E, the scene dimension
 _SCENES = struct.Struct("<IIq")  # (v6) E, E', the previous scene's step
 _CRC = struct.Struct("<I")
+# The detectors that see something move in a step (``stay_when_open`` applies to them alone).
+_INSTANT = frozenset({Detector.CHANGE.value, Detector.SCENE.value, Detector.GRIP.value})
 
 
 class SafeguardSession:
@@ -620,7 +629,8 @@ class SafeguardSession:
     @property
     def ladder_rung(self) -> int:
         """The recovery ladder's rung of the latest respawn target (0: the latest valid
-        checkpoint; each alarm soon after a respawn goes one lower). 0 off the ladder."""
+        checkpoint; each alarm soon after a respawn goes one lower; -1: the latest alarm let the
+        policy go on, ``stay_when_open``). 0 off the ladder."""
         return self._rung
 
     @property
@@ -793,6 +803,16 @@ class SafeguardSession:
                 DecisionKind.HOLD, self._hold_pos, tide, t, sims, None, f"{why}; {self._hold_reason()}",
                 threshold, True, fired, progress_s, change,
             )  # fmt: skip
+        if self._stays(t, fired, position):
+            # The ladder's rung "stay": -1, so a second alarm within the window takes rung 0.
+            self._rung = -1
+            self._last_respawn_end = t
+            return self._finish(
+                DecisionKind.ACT, action, tide, t, sims, None,
+                f"{why}; every gripper open, holding nothing: the policy goes on from here (another "
+                f"alarm within {self.config.ladder_window_s:g} s respawns)",
+                threshold, True, fired, progress_s, change, steady,
+            )  # fmt: skip
         k, skipped = self._pick_target(t, scene)
         if skipped:
             why += "; " + skipped
@@ -921,6 +941,20 @@ class SafeguardSession:
             return True
         assert self._tracker is not None
         return bool(np.all(self._tracker.snapshots[k, self._grip] >= self.config.gripper_open_min_m))
+
+    def _stays(self, t: int, fired: str, position: F32) -> bool:
+        """Whether this alarm lets the policy go on (``stay_when_open``): the instant detectors
+        alone fired, no alarm or respawn ended within the ladder's window, and every gripper is
+        open (holding nothing)."""
+        cfg = self.config
+        if not cfg.stay_when_open or cfg.respawn_target is not RespawnTarget.LADDER or not self._grip:
+            return False
+        if not set(fired.split("+")) <= _INSTANT:
+            return False
+        if self._last_respawn_end >= 0 and t - self._last_respawn_end <= cfg.ladder_window_steps:
+            return False
+        low = cfg.gripper_open_min_m
+        return all(float(position[i]) >= low for i in self._grip)
 
     def _pick_target(self, t: int, scene: F32 | None) -> tuple[int, str]:
         """The target: -1 the start pose; >= 0 a slot; -2 none (no_peak_policy decides); and the

@@ -143,22 +143,33 @@ def main() -> int:
         *,
         alpha_total: float | None = None,
         n: int | None = None,
+        frame: str | None = None,
         **kw: bool | int,
     ) -> Calibration:
+        dets = names if detectors is None else detectors
+        # every setting a variant does not name is the shipped suite's
+        kw.setdefault("gate_position", shipped.gate_position)
+        kw.setdefault("grip_gate_steps", shipped.grip_gate_steps)
+        kw.setdefault("gate_from", shipped.gate_from)
+        # A suite with the scene detector calibrates on records that kept the environment state,
+        # its scenes in ``frame`` (default: the shipped suite's frame).
+        scene = (env_names, frame or scene_frame) if "scene" in dets else None
         records = cal_set
-        if n is not None and n != len(cal_set):  # a larger calibration set (the first n successes)
+        if scene is not None or (n is not None and n != len(cal_set)):  # the first n successes
+            k = n or len(cal_set)
             records = successful_rollouts(
                 policy, task, RolloutSet(args.work, spec.digest, None, "calibration"),
-                seed_start=CALIBRATION_SEEDS, n_success=n, max_tries=20 * n,
+                seed_start=CALIBRATION_SEEDS, n_success=k, max_tries=20 * k, environment=scene is not None,
             )  # fmt: skip
         return suite_calibration(
             records,
             db,
             spec,
-            names if detectors is None else detectors,
+            dets,
             alpha_total=shipped.alpha_total if alpha_total is None else alpha_total,
             trim=cal.trim,
             tide=cal.tide,
+            scene=scene,
             **kw,  # type: ignore[arg-type]
         )
 
@@ -194,6 +205,9 @@ def main() -> int:
         # The false-alarm budget of the `lost` target (2% of episodes) instead of 5%, on enough
         # calibration successes (200) that each detector's bound is still their maximum.
         "budget_2pct": (lambda: recalibrated(base, alpha_total=0.02, n=200), {}),
+        # The shipped suite (every detector it holds) at a 2% budget on 200 calibration successes:
+        # each detector's bound is then the largest of the 200.
+        "budget_2pct_suite": (lambda: recalibrated(alpha_total=0.02, n=200), {}),
         # The same 5% budget on 200 calibration successes instead of 60.
         "calibration_200": (lambda: recalibrated(base, n=200), {}),
         # The hold score added (a still gripper closed past every successful hold), on 200
@@ -213,6 +227,16 @@ def main() -> int:
         # where the checkpoint saw them (`SafeguardConfig.scene_match_m`; the scene from the
         # environment state, `rewind.scene.scene_points` in the ``objects`` frame).
         "scene_objects": (lambda: cal, {"respawn_target": "ladder", "scene_match_m": 0.035}),
+        # The same ladder with the suite's scene detector recalibrated in the ``objects`` frame, so
+        # that the detector and the ladder's scene check read the same points (drawer/act's
+        # settings); for a suite that holds the scene detector.
+        "scene_ladder": (
+            lambda: recalibrated(frame="objects"),
+            {"respawn_target": "ladder", "scene_match_m": 0.035},
+        ),
+        # An alarm of the instant detectors (change, scene, grip) with every gripper open lets the
+        # policy go on first (`SafeguardConfig.stay_when_open`; on the ladder: with scene_objects).
+        "stay": (lambda: cal, {"stay_when_open": True}),
         # After the respawn trajectory, its target held 10 steps (1/3 s at 30 Hz) before the policy
         # resumes: the speed-limited line ends with the arm still moving, far from a start's state.
         "settle": (lambda: cal, {"respawn_settle_s": SETTLE_S}),
@@ -221,14 +245,37 @@ def main() -> int:
         # A shipped suite that holds the scene detector, without it, on the same calibration successes.
         "no_scene": (lambda: recalibrated([n for n in names if n != "scene"]), {}),
     }
-    scene_frames = {"scene_objects": "objects", "scene": scene_frame}
+    scene_frames = {"scene_objects": "objects", "scene_ladder": "objects", "scene": scene_frame}
     if "grip" in names:  # the grip detector left out, or with the change score's longer gate window
         variants["no_grip"] = (lambda: recalibrated([n for n in names if n != "grip"]), {})
         variants["grip_gate_15"] = (lambda: recalibrated(grip_gate_steps=shipped.gate_steps), {})
     chosen = [v.strip() for v in args.variants.split(",") if v.strip()]
-    unknown = set(chosen) - set(variants)
+    unknown = {p for v in chosen for p in v.split("+")} - set(variants)
     if unknown:
         raise SystemExit(f"--variants: unknown {sorted(unknown)}; have {sorted(variants)}")
+    # ``a+b``: the variants' overrides together, on the calibration of the one that recalibrates
+    # (at most one may) and in the scene frame of the one that names it.
+    for name in chosen:
+        parts = name.split("+")
+        if len(parts) < 2:
+            continue
+        overrides: dict[str, object] = {}
+        for part in parts:
+            overrides.update(variants[part][1])
+        makers = [variants[part][0] for part in parts]
+
+        def combined(makers: list[Callable[[], Calibration]] = makers) -> Calibration:
+            own = [c for c in (m() for m in makers) if c is not cal]
+            if len(own) > 1:
+                raise SystemExit("--variants: at most one part of a combined variant may recalibrate")
+            return own[0] if own else cal
+
+        variants[name] = (combined, overrides)
+        frames = {scene_frames[part] for part in parts if part in scene_frames}
+        if len(frames) > 1:
+            raise SystemExit(f"--variants {name}: its parts send scenes in different frames")
+        if frames:
+            scene_frames[name] = frames.pop()
     made: dict[str, Calibration] = {}
     succ: dict[str, dict[str, object]] = {}
     for cond in [c.strip() for c in args.conditions.split(",") if c.strip()]:
@@ -269,6 +316,7 @@ def main() -> int:
                 "lost": sum(plain[s] and not eps[s].success for s in seeds),
                 "median_alarm_delay_s": median_alarm_delay_s(list(eps.values()), spec.control_hz),
                 # what this variant ran with (entries of earlier runs may hold older suites)
+                "overrides": over,
                 "detectors": list(vcal.detectors.names) if vcal.detectors is not None else ["tide"],
                 "alpha_total": vcal.detectors.alpha_total if vcal.detectors is not None else None,
                 "calibration_episodes": vcal.detectors.entries[0].n_scores

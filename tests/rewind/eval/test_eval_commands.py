@@ -256,6 +256,7 @@ def test_tune_recovery_tool_writes_its_comparisons(dirs: tuple[Path, Path], tmp_
         "retry_chunked",
         "scene_objects",
         "scene",
+        "scene_objects+retry_chunked",
         *(["no_grip"] if grip else []),
     ]
     subprocess.run(
@@ -287,6 +288,10 @@ def test_tune_recovery_tool_writes_its_comparisons(dirs: tuple[Path, Path], tmp_
     ]
     assert doc["variant_detection"]["scene"]["thresholds"]["scene"] > 0
     assert set(doc["variants"]["none"]) == {"plain", *variants}
+    # a combined variant runs with its parts' overrides together, on the shipped calibration
+    both = doc["variants"]["none"]["scene_objects+retry_chunked"]
+    assert both["overrides"] == {"respawn_target": "ladder", "scene_match_m": 0.035, "retry_n_execute": 25}
+    assert both["detectors"] == list(shipped.names)
 
 
 def test_rescue_limits_tool_measures_retries_and_the_gate(dirs: tuple[Path, Path], tmp_path: Path) -> None:
