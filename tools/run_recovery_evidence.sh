@@ -34,7 +34,11 @@ for m in "$@"; do
   # score lost or changed nothing on tuning seeds).
   case "$m" in
     pick_place/act) suite_args=(--calibration-episodes 200 --detectors progress,change,grip,hold) ;;
-    handover/act) suite_args=(--calibration-episodes 200 --detectors progress,change,grip,hold,scene) ;;
+    # handover/act's budget is 2% (each bound the largest of its 200 successes): on 40 tuning seeds
+    # it rescued as many or more in every condition (results/tuning_budget.json); on
+    # pick_place/act it cost 1 unperturbed and 3 hard-suite episodes, so that suite keeps 5%.
+    handover/act)
+      suite_args=(--calibration-episodes 200 --detectors progress,change,grip,hold,scene --alpha-total 0.02) ;;
     # pick_place/act_fm's gate also leaves its first chunks' startup transient out (--gate-from
     # 10, chosen on tuning seeds, results/tuning_gate.json, docs/recovery.md).
     pick_place/act_fm)

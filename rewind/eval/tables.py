@@ -36,10 +36,12 @@ measured, none is typed in. Per-policy details (thresholds, seeds, counts) are i
 **Two configurations, side by side.** `rewind` is the product default: the detector suite of
 each model's `calibration/detectors.json` (the progress clock, the sudden-change score and, in
 the suites calibrated since it exists, the grip score; on pick_place/act, handover/act,
-pick_place/act_fm and pick_place/act_vision also the hold score; split-conformal on 60
-successful rollouts, or 200 (the first two) and 100 (the other two) for the suites with the hold
-score; episode-level budget 0.05; pick_place/act_fm's gate leaves the first 10 steps' gripper
-moves out, `gate_from`; the table below lists each row's suite), respawns to the start
+pick_place/act_fm and pick_place/act_vision also the hold score; on every model but
+pick_place/act and handover/act_fm the scene score; split-conformal on 60 successful rollouts,
+or 200 (pick_place/act, handover/act), 100 (pick_place/act_fm, pick_place/act_vision) and 80
+(the drawer's two); episode-level budget 0.05, handover/act's 0.02 (each bound the largest of
+its 200 successes); pick_place/act_fm's gate leaves the first 10 steps' gripper moves out,
+`gate_from`; the table below lists each row's suite), respawns to the start
 pose, tracker on the model's `recovery_db`, with the model's own settings where it ships a
 `safeguard.json` (drawer/act: the recovery ladder whose checkpoints must still match the scene;
 the table below marks the rows; docs/recovery.md). `paper` / `paper_mode` is the
