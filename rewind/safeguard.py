@@ -214,12 +214,13 @@ class SafeguardConfig:
         this far from where it is now (the scene no longer matches the checkpoint), falling
         through to the next rung and finally the start pose. A checkpoint recorded without a
         scene counts as matching. Ladder only; other targets are unaffected.
-    stay_when_open: on the ladder, an alarm of the instant detectors alone (change, scene,
-        grip: something moved) that finds every gripper open by ``gripper_open_min_m`` (its
-        measured position: holding nothing) first lets the policy go on from where the arm is:
-        the disturbance left the arm in a state that fits any scene, as a checkpoint's would,
-        and a policy that reads the scene may simply carry on (off, the default: every alarm
-        respawns). A second alarm within ``ladder_window_s`` goes to the ladder's first rung.
+    stay_when_open: with the ladder or the start pose as the target, an alarm of the instant
+        detectors alone (change, scene, grip: something moved) that finds every gripper open by
+        ``gripper_open_min_m`` (its measured position: holding nothing) first lets the policy
+        re-plan from where the arm is: the plan made before the scene changed is dropped, as a
+        respawn drops it, and the arm stays in a state that fits any scene, as a checkpoint's
+        would (off, the default: every alarm respawns). A second alarm within
+        ``ladder_window_s`` respawns (on the ladder, to its first rung).
 
     Every duration times ``control_hz`` must stay below 2**31 steps (the state's step counters).
     """
@@ -807,9 +808,10 @@ class SafeguardSession:
             # The ladder's rung "stay": -1, so a second alarm within the window takes rung 0.
             self._rung = -1
             self._last_respawn_end = t
+            self._agg.reset()  # the plan made before the scene changed is stale, as at a respawn
             return self._finish(
                 DecisionKind.ACT, action, tide, t, sims, None,
-                f"{why}; every gripper open, holding nothing: the policy goes on from here (another "
+                f"{why}; every gripper open, holding nothing: the policy re-plans from here (another "
                 f"alarm within {self.config.ladder_window_s:g} s respawns)",
                 threshold, True, fired, progress_s, change, steady,
             )  # fmt: skip
@@ -943,11 +945,11 @@ class SafeguardSession:
         return bool(np.all(self._tracker.snapshots[k, self._grip] >= self.config.gripper_open_min_m))
 
     def _stays(self, t: int, fired: str, position: F32) -> bool:
-        """Whether this alarm lets the policy go on (``stay_when_open``): the instant detectors
+        """Whether this alarm lets the policy re-plan in place (``stay_when_open``): the instant detectors
         alone fired, no alarm or respawn ended within the ladder's window, and every gripper is
         open (holding nothing)."""
         cfg = self.config
-        if not cfg.stay_when_open or cfg.respawn_target is not RespawnTarget.LADDER or not self._grip:
+        if not cfg.stay_when_open or cfg.respawn_target is RespawnTarget.LATEST_PEAKED or not self._grip:
             return False
         if not set(fired.split("+")) <= _INSTANT:
             return False

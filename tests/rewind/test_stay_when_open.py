@@ -1,6 +1,7 @@
-"""SafeguardConfig.stay_when_open: on the ladder, an alarm of the instant detectors with every
-gripper open lets the policy go on; a second alarm within the window respawns to the first rung;
-any other alarm, a closed gripper or the option off respawn at once; the state keeps the stay."""
+"""SafeguardConfig.stay_when_open: an alarm of the instant detectors with every gripper open lets
+the policy re-plan in place (the stale plan dropped); a second alarm within the window respawns
+(on the ladder to its first rung); any other alarm, a closed gripper, the paper's target or the
+option off respawn at once; the state keeps the stay."""
 
 import numpy as np
 import pytest
@@ -71,7 +72,7 @@ def test_an_instant_alarm_with_the_grippers_open_lets_the_policy_go_on_then_a_se
     assert d.kind is DecisionKind.ACT
     assert d.failing
     assert d.detector == "change"
-    assert "holding nothing: the policy goes on from here" in d.reason
+    assert "holding nothing: the policy re-plans from here" in d.reason
     np.testing.assert_array_equal(d.action, chunk()[0])  # the policy's own action
     assert s.respawn_count == 0
     assert s.ladder_rung == -1
@@ -92,7 +93,7 @@ def test_after_the_window_the_next_instant_alarm_goes_on_again() -> None:
     d = s.step(chunk(), FA, pos())
     assert d.kind is DecisionKind.ACT
     assert d.failing
-    assert "goes on" in d.reason
+    assert "re-plans" in d.reason
 
 
 @pytest.mark.parametrize(
@@ -100,16 +101,16 @@ def test_after_the_window_the_next_instant_alarm_goes_on_again() -> None:
     [
         (config(stay_when_open=False), OPEN),  # off (the default): every alarm respawns
         (config(), CLOSED),  # a gripper closed: it may hold what moved
-        (config(respawn_target=RespawnTarget.START), OPEN),  # the ladder only
+        (config(respawn_target=RespawnTarget.LATEST_PEAKED), OPEN),  # not in the paper's loop
     ],
-    ids=["off", "closed", "start_target"],
+    ids=["off", "closed", "latest_peaked"],
 )
 def test_otherwise_an_instant_alarm_respawns_at_once(c: SafeguardConfig, grip: float) -> None:
     s = settled(c)
     d = s.step(chunk(), FB, pos(grip))
     assert d.kind is DecisionKind.RESPAWN
     assert d.detector == "change"
-    assert "goes on" not in d.reason
+    assert "re-plans" not in d.reason
 
 
 def test_a_stall_respawns_at_once_with_the_grippers_open() -> None:
@@ -141,3 +142,25 @@ def test_the_stay_survives_a_restore() -> None:
     assert want.respawn is not None
     assert d.respawn.slot_name == want.respawn.slot_name
     assert d.reason == want.reason
+
+
+@pytest.mark.parametrize("target", [RespawnTarget.LADDER, RespawnTarget.START])
+def test_the_stay_drops_the_stale_plan(target: RespawnTarget) -> None:
+    """After the stay the executed action is the fresh chunk's alone, where the ensemble would
+    still mix in the chunks predicted before the scene changed."""
+    fresh = np.tile(np.array([0.5, 0.5, OPEN], np.float32), (4, 1))
+    acted = []
+    for stay in (True, False):
+        s = settled(config(respawn_target=target, stay_when_open=stay, ladder_window_s=0.0))
+        d = s.step(chunk(), FB, pos())
+        assert (d.kind is DecisionKind.ACT) is stay
+        if not stay:
+            while not s.needs_chunk:  # the respawn trajectory
+                s.step(None, FB, pos())
+        acted.append(s.step(fresh, FB, pos()).action)
+    np.testing.assert_array_equal(acted[0], fresh[0])
+    # the ensemble after a respawn starts afresh too; after a plain ACT it would not
+    s = settled(config(stay_when_open=False))
+    s.step(chunk(), FA, pos())
+    mixed = s.step(fresh, FA, pos()).action
+    assert not np.allclose(mixed, fresh[0])
