@@ -108,6 +108,10 @@ def main() -> int:
         combos.append((Detector.CHANGE, Detector.GRIP, Detector.PROGRESS))
     if Detector.HOLD in entries:
         combos.append((Detector.CHANGE, Detector.GRIP, Detector.HOLD, Detector.PROGRESS))
+    # the shipped suite as a whole, where no combination above is it
+    whole = tuple(d for d in DETECTOR_ORDER if d.value in cal.detectors.names)
+    if whole not in combos and len(whole) > 1:
+        combos.append(whole)
     det_rows = {}
     for combo in combos:
         frame = cal.detectors.scene_frame if Detector.SCENE in combo else ""
