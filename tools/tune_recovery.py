@@ -196,6 +196,7 @@ def main() -> int:
     # The variants that recalibrate on more successes start from the shipped suite less the hold
     # score (which some shipped suites hold), so that each names what it changes.
     base = [n for n in names if n != "hold"]
+    base_names = [n for n in names if n != "scene"]
     # Each variant's calibration is made on first use (a recalibration takes a while).
     variants: dict[str, tuple[Callable[[], Calibration], dict[str, object]]] = {
         "default": (lambda: cal, {}),
@@ -212,6 +213,11 @@ def main() -> int:
         # The shipped suite (every detector it holds) at a 2% budget on 200 calibration successes:
         # each detector's bound is then the largest of the 200.
         "budget_2pct_suite": (lambda: recalibrated(alpha_total=0.02, n=200), {}),
+        # The scene detector added to the shipped suite, the whole at a 2% budget on 200 successes.
+        "scene_2pct": (
+            lambda: recalibrated([*base_names, "scene"], alpha_total=0.02, n=200),
+            {},
+        ),
         # The same 5% budget on 200 calibration successes instead of 60.
         "calibration_200": (lambda: recalibrated(base, n=200), {}),
         # The hold score added (a still gripper closed past every successful hold), on 200
@@ -368,6 +374,9 @@ def main() -> int:
                     succ[cond] = {**old, **row}
             for cond, old in prior.get("variants", {}).items():
                 succ.setdefault(cond, old)
+            # and so do the recalibrated variants' detection rows (``detectors``, the shipped
+            # suite's, is this run's: the suite shipped now)
+            out["variant_detection"] = {**prior.get("variant_detection", {}), **vdet}
         doc[args.model] = json.loads(
             json.dumps(out, default=lambda x: float(x) if isinstance(x, np.floating) else x)
         )
