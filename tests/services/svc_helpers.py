@@ -2,15 +2,22 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
 from rewind.conformal import Calibration, CalibrationMode
+from rewind.detectors import Detector, DetectorSet, DetectorThreshold
 from rewind.templates import CheckpointDB, normalize_rows
 from rewind.tide import TideSettings
 from services.common.artifacts import ArtifactKind, artifact_digest
+from services.common.channel import aio_channel
+from services.safeguard.server import create_server
+from services.safeguard.settings import SafeguardSettings
 
 REPO = Path(__file__).resolve().parents[2]
 TINY_POLICY = REPO / "tests" / "artifacts" / "policies" / "act_cvae_tiny" / "checkpoint"
@@ -53,6 +60,45 @@ def write_local(root: Path, kind: ArtifactKind, name: str, files: dict[str, byte
     for f, data in files.items():
         (d / f).write_bytes(data)
     return artifact_digest(files)
+
+
+def write_suite_artifacts(
+    root: Path, digest: str, *, progress_s: float, change: float, hz: float
+) -> tuple[Calibration, CheckpointDB]:
+    """A calibration holding the progress clock and the change score (3-D arm, index 2 the
+    gripper; 3-step gate) as ``cal``, and a two-slot DB (``a``, ``b``: the first two axes) as
+    ``db``, written under ``root``."""
+    dets = DetectorSet(
+        (
+            DetectorThreshold(Detector.PROGRESS, progress_s, 0.02, 40, 0.02),
+            DetectorThreshold(Detector.CHANGE, change, 0.02, 40, 0.02),
+        ),
+        0.04,
+        control_hz=hz,
+        gate_steps=3,
+    )
+    cal = Calibration(
+        "episode_max", 0.05, 40, 0.5, 0, TideSettings(np.ones(3, np.float32)), 4, digest, detectors=dets
+    )
+    db = CheckpointDB(("a", "b"), np.eye(3, dtype=np.float32)[:2], digest)
+    write_local(root, ArtifactKind.CALIBRATION, "cal", cal_files(cal))
+    write_local(root, ArtifactKind.CHECKPOINT_DB, "db", db_files(db, root / "_db_tmp"))
+    return cal, db
+
+
+@contextlib.asynccontextmanager
+async def safeguard_stub(
+    root: Path, state_url: str = "memory://"
+) -> AsyncIterator[sg_grpc.SafeguardServiceStub]:
+    """A real safeguard service on port 0 over ``root``'s artifacts, and a stub to it."""
+    server = create_server(SafeguardSettings(port=0, artifacts_dir=root, state_url=state_url))
+    await server.start()
+    channel = aio_channel(server.address)
+    try:
+        yield sg_grpc.SafeguardServiceStub(channel)
+    finally:
+        await channel.close()
+        await server.stop(0)
 
 
 @dataclass(frozen=True)

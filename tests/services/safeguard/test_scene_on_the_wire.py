@@ -5,27 +5,20 @@ the option the scene is not read; a bad scene is INVALID_ARGUMENT and changes no
 
 from __future__ import annotations
 
-import contextlib
-
 import grpc
 import grpc.aio
 import numpy as np
 import pytest
-from svc_helpers import cal_files, db_files, write_local
+from svc_helpers import cal_files, safeguard_stub, write_local, write_suite_artifacts
 
 from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
-from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
 from rewind.api.v1 import types_pb2
 from rewind.conformal import Calibration
 from rewind.detectors import Detector, DetectorSet, DetectorThreshold
 from rewind.safeguard import SafeguardConfig, SafeguardSession
-from rewind.templates import CheckpointDB
 from rewind.tide import TideSettings
 from services.common.artifacts import ArtifactKind
-from services.common.channel import aio_channel
 from services.common.tensors import encode_tensor
-from services.safeguard.server import create_server
-from services.safeguard.settings import SafeguardSettings
 
 DIGEST = "5c" * 32
 HZ = 10.0
@@ -43,22 +36,7 @@ OVERRIDES = {
 
 def _artifacts(root):  # type: ignore[no-untyped-def]
     # The progress clock alone alarms (the change bound at 5 never fires).
-    dets = DetectorSet(
-        (
-            DetectorThreshold(Detector.PROGRESS, 0.5, 0.02, 40, 0.02),
-            DetectorThreshold(Detector.CHANGE, 5.0, 0.02, 40, 0.02),
-        ),
-        0.04,
-        control_hz=HZ,
-        gate_steps=3,
-    )
-    cal = Calibration(
-        "episode_max", 0.05, 40, 0.5, 0, TideSettings(np.ones(3, np.float32)), 4, DIGEST, detectors=dets
-    )
-    db = CheckpointDB(("a", "b"), np.eye(3, dtype=np.float32)[:2], DIGEST)
-    write_local(root, ArtifactKind.CALIBRATION, "cal", cal_files(cal))
-    write_local(root, ArtifactKind.CHECKPOINT_DB, "db", db_files(db, root / "_db_tmp"))
-    return cal, db
+    return write_suite_artifacts(root, DIGEST, progress_s=0.5, change=5.0, hz=HZ)
 
 
 def _steps(later: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
@@ -98,18 +76,6 @@ def _overrides(**changes: object) -> list[sg_pb2.ConfigOverride]:
     return out
 
 
-@contextlib.asynccontextmanager
-async def _serving(root, state_url: str = "memory://"):  # type: ignore[no-untyped-def]
-    server = create_server(SafeguardSettings(port=0, artifacts_dir=root, state_url=state_url))
-    await server.start()
-    channel = aio_channel(server.address)
-    try:
-        yield sg_grpc.SafeguardServiceStub(channel)
-    finally:
-        await channel.close()
-        await server.stop(0)
-
-
 async def _open(stub, **changes: object) -> str:  # type: ignore[no-untyped-def]
     req = sg_pb2.OpenSessionRequest(
         robot_id="arm", checkpoint_db="db", calibration="cal", mode=sg_pb2.SESSION_MODE_GUARD,
@@ -138,7 +104,7 @@ async def test_the_ladder_skips_a_checkpoint_whose_scene_moved_as_the_core_does(
     ref = _reference(cal, db, steps, scene=True)
     ref_t, ref_slot, _ = next((t, d.respawn.slot_name, d.reason) for t, d in enumerate(ref) if d.respawn)
     assert ref_slot == "start"  # the cube moved since slot a peaked: a is skipped
-    async with _serving(tmp_path, url) as stub:
+    async with safeguard_stub(tmp_path, url) as stub:
         sid = await _open(stub)
         # the first half unary, the rest over a stream: one session, the same scenes
         unary = [(await stub.Evaluate(_request(sid, t, s))).decision for t, s in enumerate(steps[:10])]
@@ -168,7 +134,7 @@ def _first_respawn_core(cal, db, steps) -> str:  # type: ignore[no-untyped-def]
 async def test_without_scene_match_the_scene_is_not_read(tmp_path):
     _cal, _db = _artifacts(tmp_path)
     steps = _steps(NUDGED)
-    async with _serving(tmp_path) as stub:
+    async with safeguard_stub(tmp_path) as stub:
         sid = await _open(stub, scene_match_m="none")
         got = [(await stub.Evaluate(_request(sid, t, s))).decision for t, s in enumerate(steps)]
         assert _first_respawn(got)[1] == "a"
@@ -181,7 +147,7 @@ async def test_without_scene_match_the_scene_is_not_read(tmp_path):
 async def test_a_bad_scene_is_invalid_argument_and_changes_nothing(tmp_path):
     _artifacts(tmp_path)
     steps = _steps(NUDGED)
-    async with _serving(tmp_path) as stub:
+    async with safeguard_stub(tmp_path) as stub:
         sid = await _open(stub)
         await stub.Evaluate(_request(sid, 0, steps[0]))
         for bad in (np.zeros(4, np.float32), np.zeros(9, np.float32), np.array([np.nan] * 6, np.float32)):
@@ -199,7 +165,7 @@ async def test_a_bad_scene_is_invalid_argument_and_changes_nothing(tmp_path):
 async def test_a_batch_carries_each_items_scene(tmp_path):
     cal, db = _artifacts(tmp_path)
     moved, still = _steps(NUDGED), _steps(S0)
-    async with _serving(tmp_path) as stub:
+    async with safeguard_stub(tmp_path) as stub:
         sids = [await _open(stub), await _open(stub)]
         answers = []
         for t in range(len(moved)):
@@ -234,7 +200,7 @@ async def test_open_session_says_which_frame_the_scene_detector_reads(tmp_path):
         "episode_max", 0.05, 40, 0.5, 0, TideSettings(np.ones(3, np.float32)), 4, DIGEST, detectors=dets
     )
     write_local(tmp_path, ArtifactKind.CALIBRATION, "scene_cal", cal_files(scene_cal))
-    async with _serving(tmp_path) as stub:
+    async with safeguard_stub(tmp_path) as stub:
         plain = await stub.OpenSession(
             sg_pb2.OpenSessionRequest(robot_id="arm", checkpoint_db="db", calibration="cal",
                                       mode=sg_pb2.SESSION_MODE_MONITOR, config_overrides=_overrides(scene_match_m="none"))

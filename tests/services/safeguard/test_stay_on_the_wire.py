@@ -5,25 +5,14 @@ names its detector, the next within the window a respawn."""
 
 from __future__ import annotations
 
-import contextlib
-
 import numpy as np
 import pytest
-from svc_helpers import cal_files, db_files, write_local
+from svc_helpers import safeguard_stub, write_suite_artifacts
 
 from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
-from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
 from rewind.api.v1 import types_pb2
-from rewind.conformal import Calibration
-from rewind.detectors import Detector, DetectorSet, DetectorThreshold
 from rewind.safeguard import DecisionKind, SafeguardConfig, SafeguardSession
-from rewind.templates import CheckpointDB
-from rewind.tide import TideSettings
-from services.common.artifacts import ArtifactKind
-from services.common.channel import aio_channel
 from services.common.tensors import encode_tensor
-from services.safeguard.server import create_server
-from services.safeguard.settings import SafeguardSettings
 
 DIGEST = "5d" * 32
 HZ = 10.0
@@ -34,26 +23,6 @@ OVERRIDES = {
     "max_gripper_speed_m_s": 1.0, "respawn_target": "ladder", "gripper_open_min_m": 0.04,
     "stay_when_open": "true",
 }  # fmt: skip
-
-
-def _artifacts(root):  # type: ignore[no-untyped-def]
-    # The change score alone alarms (a feature turned by 90 degrees); the progress bound is long.
-    dets = DetectorSet(
-        (
-            DetectorThreshold(Detector.PROGRESS, 100.0, 0.02, 40, 0.02),
-            DetectorThreshold(Detector.CHANGE, 0.3, 0.02, 40, 0.02),
-        ),
-        0.04,
-        control_hz=HZ,
-        gate_steps=3,
-    )
-    cal = Calibration(
-        "episode_max", 0.05, 40, 0.5, 0, TideSettings(np.ones(3, np.float32)), 4, DIGEST, detectors=dets
-    )
-    db = CheckpointDB(("a", "b"), np.eye(3, dtype=np.float32)[:2], DIGEST)
-    write_local(root, ArtifactKind.CALIBRATION, "cal", cal_files(cal))
-    write_local(root, ArtifactKind.CHECKPOINT_DB, "db", db_files(db, root / "_db_tmp"))
-    return cal, db
 
 
 # Quiet steps with the gripper open, a jump to FB, quiet, a jump back: (chunk, feature, proprio).
@@ -68,27 +37,16 @@ def _request(sid: str, t: int) -> sg_pb2.EvaluateRequest:
     )  # fmt: skip
 
 
-@contextlib.asynccontextmanager
-async def _serving(root, state_url: str):  # type: ignore[no-untyped-def]
-    server = create_server(SafeguardSettings(port=0, artifacts_dir=root, state_url=state_url))
-    await server.start()
-    channel = aio_channel(server.address)
-    try:
-        yield sg_grpc.SafeguardServiceStub(channel)
-    finally:
-        await channel.close()
-        await server.stop(0)
-
-
 @pytest.mark.parametrize("store", ["memory", "redis"])
 async def test_a_session_with_stay_when_open_re_plans_in_place_as_the_core_does(tmp_path, store, request):
     url = "memory://" if store == "memory" else request.getfixturevalue("redis_server").url
-    cal, db = _artifacts(tmp_path)
+    # the change score alone alarms (a feature turned by 90 degrees); the progress bound is long
+    cal, db = write_suite_artifacts(tmp_path, DIGEST, progress_s=100.0, change=0.3, hz=HZ)
     core = SafeguardSession(SafeguardConfig().with_overrides(OVERRIDES), cal, db)
     ref = [core.step(c, f, p) for c, f, p in STEPS]
     assert [d.kind for d in ref][5:] == [DecisionKind.ACT, DecisionKind.ACT, DecisionKind.RESPAWN]
     overrides = [sg_pb2.ConfigOverride(key=k, string_value=str(v)) for k, v in OVERRIDES.items()]
-    async with _serving(tmp_path, url) as stub:
+    async with safeguard_stub(tmp_path, url) as stub:
         req = sg_pb2.OpenSessionRequest(
             robot_id="arm", checkpoint_db="db", calibration="cal", mode=sg_pb2.SESSION_MODE_GUARD,
             config_overrides=overrides,
