@@ -23,7 +23,7 @@ import dataclasses
 import math
 import struct
 import zlib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import IntEnum, StrEnum
 
@@ -221,6 +221,14 @@ class SafeguardConfig:
         respawn drops it, and the arm stays in a state that fits any scene, as a checkpoint's
         would (off, the default: every alarm respawns). A second alarm within
         ``ladder_window_s`` respawns (on the ladder, to its first rung).
+    respawn_lift_m: 0 (the default, and the paper) plans a respawn as one straight joint line to
+        its target. Above 0, a respawn first opens each gripper in place to the wider of its
+        opening now and the target's, then lifts each arm's tool this far straight up (the
+        Piper's kinematics, `rewind.kinematics`), then travels to the target: an arm leaves what
+        it was touching vertically instead of dragging it along the line (a drawer whose tray
+        came back around the gripper, a cube between the pads). An arm whose lift is out of
+        reach, or past a joint limit, stays where it is for that leg. Piper action layout only
+        (``gripper_dims`` None); at most 0.2 m.
 
     Every duration times ``control_hz`` must stay below 2**31 steps (the state's step counters).
     """
@@ -253,6 +261,7 @@ class SafeguardConfig:
     intervene: bool = True
     scene_match_m: float | None = None
     stay_when_open: bool = False
+    respawn_lift_m: float = 0.0
 
     @classmethod
     def paper(cls, control_hz: float = 30.0, **kw: object) -> SafeguardConfig:
@@ -261,7 +270,7 @@ class SafeguardConfig:
         base: dict[str, object] = {
             "control_hz": control_hz, "respawn_target": RespawnTarget.LATEST_PEAKED, "valid_targets_only": False,
             "forget_later_slots": False, "max_respawns": 0, "cooldown_s": 0.0, "no_peak_policy": NoPeakPolicy.ACT,
-            "retry_n_execute": 0, "respawn_settle_s": 0.0,
+            "retry_n_execute": 0, "respawn_settle_s": 0.0, "respawn_lift_m": 0.0,
         }  # fmt: skip
         base.update(kw)
         return cls(**base)  # type: ignore[arg-type]
@@ -312,6 +321,12 @@ class SafeguardConfig:
             if any(i < 0 for i in dims) or len(set(dims)) != len(dims):
                 raise ValueError(f"gripper_dims must be distinct non-negative indices, got {dims}")
             object.__setattr__(self, "gripper_dims", dims)
+        if not (math.isfinite(self.respawn_lift_m) and 0.0 <= self.respawn_lift_m <= MAX_LIFT_M):
+            raise ValueError(f"respawn_lift_m must be in [0, {MAX_LIFT_M}] m, got {self.respawn_lift_m}")
+        if self.respawn_lift_m and self.gripper_dims is not None:
+            raise ValueError(
+                "respawn_lift_m lifts Piper arms: it needs the Piper layout (gripper_dims unset)"
+            )
         if not -1.0 <= self.verify_min_similarity <= 1.0:
             raise ValueError(f"verify_min_similarity must be in [-1, 1], got {self.verify_min_similarity}")
 
@@ -352,11 +367,12 @@ class SafeguardConfig:
 
 
 _MAX_STEPS = 2**31 - 1
+MAX_LIFT_M = 0.2  # respawn_lift_m's bound: a lift is a short move off what the arm touches
 _BOOL_WORDS = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
 _FLOAT_FIELDS = {
     "control_hz", "peak_gap_s", "max_joint_speed_rad_s", "max_gripper_speed_m_s", "cooldown_s",
     "verify_min_similarity", "gripper_open_min_m", "ladder_window_s", "retry_jitter_rad", "max_respawn_s",
-    "respawn_settle_s",
+    "respawn_settle_s", "respawn_lift_m",
 }  # fmt: skip
 _INT_FIELDS = {"n_execute", "max_respawns", "alarm_from_step", "retry_n_execute"}
 
@@ -450,6 +466,36 @@ def line_trajectory(start: F32, target: F32, n: int, settle: int = 0) -> F32:
     return traj
 
 
+def via_trajectory(points: Sequence[F32], legs: Sequence[int], settle: int = 0) -> F32:
+    """(sum(legs) + settle, D) float32: `line_trajectory` legs through ``points`` (leg i from
+    points[i] to points[i + 1] in legs[i] rows; a leg of 0 rows is skipped), then ``settle`` rows
+    of the last point. One leg is ``line_trajectory`` itself, row for row."""
+    if len(points) != len(legs) + 1 or any(n < 0 for n in legs) or sum(legs) < 1:
+        raise ValueError("via_trajectory needs one more point than legs, and at least one row")
+    parts = [line_trajectory(points[i], points[i + 1], n) for i, n in enumerate(legs) if n]
+    if settle:
+        parts.append(np.repeat(np.asarray(points[-1], np.float32)[None], settle, axis=0))
+    return np.concatenate(parts) if len(parts) > 1 else parts[0]
+
+
+def lift_waypoints(origin: F32, target: F32, lift_m: float) -> tuple[F32, F32]:
+    """(released, lifted): ``origin`` with each Piper arm's gripper (index 6 of each 7) opened to
+    the wider of its opening there and in ``target``; then each arm's six joints moved so its tool
+    is ``lift_m`` higher (`rewind.kinematics.lifted_joints`; an arm whose lift is out of reach
+    keeps its joints)."""
+    from rewind.kinematics import lifted_joints
+
+    released = np.array(origin, dtype=np.float32)
+    lifted = released.copy()
+    for a in range(origin.shape[0] // 7):
+        g = 7 * a + 6
+        released[g] = lifted[g] = max(float(origin[g]), float(target[g]))
+        q = lifted_joints(origin[7 * a : g].astype(np.float64), lift_m)
+        if q is not None:
+            lifted[7 * a : g] = q.astype(np.float32)
+    return released, lifted
+
+
 class _Phase(IntEnum):
     NORMAL = 0
     RESPAWNING = 1
@@ -474,10 +520,14 @@ _MAGIC = b"RWSS"
 # v6: v4 followed by the scene detector's previous scene as well: E (the slots' scenes, 0 when
 # not recorded), E' (the previous scene's size), its step, then (S, E) and (E',) float32. Written
 # only while a scene detector holds a previous scene; otherwise v5 or v4 as before.
+# v7: v6 with its scene section always present (E' 0 and step -2 when no previous scene is held)
+# followed by a lifted respawn in flight (respawn_lift_m): its three legs' rows, then its released
+# and lifted waypoints, (2, D) float32. Written only while such a trajectory runs.
+_VERSION_VIA = 7
 _VERSION = 6
 _VERSION_SLOT_SCENES = 5
 _VERSION_WITHOUT_SCENES = 4
-_READS = (3, 4, 5, 6)
+_READS = (3, 4, 5, 6, 7)
 # magic, version, K, D, S, d, aggregation, n_execute, step_index, agg_steps, queue_has_chunk,
 # phase, has_start, hold_code, traj_len, traj_pos, cooldown_left, pending_verify, hold_slot,
 # respawn_count, smoothed, hold_similarity, hold_gate,
@@ -487,6 +537,7 @@ _HEADER = struct.Struct("<4sHIIIIBIqqBBBBIIiiiidddqqBiqqBi")
 _RETRY = struct.Struct("<Bi")  # (v4) replaying, plan position
 _SCENE = struct.Struct("<I")  # (v5) E, the scene dimension
 _SCENES = struct.Struct("<IIq")  # (v6) E, E', the previous scene's step
+_VIA = struct.Struct("<III")  # (v7) a lifted trajectory's legs: release, lift, travel
 _CRC = struct.Struct("<I")
 # The detectors that see something move in a step (``stay_when_open`` applies to them alone).
 _INSTANT = frozenset({Detector.CHANGE.value, Detector.SCENE.value, Detector.GRIP.value})
@@ -509,6 +560,8 @@ class SafeguardSession:
             )
         d = calibration.action_dim
         max_step = respawn_step_limits(config, d)  # raises on gripper_dims out of range
+        if config.respawn_lift_m and d % 7:
+            raise ValueError(f"respawn_lift_m lifts Piper arms (7 action dims each), the action has {d}")
         if config.use_similarity_gates and (db is None or db.gates is None):
             raise ValueError("use_similarity_gates needs a checkpoint DB with gates")
         self.config = config
@@ -575,6 +628,9 @@ class SafeguardSession:
         self._hold_pos: F32 = np.zeros(d, dtype=np.float32)
         self._traj: F32 = np.zeros((0, d), dtype=np.float32)
         self._traj_from: F32 = np.zeros(d, dtype=np.float32)  # where the trajectory was planned from
+        # A lifted trajectory in flight (respawn_lift_m): its released and lifted waypoints and
+        # its three legs' rows; None for a straight line.
+        self._via: tuple[F32, F32, tuple[int, int, int]] | None = None
         if config.retry_n_execute > self.chunk_size:
             raise ValueError(
                 f"retry_n_execute={config.retry_n_execute} exceeds the calibration's chunk size {self.chunk_size}"
@@ -595,6 +651,7 @@ class SafeguardSession:
         self._hold = _Hold.NONE
         self._traj = np.zeros((0, self.action_dim), dtype=np.float32)
         self._traj_from.fill(0.0)
+        self._via = None
         self._traj_pos = 0
         self._cooldown_left = 0
         self._pending_verify = -2  # slot to verify after the trajectory; -1 start pose; -2 none
@@ -1053,7 +1110,8 @@ class SafeguardSession:
         extra: tuple[str, float, float] = ("tide", math.nan, math.nan),
     ) -> Decision:
         origin = np.asarray(position, dtype=np.float32)  # as the state keeps it: rebuilt bit for bit
-        n = trajectory_steps(origin, target, self._max_step)
+        via = self._lift(origin, target) if self.config.respawn_lift_m else None
+        n = trajectory_steps(origin, target, self._max_step) if via is None else float(sum(via[2]))
         if n > self.config.max_respawn_steps:
             # Never plan (or store) an unbounded trajectory: hold for a person instead.
             self._enter_hold(_Hold.TOO_FAR, position, k, n, math.nan)  # (similarity: the steps)
@@ -1061,7 +1119,10 @@ class SafeguardSession:
                 DecisionKind.HOLD, self._hold_pos, tide, t, sims, None, f"{why}; {self._hold_reason()}",
                 threshold, True, *extra,
             )  # fmt: skip
-        traj = line_trajectory(origin, target, int(n), self.config.settle_steps)
+        if via is None:
+            traj = line_trajectory(origin, target, int(n), self.config.settle_steps)
+        else:
+            traj = via_trajectory((origin, via[0], via[1], target), via[2], self.config.settle_steps)
         reason = (
             f"{why}; respawn to {'slot ' + str(k) + ' ' if k >= 0 else ''}{name!r} in {traj.shape[0]} steps"
         )
@@ -1080,6 +1141,7 @@ class SafeguardSession:
         self.respawn_count += 1
         self._traj = traj
         self._traj_from[...] = origin
+        self._via = via
         self._traj_pos = 1
         self._pending_verify = k if self.config.verify_after_respawn else -2
         self._phase = _Phase.RESPAWNING
@@ -1089,11 +1151,26 @@ class SafeguardSession:
             DecisionKind.RESPAWN, traj[0], tide, t, sims, plan, reason, threshold, True, *extra
         )
 
+    def _lift(self, origin: F32, target: F32) -> tuple[F32, F32, tuple[int, int, int]] | None:
+        """The released and lifted waypoints (`lift_waypoints`) and each leg's rows at the speed
+        limits; None where neither moves anything (the straight line, as without the lift) or a
+        lifted trajectory would outlast ``max_respawn_s`` (the straight line, and the caller's
+        distance check, then decide)."""
+        released, lifted = lift_waypoints(origin, target, self.config.respawn_lift_m)
+        if np.array_equal(released, origin) and np.array_equal(lifted, origin):
+            return None
+        ends = ((origin, released), (released, lifted), (lifted, target))
+        steps = [0.0 if np.array_equal(a, b) else trajectory_steps(a, b, self._max_step) for a, b in ends]
+        if not sum(steps) <= self.config.max_respawn_steps:  # (inf and nan fail too)
+            return None
+        return released, lifted, (int(steps[0]), int(steps[1]), int(steps[2]))
+
     def _end_trajectory(self, t: int) -> None:
         self._phase = _Phase.NORMAL
         self._cooldown_left = self.config.cooldown_steps
         self._traj = np.zeros((0, self.action_dim), dtype=np.float32)
         self._traj_from.fill(0.0)
+        self._via = None
         self._traj_pos = 0
         self._last_respawn_end = t
         self._det.restart_progress(t + 1)
@@ -1142,7 +1219,11 @@ class SafeguardSession:
         tr = self._tracker
         scene_dim = 0 if tr is None else tr.scene_dim
         prev_dim = self._scene_dim if self._scene_watch and self._prev_scene_step >= 0 else 0
-        version = _VERSION if prev_dim else _VERSION_SLOT_SCENES if scene_dim else _VERSION_WITHOUT_SCENES
+        via = self._via
+        version = (
+            _VERSION_VIA if via is not None
+            else _VERSION if prev_dim else _VERSION_SLOT_SCENES if scene_dim else _VERSION_WITHOUT_SCENES
+        )  # fmt: skip
         header = _HEADER.pack(
             _MAGIC, version, self.chunk_size, self.action_dim,
             self.n_slots, self.feature_dim, int(is_queue), self.calibration.tide.n_execute, self.step_index,
@@ -1168,12 +1249,15 @@ class SafeguardSession:
         ]
         if self._replay:
             parts.append(_le(self._plan, "<f4"))
-        if prev_dim:  # (v6) the scenes at the slot maxima, if recorded, and the previous scene
-            parts.append(_SCENES.pack(scene_dim, prev_dim, self._prev_scene_step))
+        if prev_dim or via is not None:  # (v6, v7) slot scenes if recorded, previous scene if held
+            parts.append(_SCENES.pack(scene_dim, prev_dim, self._prev_scene_step if prev_dim else -2))
             if scene_dim:
                 assert tr is not None
                 parts.append(_le(tr.scenes, "<f4"))
-            parts.append(_le(self._prev_scene, "<f4"))
+            if prev_dim:
+                parts.append(_le(self._prev_scene, "<f4"))
+            if via is not None:  # (v7) the lifted trajectory's legs and waypoints
+                parts += [_VIA.pack(*via[2]), _le(via[0], "<f4"), _le(via[1], "<f4")]
         elif scene_dim:  # (v5) the scenes at the slot maxima
             assert tr is not None
             parts += [_SCENE.pack(scene_dim), _le(tr.scenes, "<f4")]
@@ -1227,16 +1311,32 @@ class SafeguardSession:
                 raise ValueError(f"session state too short ({len(view)} bytes)")
             if version >= 6:
                 scene_dim, prev_dim, prev_scene_step = _SCENES.unpack_from(view, at)
-                if (
-                    (scene_dim and (s == 0 or scene_dim != prev_dim)) or prev_dim == 0 or prev_dim % 3
-                    or not 0 <= prev_scene_step < step_index or not self._scene_watch
-                ):  # fmt: skip
+                if version == _VERSION_VIA and prev_dim == 0:  # no previous scene held
+                    bad = prev_scene_step != -2 or (scene_dim and (s == 0 or scene_dim % 3))
+                else:
+                    bad = (
+                        (scene_dim and (s == 0 or scene_dim != prev_dim)) or prev_dim == 0 or prev_dim % 3
+                        or not 0 <= prev_scene_step < step_index or not self._scene_watch
+                    )  # fmt: skip
+                if bad:
                     raise ValueError("session state scene section out of range")
             else:
                 (scene_dim,) = _SCENE.unpack_from(view, at)
                 if s == 0 or scene_dim == 0 or scene_dim % 3:
                     raise ValueError("session state scene section out of range")
             expected += section.size + 4 * s * scene_dim + 4 * prev_dim
+        legs: tuple[int, ...] = ()
+        if version == _VERSION_VIA:
+            at = expected - _CRC.size
+            if len(view) < at + _VIA.size + _CRC.size:
+                raise ValueError(f"session state too short ({len(view)} bytes)")
+            legs = _VIA.unpack_from(view, at)
+            if (
+                d % 7 or not self.config.respawn_lift_m or sum(legs) < 1
+                or sum(legs) + settle != traj_len or phase != _Phase.RESPAWNING
+            ):  # fmt: skip
+                raise ValueError("session state lifted trajectory out of range")
+            expected += _VIA.size + 8 * d
         if len(view) != expected:
             raise ValueError(f"session state is {len(view)} bytes, expected {expected}")
         if not (
@@ -1265,6 +1365,12 @@ class SafeguardSession:
             scenes, off = _take(view, off, "<f4", (s, scene_dim))
         if prev_dim:
             prev_scene, off = _take(view, off, "<f4", (prev_dim,))
+        via: tuple[F32, F32, tuple[int, int, int]] | None = None
+        if legs:
+            off += _VIA.size
+            released, off = _take(view, off, "<f4", (d,))
+            lifted, off = _take(view, off, "<f4", (d,))
+            via = (np.array(released, np.float32), np.array(lifted, np.float32), (legs[0], legs[1], legs[2]))
         # All parsed: now mutate.
         if isinstance(self._agg, ActionQueue):
             self._agg.load_state(plan.astype(np.float64), agg_steps, bool(has_chunk))
@@ -1283,11 +1389,16 @@ class SafeguardSession:
         self._has_start = bool(has_start)
         self._hold = _Hold(hold)
         self._traj_from[...] = traj_from
-        self._traj = (
-            line_trajectory(self._traj_from, traj_to.astype(np.float32), traj_len - settle, settle)
-            if traj_len
-            else np.zeros((0, d), dtype=np.float32)
-        )
+        if via is not None:
+            points = (self._traj_from, via[0], via[1], traj_to.astype(np.float32))
+            self._traj = via_trajectory(points, via[2], settle)
+        elif traj_len:
+            self._traj = line_trajectory(
+                self._traj_from, traj_to.astype(np.float32), traj_len - settle, settle
+            )
+        else:
+            self._traj = np.zeros((0, d), dtype=np.float32)
+        self._via = via
         self._traj_pos = traj_pos
         self._cooldown_left = cooldown
         self._pending_verify = pending

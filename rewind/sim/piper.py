@@ -14,19 +14,21 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-# Modified DH (Craig): T_i = RotX(alpha_i) TransX(a_i) RotZ(theta_i + offset_i) TransZ(d_i); metres.
-DH_A = (0.0, 0.0, 0.28503, -0.02198, 0.0, 0.0)
-DH_ALPHA = (0.0, -math.pi / 2, 0.0, math.pi / 2, -math.pi / 2, math.pi / 2)
-DH_D = (0.123, 0.0, 0.0, 0.25075, 0.0, 0.091)
-# Firmware with the 2° J2/J3 offset (the current one).
-DH_THETA_OFFSET = (0.0, math.radians(-172.22), math.radians(-102.78), 0.0, 0.0, 0.0)
+# The vendor's DH table and limits: one copy, shared with the safeguard (`rewind.kinematics`).
+from rewind.kinematics import (  # noqa: F401 (re-exported)
+    DH_A,
+    DH_ALPHA,
+    DH_D,
+    DH_THETA_OFFSET,
+    JOINT_LOWER,
+    JOINT_UPPER,
+    TCP_OFFSET,
+    _rot_z,
+    dh_link_transform,
+    forward_kinematics,
+)
 
-JOINT_LOWER = (-2.618, 0.0, -2.967, -1.745, -1.22, -2.094)
-JOINT_UPPER = (2.618, 3.14, 0.0, 1.745, 1.22, 2.094)
 GRIPPER_MAX_OPENING = 0.07  # m, distance between the finger pads at full stroke
-
-# Distance from the flange (DH frame 6) to the point midway between the finger pads.
-TCP_OFFSET = 0.135  # the pads are 5 cm long, centred here
 
 # Position-servo gains and torque limits, sized so the arm tracks a 30 Hz target stream within a
 # few millimetres under gravity compensation, and stays below the real motors' torques.
@@ -36,38 +38,6 @@ _FORCE = (60.0, 60.0, 40.0, 12.0, 10.0, 8.0)
 _MASS = (0.8, 1.0, 0.5, 0.4, 0.3, 0.3)  # kg per link; the real arm is ~4.2 kg with the gripper
 GRIPPER_KP = 1500.0
 GRIPPER_FORCE = 30.0  # N, squeeze force limit
-
-
-def _rot_x(t: float) -> npt.NDArray[np.float64]:
-    c, s = math.cos(t), math.sin(t)
-    return np.array([[1, 0, 0, 0], [0, c, -s, 0], [0, s, c, 0], [0, 0, 0, 1]], dtype=np.float64)
-
-
-def _rot_z(t: float) -> npt.NDArray[np.float64]:
-    c, s = math.cos(t), math.sin(t)
-    return np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=np.float64)
-
-
-def _trans(x: float, z: float) -> npt.NDArray[np.float64]:
-    t = np.eye(4)
-    t[0, 3], t[2, 3] = x, z
-    return t
-
-
-def dh_link_transform(i: int, q: float = 0.0) -> npt.NDArray[np.float64]:
-    """(4, 4) transform from DH frame i-1 to frame i (0-based joint index i) at joint angle q."""
-    return _rot_x(DH_ALPHA[i]) @ _trans(DH_A[i], 0.0) @ _rot_z(q + DH_THETA_OFFSET[i]) @ _trans(0.0, DH_D[i])
-
-
-def forward_kinematics(q: npt.ArrayLike) -> npt.NDArray[np.float64]:
-    """(4, 4) flange pose in the arm base frame for joint angles q: (6,) rad (vendor convention)."""
-    qa = np.asarray(q, dtype=np.float64)
-    if qa.shape != (6,):
-        raise ValueError(f"q must be (6,), got {qa.shape}")
-    t = np.eye(4)
-    for i in range(6):
-        t = t @ dh_link_transform(i, float(qa[i]))
-    return t
 
 
 def _quat(m: npt.NDArray[np.float64]) -> str:

@@ -63,11 +63,11 @@ def write_local(root: Path, kind: ArtifactKind, name: str, files: dict[str, byte
 
 
 def write_suite_artifacts(
-    root: Path, digest: str, *, progress_s: float, change: float, hz: float
+    root: Path, digest: str, *, progress_s: float, change: float, hz: float, action_dim: int = 3
 ) -> tuple[Calibration, CheckpointDB]:
-    """A calibration holding the progress clock and the change score (3-D arm, index 2 the
-    gripper; 3-step gate) as ``cal``, and a two-slot DB (``a``, ``b``: the first two axes) as
-    ``db``, written under ``root``."""
+    """A calibration holding the progress clock and the change score (a 3-D arm, index 2 the
+    gripper, unless ``action_dim`` says otherwise; 3-step gate; 3-D features) as ``cal``, and a
+    two-slot DB (``a``, ``b``: the first two feature axes) as ``db``, written under ``root``."""
     dets = DetectorSet(
         (
             DetectorThreshold(Detector.PROGRESS, progress_s, 0.02, 40, 0.02),
@@ -78,7 +78,15 @@ def write_suite_artifacts(
         gate_steps=3,
     )
     cal = Calibration(
-        "episode_max", 0.05, 40, 0.5, 0, TideSettings(np.ones(3, np.float32)), 4, digest, detectors=dets
+        "episode_max",
+        0.05,
+        40,
+        0.5,
+        0,
+        TideSettings(np.ones(action_dim, np.float32)),
+        4,
+        digest,
+        detectors=dets,
     )
     db = CheckpointDB(("a", "b"), np.eye(3, dtype=np.float32)[:2], digest)
     write_local(root, ArtifactKind.CALIBRATION, "cal", cal_files(cal))

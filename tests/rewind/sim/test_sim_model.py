@@ -69,3 +69,27 @@ def test_gripper_tracks_the_opening_target_in_metres():
         for _ in range(20):
             obs, *_ = env.step(action)
         assert obs.state[6] == pytest.approx(target, abs=2e-3)
+
+
+def test_the_safeguards_kinematics_tool_point_is_the_sims_tcp_site_and_its_lift_goes_straight_up():
+    from rewind.kinematics import lifted_joints, tool_pose
+
+    env = make_env("pick_place")
+    m, d = env.model, env.data
+    arm = env.task.arm_handles[0]
+    base = m.body("base").id
+    site = arm.tcp
+    env.reset(300000)
+    q = np.array([0.2, 1.6, -1.3, 0.0, 0.9, 0.0])  # reaching down in front of the base
+    for lift in (0.0, 0.06):
+        x = q if lift == 0.0 else lifted_joints(q, lift)
+        assert x is not None
+        d.qpos[arm.qadr] = x
+        mujoco.mj_kinematics(m, d)
+        base_pose = np.eye(4)
+        base_pose[:3, :3] = d.xmat[base].reshape(3, 3)
+        base_pose[:3, 3] = d.xpos[base]
+        np.testing.assert_allclose(d.site_xpos[site], (base_pose @ tool_pose(x))[:3, 3], atol=1e-6)
+        if lift == 0.0:
+            start = d.site_xpos[site].copy()
+    np.testing.assert_allclose(d.site_xpos[site] - start, [0.0, 0.0, 0.06], atol=2e-3)
