@@ -685,6 +685,12 @@ class SafeguardSession:
         return not isinstance(self._agg, ActionQueue) or self._agg.needs_chunk
 
     @property
+    def lift_legs(self) -> tuple[int, int, int] | None:
+        """The rows of the lifted respawn in flight (``respawn_lift_m``): opening the grippers,
+        lifting the tools, travelling to the target; None when no lifted respawn runs."""
+        return None if self._via is None else self._via[2]
+
+    @property
     def ladder_rung(self) -> int:
         """The recovery ladder's rung of the latest respawn target (0: the latest valid
         checkpoint; each alarm soon after a respawn goes one lower; -1: the latest alarm let the

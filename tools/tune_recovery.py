@@ -15,6 +15,7 @@ what it measured to ``results/tuning.json``. Rollouts are cached like the evalua
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 from collections.abc import Callable
@@ -23,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 TUNE_SEEDS = 500_000
+LIFT_M = 0.06  # the ``lift`` variant's SafeguardConfig.respawn_lift_m: clear of a cube's height
 SETTLE_S = 1 / 3  # the ``settle`` variant's SafeguardConfig.respawn_settle_s (10 steps at 30 Hz)
 
 
@@ -82,8 +84,13 @@ def main() -> int:
     )
     env_names = TASK_TYPES[task].env_state_names
     wants_scene = "scene" in args.variants.split(",") or Detector.SCENE.value in cal.detectors.names
-    test = rollouts(
-        policy, task, RolloutSet(args.work, spec.digest, None, "tune"), dseeds, environment=wants_scene
+    # (--detection-episodes 0: no detector table, for variants that change only the recovery)
+    test = (
+        rollouts(
+            policy, task, RolloutSet(args.work, spec.digest, None, "tune"), dseeds, environment=wants_scene
+        )
+        if dseeds
+        else []
     )
     scores = [
         suite_scores(
@@ -113,7 +120,7 @@ def main() -> int:
     if whole not in combos and len(whole) > 1:
         combos.append(whole)
     det_rows = {}
-    for combo in combos:
+    for combo in combos if test else []:
         frame = cal.detectors.scene_frame if Detector.SCENE in combo else ""
         dset = DetectorSet(
             tuple(entries[d] for d in combo), 0.05, control_hz=spec.control_hz, scene_frame=frame
@@ -132,13 +139,17 @@ def main() -> int:
     # scales, retry jitter. A variant that changes the calibration recalibrates on the same
     # calibration rollouts the shipped suite came from.
     from rewind.commands.calibrate import suite_calibration
-    from rewind.eval.records import CALIBRATION_SEEDS, successful_rollouts
+    from rewind.eval.records import CALIBRATION_SEEDS, RolloutRecord, successful_rollouts
 
     n_cal = args.calibration_episodes or cal.detectors.entries[0].n_scores
-    cal_set = successful_rollouts(
-        policy, task, RolloutSet(args.work, spec.digest, None, "calibration"), seed_start=CALIBRATION_SEEDS,
-        n_success=n_cal, max_tries=20 * n_cal,
-    )  # fmt: skip
+
+    @functools.cache
+    def calibration_set() -> list[RolloutRecord]:  # made on first use: only recalibrated variants need it
+        return successful_rollouts(
+            policy, task, RolloutSet(args.work, spec.digest, None, "calibration"), seed_start=CALIBRATION_SEEDS,
+            n_success=n_cal, max_tries=20 * n_cal,
+        )  # fmt: skip
+
     names = list(cal.detectors.names)
     shipped = cal.detectors
 
@@ -158,13 +169,14 @@ def main() -> int:
         # A suite with the scene detector calibrates on records that kept the environment state,
         # its scenes in ``frame`` (default: the shipped suite's frame).
         scene = (env_names, frame or scene_frame) if "scene" in dets else None
-        records = cal_set
-        if scene is not None or (n is not None and n != len(cal_set)):  # the first n successes
-            k = n or len(cal_set)
+        if scene is not None or (n is not None and n != n_cal):  # the first n successes
+            k = n or n_cal
             records = successful_rollouts(
                 policy, task, RolloutSet(args.work, spec.digest, None, "calibration"),
                 seed_start=CALIBRATION_SEEDS, n_success=k, max_tries=20 * k, environment=scene is not None,
             )  # fmt: skip
+        else:
+            records = calibration_set()
         return suite_calibration(
             records,
             db,
@@ -250,6 +262,12 @@ def main() -> int:
         # After the respawn trajectory, its target held 10 steps (1/3 s at 30 Hz) before the policy
         # resumes: the speed-limited line ends with the arm still moving, far from a start's state.
         "settle": (lambda: cal, {"respawn_settle_s": SETTLE_S}),
+        # A respawn that opens the grippers in place and lifts each tool straight up before it
+        # travels (`SafeguardConfig.respawn_lift_m`): it leaves what the gripper touches upward
+        # instead of dragging it along the joint line (a drawer tray, a cube between the pads).
+        "lift": (lambda: cal, {"respawn_lift_m": LIFT_M}),
+        "lift_low": (lambda: cal, {"respawn_lift_m": LIFT_M / 2}),  # 3 cm
+        "lift_high": (lambda: cal, {"respawn_lift_m": 5 * LIFT_M / 3}),  # 10 cm
         # The scene detector beside the shipped ones (`with_scene`): every step passes its scene.
         "scene": (with_scene, {}),
         # A shipped suite that holds the scene detector, without it, on the same calibration successes.

@@ -122,6 +122,9 @@ def test_a_lifted_respawn_opens_then_lifts_then_travels_within_the_speed_limits(
     c = config()
     s, (d,) = respawned(c)
     traj = d.respawn.trajectory  # type: ignore[union-attr]
+    legs = s.lift_legs
+    assert legs is not None
+    assert sum(legs) == traj.shape[0]
     rows = np.vstack([LOW[None], traj])
     limit = respawn_step_limits(c, 7)
     assert np.all(np.abs(np.diff(rows.astype(np.float64), axis=0)) <= limit + 1e-6)
@@ -144,6 +147,7 @@ def test_a_lifted_respawn_opens_then_lifts_then_travels_within_the_speed_limits(
         e = s.step(chunk(LOW), FA, traj[i - 1])
         np.testing.assert_array_equal(e.action, traj[i])
     assert s.step(chunk(START), FA, START).kind is DecisionKind.ACT
+    assert s.lift_legs is None
 
 
 def test_off_a_respawn_is_the_straight_line() -> None:
