@@ -1132,6 +1132,8 @@ class SafeguardSession:
         reason = (
             f"{why}; respawn to {'slot ' + str(k) + ' ' if k >= 0 else ''}{name!r} in {traj.shape[0]} steps"
         )
+        if via is not None:
+            reason += f" (open {via[2][0]}, lift {via[2][1]}, travel {via[2][2]})"
         plan = RespawnPlan(k, name, target, traj, reason)
         # The plan that led here is stale: drop it. Slot data is kept (Algorithm 1), or, with
         # forget_later_slots, cut back to what the robot has returned to.

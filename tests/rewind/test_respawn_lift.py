@@ -125,6 +125,7 @@ def test_a_lifted_respawn_opens_then_lifts_then_travels_within_the_speed_limits(
     legs = s.lift_legs
     assert legs is not None
     assert sum(legs) == traj.shape[0]
+    assert d.reason.endswith(f"in {traj.shape[0]} steps (open {legs[0]}, lift {legs[1]}, travel {legs[2]})")
     rows = np.vstack([LOW[None], traj])
     limit = respawn_step_limits(c, 7)
     assert np.all(np.abs(np.diff(rows.astype(np.float64), axis=0)) <= limit + 1e-6)
