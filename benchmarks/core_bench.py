@@ -68,6 +68,50 @@ def run_case(
     }
 
 
+def respawn_plan_case(repeats: int = 500) -> dict[str, float | int]:
+    """The step that respawns plans its trajectory once: a straight joint line against a lifted
+    one (``respawn_lift_m``: the grippers opened, each tool raised 6 cm by the Piper's kinematics,
+    then the line), for two arms (D = 14) reaching down, at the default speed limits. Medians in
+    microseconds; the rows planned beside them."""
+    from rewind.safeguard import (
+        SafeguardConfig,
+        lift_waypoints,
+        line_trajectory,
+        respawn_step_limits,
+        trajectory_steps,
+        via_trajectory,
+    )
+
+    arm = np.array([0.2, 1.6, -1.3, 0.0, 0.9, 0.0, 0.01], np.float32)
+    start = np.array([0.0, 1.0, -0.8, 0.0, 0.5, 0.0, 0.05], np.float32)
+    origin, target = np.concatenate([arm, arm * [-1, 1, 1, 1, 1, 1, 1]]), np.concatenate([start, start])
+    origin = origin.astype(np.float32)
+    max_step = respawn_step_limits(SafeguardConfig(), 14)
+    clock = time.perf_counter_ns
+    line_ns, lift_ns = [], []
+    rows = {}
+    for _ in range(repeats):
+        t0 = clock()
+        n = trajectory_steps(origin, target, max_step)
+        traj = line_trajectory(origin, target, int(n))
+        t1 = clock()
+        released, lifted = lift_waypoints(origin, target, 0.06)
+        ends = ((origin, released), (released, lifted), (lifted, target))
+        legs = [0 if np.array_equal(a, b) else int(trajectory_steps(a, b, max_step)) for a, b in ends]
+        lifted_traj = via_trajectory((origin, released, lifted, target), legs)
+        t2 = clock()
+        line_ns.append(t1 - t0)
+        lift_ns.append(t2 - t1)
+        rows = {"line_rows": int(traj.shape[0]), "lift_rows": int(lifted_traj.shape[0])}
+    return {
+        "action_dim": 14,
+        "repeats": repeats,
+        "line_us": _median_us(line_ns),
+        "lift_us": _median_us(lift_ns),
+        **rows,
+    }
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
     parser.add_argument(
@@ -76,8 +120,10 @@ def main() -> int:
     parser.add_argument("--out", type=Path, default=Path("results/core_bench.json"))
     args = parser.parse_args()
     cases = [run_case(*c, steps=args.steps) for c in CASES]
+    plan = respawn_plan_case()
     doc = {
         "cases": cases,
+        "respawn_plan": plan,
         "target": {"chunk": 50, "action_dim": 14, "feature_dim": 512, "step_us_max": 20.0},
         "machine": {
             "python": platform.python_version(),
@@ -92,6 +138,10 @@ def main() -> int:
             f"K={c['chunk']:3d} d={c['feature_dim']:3d} S={c['slots']:2d}  tide {c['tide_us']:6.2f}  cos {c['cosine_us']:6.2f}"
             f"  slots {c['slots_us']:6.2f}  step {c['step_us']:6.2f} us (p99 {c['step_p99_us']:.1f})"
         )
+    print(  # noqa: T201
+        f"respawn plan (D=14): line {plan['line_us']:.1f} us ({plan['line_rows']} rows), "
+        f"lifted {plan['lift_us']:.1f} us ({plan['lift_rows']} rows)"
+    )
     return 0
 
 

@@ -43,8 +43,9 @@ or 200 (pick_place/act, handover/act), 100 (pick_place/act_fm, pick_place/act_vi
 its 200 successes); pick_place/act_fm's gate leaves the first 10 steps' gripper moves out,
 `gate_from`; the table below lists each row's suite), respawns to the start
 pose, tracker on the model's `recovery_db`, with the model's own settings where it ships a
-`safeguard.json` (drawer/act: the recovery ladder whose checkpoints must still match the scene;
-the table below marks the rows; docs/recovery.md). `paper` / `paper_mode` is the
+`safeguard.json` (drawer/act: the recovery ladder whose checkpoints must still match the scene,
+re-planning in place, and the lifted respawn that opens the gripper and raises the tool before
+it travels; the table below marks the rows; docs/recovery.md). `paper` / `paper_mode` is the
 paper's Algorithm 1 exactly: raw TIDE with a per-step conformal threshold (alpha 0.001), the
 latest peaked slot's snapshot, slot data kept, on the heuristic `checkpoint_db`.
 
