@@ -294,6 +294,44 @@ def test_tune_recovery_tool_writes_its_comparisons(dirs: tuple[Path, Path], tmp_
     assert both["detectors"] == list(shipped.names)
 
 
+def test_tune_recovery_without_a_detector_table_compares_the_lift(
+    dirs: tuple[Path, Path], tmp_path: Path
+) -> None:
+    work, _ = dirs
+    out = tmp_path / "tuning_lift.json"
+    subprocess.run(
+        [
+            sys.executable, "tools/tune_recovery.py", "--model", "pick_place/act", "--episodes", "1",
+            "--detection-episodes", "0", "--conditions", "paper", "--variants", "default,lift",
+            "--work", str(work), "--out", str(out),
+        ],
+        check=True,
+    )  # fmt: skip
+    doc = json.loads(out.read_text())["pick_place/act"]
+    assert doc["detectors"] == {}  # no detector table asked for
+    row = doc["variants"]["paper"]
+    assert row["lift"]["overrides"] == {"respawn_lift_m": 0.06}
+    assert row["default"]["overrides"] == {}
+    assert doc["variant_detection"] == {}  # nothing recalibrated
+
+
+def test_trace_respawns_prints_each_respawn_of_one_episode() -> None:
+    argv = [sys.executable, "tools/trace_respawns.py", "--model", "pick_place/act", "--condition", "paper"]
+    # tuning seed 500000 of the paper protocol: the plain policy fails it and the default respawns
+    run = subprocess.run([*argv, "--seed", "500000", "--set", "respawn_lift_m=0.06"],
+                         check=True, capture_output=True, text=True)  # fmt: skip
+    lines = run.stdout.splitlines()
+    assert lines[-1].split(" after ")[0] in ("success", "failure")
+    respawns = [ln for ln in lines if ln.startswith("step ")]
+    assert respawns
+    assert all("(open " in ln or "rows" in ln for ln in respawns)
+    assert any("(open " in ln for ln in respawns)  # the lift's legs, on a reachable pose
+    assert any(ln.startswith("  scene at the start:") for ln in lines)
+    bad = subprocess.run([*argv, "--set", "respawn_lift_m"], capture_output=True, text=True)
+    assert bad.returncode != 0
+    assert "expected KEY=VALUE" in bad.stderr
+
+
 def test_rescue_limits_tool_measures_retries_and_the_gate(dirs: tuple[Path, Path], tmp_path: Path) -> None:
     work, _ = dirs
     out = tmp_path / "rescue_limits.json"
