@@ -42,19 +42,25 @@ def main() -> int:
     torch.set_num_threads(1)
     task = args.model.split("/")[0]
     pdir = Path("rewind/artifacts") / args.model
-    policy = load_policy(pdir)
-    cal = Calibration.load(pdir / "calibration" / "detectors.json")
-    db = CheckpointDB.load(pdir / "recovery_db")
-    settings = ModelSettings.of_model(pdir)
+    try:
+        policy = load_policy(pdir)
+        cal = Calibration.load(pdir / "calibration" / "detectors.json")
+        db = CheckpointDB.load(pdir / "recovery_db")
+        settings = ModelSettings.of_model(pdir)
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"--model {args.model}: {e}") from None
     overrides: dict[str, object] = dict(settings.overrides) if settings is not None else {}
     for item in args.set:
         key, sep, value = item.partition("=")
         if not sep:
             raise SystemExit(f"--set {item!r}: expected KEY=VALUE")
         overrides[key] = value
-    config = SafeguardConfig(control_hz=policy.spec.control_hz).with_overrides(overrides)
-    session = SafeguardSession(config, cal, db)
-    (pert,) = condition_perturbations(task, args.condition, [args.seed])
+    try:
+        config = SafeguardConfig(control_hz=policy.spec.control_hz).with_overrides(overrides)
+        session = SafeguardSession(config, cal, db)
+        (pert,) = condition_perturbations(task, args.condition, [args.seed])
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
     env = make_env_for(task, policy, pert)
     frame = settings.scene_frame if settings is not None else None
     frame = frame or (cal.detectors.scene_frame if cal.detectors is not None else "") or None
