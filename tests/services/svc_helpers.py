@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
 from rewind.api.v1 import safeguard_service_pb2_grpc as sg_grpc
 from rewind.conformal import Calibration, CalibrationMode
 from rewind.detectors import Detector, DetectorSet, DetectorThreshold
@@ -92,6 +93,15 @@ def write_suite_artifacts(
     write_local(root, ArtifactKind.CALIBRATION, "cal", cal_files(cal))
     write_local(root, ArtifactKind.CHECKPOINT_DB, "db", db_files(db, root / "_db_tmp"))
     return cal, db
+
+
+async def open_guard_session(stub: sg_grpc.SafeguardServiceStub, overrides: dict[str, object]) -> str:
+    """A guard session on ``write_suite_artifacts``' ``db`` and ``cal``, with ``overrides`` as strings."""
+    req = sg_pb2.OpenSessionRequest(
+        robot_id="arm", checkpoint_db="db", calibration="cal", mode=sg_pb2.SESSION_MODE_GUARD,
+        config_overrides=[sg_pb2.ConfigOverride(key=k, string_value=str(v)) for k, v in overrides.items()],
+    )  # fmt: skip
+    return (await stub.OpenSession(req)).session_id
 
 
 @contextlib.asynccontextmanager

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from svc_helpers import safeguard_stub, write_suite_artifacts
+from svc_helpers import open_guard_session, safeguard_stub, write_suite_artifacts
 
 from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
 from rewind.api.v1 import types_pb2
@@ -53,13 +53,8 @@ async def test_a_session_with_a_lift_respawns_over_the_lift_as_the_core_does(tmp
     assert plan is not None
     assert plan.trajectory.shape[0] > 10  # release, lift, travel: the run goes past it
     assert ref[-1].kind is DecisionKind.ACT
-    overrides = [sg_pb2.ConfigOverride(key=k, string_value=str(v)) for k, v in OVERRIDES.items()]
     async with safeguard_stub(tmp_path, url) as stub:
-        req = sg_pb2.OpenSessionRequest(
-            robot_id="arm", checkpoint_db="db", calibration="cal", mode=sg_pb2.SESSION_MODE_GUARD,
-            config_overrides=overrides,
-        )  # fmt: skip
-        sid = (await stub.OpenSession(req)).session_id
+        sid = await open_guard_session(stub, OVERRIDES)
         got = []
         for t, (c, f, p) in enumerate(fed):
             r = sg_pb2.EvaluateRequest(

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from svc_helpers import safeguard_stub, write_suite_artifacts
+from svc_helpers import open_guard_session, safeguard_stub, write_suite_artifacts
 
 from rewind.api.v1 import safeguard_service_pb2 as sg_pb2
 from rewind.api.v1 import types_pb2
@@ -45,13 +45,8 @@ async def test_a_session_with_stay_when_open_re_plans_in_place_as_the_core_does(
     core = SafeguardSession(SafeguardConfig().with_overrides(OVERRIDES), cal, db)
     ref = [core.step(c, f, p) for c, f, p in STEPS]
     assert [d.kind for d in ref][5:] == [DecisionKind.ACT, DecisionKind.ACT, DecisionKind.RESPAWN]
-    overrides = [sg_pb2.ConfigOverride(key=k, string_value=str(v)) for k, v in OVERRIDES.items()]
     async with safeguard_stub(tmp_path, url) as stub:
-        req = sg_pb2.OpenSessionRequest(
-            robot_id="arm", checkpoint_db="db", calibration="cal", mode=sg_pb2.SESSION_MODE_GUARD,
-            config_overrides=overrides,
-        )  # fmt: skip
-        sid = (await stub.OpenSession(req)).session_id
+        sid = await open_guard_session(stub, OVERRIDES)
         got = [(await stub.Evaluate(_request(sid, t))).decision for t in range(len(STEPS))]
     assert [d.kind for d in got] == [int(d.kind) for d in ref]
     stay = got[5]
